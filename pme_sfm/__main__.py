@@ -1,0 +1,3 @@
+from pme_sfm.cli import main
+
+raise SystemExit(main())

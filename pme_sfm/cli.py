@@ -1,0 +1,77 @@
+"""The `pme-sfm` command line. Each subcommand lives in its stage module, which offers
+``add_arguments(parser)`` and ``cli(args) -> int``; stage modules import their heavy
+libraries (pycolmap, onnxruntime, open3d) inside functions so `--help` stays fast.
+"""
+from __future__ import annotations
+
+import argparse
+import importlib
+import logging
+import sys
+
+from pme_sfm import __version__
+from pme_sfm.errors import InputError
+
+logger = logging.getLogger("pme_sfm")
+
+# name -> (module, one-line help), in pipeline order.
+COMMANDS = {
+    "demo": ("pme_sfm.pipeline", "synthesise a scene, run the whole pipeline on it, print the figures"),
+    "run": ("pme_sfm.pipeline", "every stage that applies: detect, match, reconstruct, export"),
+    "synth": ("pme_sfm.synth.synthesize", "write a synthetic scene folder with ground truth"),
+    "convert": ("pme_sfm.datasets.convert", "turn a real dataset (Shelf, Panoptic, ...) into a scene folder"),
+    "detect": ("pme_sfm.detect_people", "people, 2D joints and re-ID features from videos or images"),
+    "match": ("pme_sfm.matching.match_people", "match people across cameras (PME) -> identities.jsonl"),
+    "reconstruct": ("pme_sfm.reconstruction.reconstruct", "cameras and 3D people with COLMAP"),
+}
+
+
+def build_parser() -> argparse.ArgumentParser:
+    parser = argparse.ArgumentParser(
+        prog="pme-sfm",
+        description="Cameras and 3D people from several uncalibrated static cameras "
+                    "(PME person matching + COLMAP).")
+    parser.add_argument("--version", action="version", version=f"pme_sfm {__version__}")
+    parser.add_argument("-v", "--verbose", action="count", default=0,
+                        help="more log output (-vv for debug)")
+    parser.add_argument("-q", "--quiet", action="store_true", help="warnings and errors only")
+    sub = parser.add_subparsers(dest="command", metavar="COMMAND", required=True)
+    for name, (module_name, help_text) in COMMANDS.items():
+        module = importlib.import_module(module_name)
+        p = sub.add_parser(name, help=help_text, description=help_text,
+                           formatter_class=argparse.ArgumentDefaultsHelpFormatter)
+        getattr(module, f"add_{name}_arguments", module.add_arguments)(p)
+        p.set_defaults(_run=getattr(module, f"{name}_cli", getattr(module, "cli", None)))
+    return parser
+
+
+def setup_logging(verbose: int, quiet: bool) -> None:
+    level = logging.WARNING if quiet else (logging.DEBUG if verbose > 1 else logging.INFO)
+    logging.basicConfig(level=level, format="%(asctime)s %(levelname).1s %(name)s: %(message)s",
+                        datefmt="%H:%M:%S")
+    if verbose < 2:
+        try:
+            import pycolmap
+            pycolmap.logging.minloglevel = 2  # COLMAP's INFO lines drown ours
+        except Exception:  # pycolmap missing or older: nothing to silence
+            pass
+
+
+def main(argv: list[str] | None = None) -> int:
+    args = build_parser().parse_args(argv)
+    setup_logging(args.verbose, args.quiet)
+    try:
+        return int(args._run(args) or 0)
+    except InputError as e:
+        logger.error("%s", e)
+        return 2
+    except FileExistsError as e:
+        logger.error("%s", e)
+        return 2
+    except KeyboardInterrupt:
+        logger.error("interrupted; no partial outputs were kept")
+        return 130
+
+
+if __name__ == "__main__":
+    sys.exit(main())
