@@ -1,0 +1,396 @@
+"""Evaluation metrics: cross-view matching (clustering), 3D poses (MPJPE, Campus/Shelf PCP), cameras.
+
+No file I/O. Units: 3D inputs are in the caller's units (metres for the package's GT), errors are
+returned in the same units; angles in degrees; percentages in 0..100.
+
+Matching follows the PME paper (Tables 1/3/4, after Palacio et al.): every detection (pose entry
+of one camera at one frame) is a sample; only pairs of samples *of the same frame* are scored.
+"""
+from __future__ import annotations
+
+import logging
+from typing import Iterable
+
+import numpy as np
+
+from .alignment import Similarity, camera_centers, fit_similarity, line_spread
+from .skeleton import JOINT_INDEX, LAYOUTS
+
+logger = logging.getLogger(__name__)
+
+
+# ----------------------------------------------------------------------------- matching
+
+def _pair_counts(pred: np.ndarray, truth: np.ndarray) -> dict:
+    """Pair-counting statistics of one frame's labels (validated, 1-D)."""
+    pred = np.asarray(pred)
+    truth = np.asarray(truth)
+    if pred.ndim != 1 or pred.shape != truth.shape:
+        raise ValueError(f"{pred.shape=} and {truth.shape=} but expected two (N,) label arrays.")
+    for name, labels in (("pred", pred), ("truth", truth)):
+        if labels.size and not (np.issubdtype(labels.dtype, np.integer)
+                                or np.all(np.asarray(labels, float) == np.round(np.asarray(labels, float)))):
+            raise ValueError(f"{name} labels must be integers, got dtype {labels.dtype}.")
+    pred = pred.astype(np.int64)
+    truth = truth.astype(np.int64)
+    keep = truth >= 0
+    pred, truth = pred[keep], truth[keep]
+    n = len(pred)
+    if n == 0:
+        return dict(n=0, pairs=0, same_both=0, same_pred=0, same_truth=0, purity_hits=0)
+    # Unmatched samples (pred < 0) are singletons: give each its own label below all real ones.
+    unmatched = pred < 0
+    pred = pred.copy()
+    pred[unmatched] = pred[~unmatched].max(initial=0) + 1 + np.arange(unmatched.sum())
+    _, pred_idx = np.unique(pred, return_inverse=True)
+    _, truth_idx = np.unique(truth, return_inverse=True)
+    table = np.zeros((pred_idx.max() + 1, truth_idx.max() + 1), dtype=np.int64)
+    np.add.at(table, (pred_idx, truth_idx), 1)
+
+    def comb2(x):
+        return int((x * (x - 1) // 2).sum())
+
+    return dict(n=n, pairs=n * (n - 1) // 2, same_both=comb2(table),
+                same_pred=comb2(table.sum(axis=1)), same_truth=comb2(table.sum(axis=0)),
+                purity_hits=int(table.max(axis=1).sum()))
+
+
+def _scores_from_counts(c: dict) -> dict:
+    n, M = c["n"], c["pairs"]
+    TP, P, T = c["same_both"], c["same_pred"], c["same_truth"]
+    if n == 0:
+        nan = float("nan")
+        return dict(purity=nan, rand_index=nan, adjusted_rand_index=nan, f_score=nan, num_samples=0)
+    purity = c["purity_hits"] / n
+    if M == 0:  # a lone sample: trivially right (as scikit-learn's rand_score)
+        return dict(purity=purity, rand_index=1.0, adjusted_rand_index=1.0, f_score=1.0, num_samples=n)
+    rand_index = (M + 2 * TP - P - T) / M  # (agreeing same-pairs + agreeing different-pairs) / pairs
+    expected = P * T / M
+    denom = 0.5 * (P + T) - expected
+    # denom == 0 only when both labelings are all-singletons or both all-one-cluster: identical.
+    ari = 1.0 if denom == 0 else (TP - expected) / denom
+    f_score = 1.0 if P + T == 0 else 2 * TP / (P + T)
+    return dict(purity=purity, rand_index=rand_index, adjusted_rand_index=float(ari),
+                f_score=f_score, num_samples=n)
+
+
+def clustering_scores(pred: np.ndarray, truth: np.ndarray) -> dict:
+    """Purity, Rand index, adjusted Rand index and pairwise F-score of one frame's matching.
+
+    pred [N] int: predicted cluster (person) per sample; any value < 0 = unmatched, and each
+    unmatched sample counts as its own singleton cluster. truth [N] int: GT person per sample;
+    values < 0 = not a GT person, such samples are left out entirely.
+
+    - purity = (sum over predicted clusters of its largest GT-person count) / N
+    - rand_index = fraction of sample pairs on which both labelings agree (same/different)
+    - adjusted_rand_index = Hubert-Arabie ARI (as ``sklearn.metrics.adjusted_rand_score``)
+    - f_score = pairwise F1: precision = TP / predicted same-cluster pairs, recall = TP / GT
+      same-person pairs, TP = pairs that are same-cluster in both; equals 2 TP / (P + T).
+    Degenerate cases follow scikit-learn: a single sample, or two labelings that are both all
+    singletons, score 1. No samples -> NaN. Also returns ``num_samples`` (after exclusion).
+    """
+    return _scores_from_counts(_pair_counts(pred, truth))
+
+
+def pooled_clustering_scores(frames: Iterable[tuple[np.ndarray, np.ndarray]]) -> dict:
+    """Matching scores over many frames, pooling pair counts; only pairs within one frame count.
+
+    frames: iterable of (pred [N_f] int, truth [N_f] int), conventions as ``clustering_scores``.
+    Per frame the counts TP (same in both), P (same predicted), T (same GT), M (all pairs) and
+    the purity hits are computed; they are summed over frames and the single-frame formulas are
+    applied to the sums: RI = (ΣM + 2ΣTP − ΣP − ΣT) / ΣM, ARI = (ΣTP − E) / (½(ΣP + ΣT) − E) with
+    E = ΣP·ΣT / ΣM, F = 2ΣTP / (ΣP + ΣT), purity = Σhits / ΣN (pooled over samples). This is
+    *not* the score of the concatenated labels (cross-frame pairs are excluded) nor a mean of
+    per-frame scores (frames weigh by their pair count). Returns the same keys as
+    ``clustering_scores`` plus ``num_frames`` (frames with at least one sample kept).
+    """
+    total = dict(n=0, pairs=0, same_both=0, same_pred=0, same_truth=0, purity_hits=0)
+    num_frames = 0
+    for pred, truth in frames:
+        c = _pair_counts(pred, truth)
+        num_frames += c["n"] > 0
+        for key in total:
+            total[key] += c[key]
+    scores = _scores_from_counts(total)
+    scores["num_frames"] = num_frames
+    return scores
+
+
+# ----------------------------------------------------------------------------- 3D poses
+
+def mpjpe(pred: np.ndarray, gt: np.ndarray) -> float:
+    """Mean per-joint position error: mean |pred - gt| over joints finite in both (NaN = missing).
+
+    pred, gt: [... x J x 3], same shape and units; returns the error in those units, NaN when no
+    joint is finite in both. No alignment is done here.
+    """
+    pred = np.asarray(pred, dtype=float)
+    gt = np.asarray(gt, dtype=float)
+    if pred.shape != gt.shape or pred.ndim < 2 or pred.shape[-1] != 3:
+        raise ValueError(f"{pred.shape=} and {gt.shape=} but expected the same (..., J, 3).")
+    err = np.linalg.norm(pred - gt, axis=-1)
+    ok = np.isfinite(err)
+    return float(err[ok].mean()) if ok.any() else float("nan")
+
+
+SHELF14_JOINTS = LAYOUTS["SHELF15"][:14]
+_SHELF_FROM_COCO = np.array([JOINT_INDEX[name] for name in SHELF14_JOINTS[:12]])
+_NOSE, _L_SHO, _R_SHO = JOINT_INDEX["nose"], JOINT_INDEX["l_shoulder"], JOINT_INDEX["r_shoulder"]
+_S = {name: i for i, name in enumerate(SHELF14_JOINTS)}
+
+
+def coco17_to_shelf14(joints: np.ndarray, up_axis: int = 2) -> np.ndarray:
+    """COCO-17 3D joints [... x 17 x 3] -> Shelf/Campus 14 joints [... x 14 x 3] (SHELF15 order, first 14).
+
+    The rule of the MVPose / VoxelPose Shelf and Campus evaluations: the 12 limb joints (ankles,
+    knees, hips, wrists, elbows, shoulders) are copied; with m = shoulder midpoint and
+    d = nose - m, bottom_head (neck) = m + d / 2 and top_head = m + d * f with f = 0.75 on the two
+    horizontal axes and 1.5 on the vertical one (``up_axis``; 2 = z-up as the Shelf/Campus worlds),
+    so poses must be in a frame whose ``up_axis`` is vertical (e.g. after alignment to the GT).
+    A missing (NaN) nose or shoulder makes the derived head joints NaN.
+    """
+    joints = np.asarray(joints, dtype=float)
+    if joints.ndim < 2 or joints.shape[-2:] != (17, 3):
+        raise ValueError(f"{joints.shape=} but expected (..., 17, 3) COCO-17 joints.")
+    if up_axis not in (0, 1, 2):
+        raise ValueError(f"up_axis must be 0, 1 or 2, got {up_axis!r}.")
+    out = np.empty(joints.shape[:-2] + (14, 3))
+    out[..., :12, :] = joints[..., _SHELF_FROM_COCO, :]
+    mid_shoulder = 0.5 * (joints[..., _L_SHO, :] + joints[..., _R_SHO, :])
+    to_nose = joints[..., _NOSE, :] - mid_shoulder
+    factor = np.full(3, 0.75)
+    factor[up_axis] = 1.5
+    out[..., _S["bottom_head"], :] = mid_shoulder + 0.5 * to_nose
+    out[..., _S["top_head"], :] = mid_shoulder + factor * to_nose
+    return out
+
+
+# Limbs of the Campus/Shelf PCP, in the order of the VoxelPose evaluation; "torso" joins the hip
+# midpoint to bottom_head and is handled separately.
+PCP_LIMBS: dict[str, tuple[int, int]] = {
+    "r_lower_leg": (_S["r_ankle"], _S["r_knee"]),
+    "r_upper_leg": (_S["r_knee"], _S["r_hip"]),
+    "l_upper_leg": (_S["l_hip"], _S["l_knee"]),
+    "l_lower_leg": (_S["l_knee"], _S["l_ankle"]),
+    "r_lower_arm": (_S["r_wrist"], _S["r_elbow"]),
+    "r_upper_arm": (_S["r_elbow"], _S["r_shoulder"]),
+    "l_upper_arm": (_S["l_shoulder"], _S["l_elbow"]),
+    "l_lower_arm": (_S["l_elbow"], _S["l_wrist"]),
+    "head": (_S["bottom_head"], _S["top_head"]),
+}
+PCP_LIMB_NAMES = tuple(PCP_LIMBS) + ("torso",)
+PCP_LIMB_GROUPS = {
+    "head": ("head",), "torso": ("torso",),
+    "upper_arms": ("r_upper_arm", "l_upper_arm"), "lower_arms": ("r_lower_arm", "l_lower_arm"),
+    "upper_legs": ("r_upper_leg", "l_upper_leg"), "lower_legs": ("r_lower_leg", "l_lower_leg"),
+}
+
+
+def _to_shelf14(joints: np.ndarray, layout: str, what: str) -> np.ndarray:
+    joints = np.asarray(joints, dtype=float)
+    expected = {"COCO17": 17, "SHELF14": 14, "SHELF15": 15}
+    if layout not in expected:
+        raise ValueError(f"{what} layout must be one of {sorted(expected)}, got {layout!r}.")
+    if joints.shape[-2:] != (expected[layout], 3):
+        raise ValueError(f"{what} {joints.shape=} but layout {layout} expects (..., {expected[layout]}, 3).")
+    if layout == "COCO17":
+        return coco17_to_shelf14(joints)
+    return joints[..., :14, :]
+
+
+def _limb_endpoints(joints: np.ndarray) -> np.ndarray:
+    """[... x 14 x 3] -> [... x 10 x 2 x 3] endpoints of PCP_LIMB_NAMES."""
+    ends = [joints[..., [a, b], :] for a, b in PCP_LIMBS.values()]
+    hip_mid = 0.5 * (joints[..., _S["r_hip"], :] + joints[..., _S["l_hip"], :])
+    ends.append(np.stack([hip_mid, joints[..., _S["bottom_head"], :]], axis=-2))
+    return np.stack(ends, axis=-3)
+
+
+def _mean_joint_error(pred: np.ndarray, gt: np.ndarray) -> np.ndarray:
+    """pred [P x 14 x 3], gt [14 x 3] -> [P] mean error over joints finite in both (inf if none)."""
+    err = np.linalg.norm(pred - gt[None], axis=-1)
+    ok = np.isfinite(err)
+    total = np.where(ok, err, 0.0).sum(axis=-1)
+    count = ok.sum(axis=-1)
+    return np.where(count > 0, total / np.maximum(count, 1), np.inf)
+
+
+def pcp(pred: dict, gt: dict, actors: Iterable[int] = (0, 1, 2), alpha: float = 0.5,
+        pred_layout: str = "COCO17", gt_layout: str | None = None,
+        recall_threshold: float = 0.5) -> dict:
+    """Percentage of Correct Parts, the standard Campus/Shelf protocol (as MVPose / VoxelPose).
+
+    pred: {frame: {person id: [17 x 3]}} predicted people (COCO-17, or ``pred_layout`` "SHELF14"
+    / "SHELF15"), in the GT world frame and units. gt: {frame: {actor: [J x 3]}} with J = 15
+    (SHELF15) or 14 (SHELF14), or 17 (COCO17, converted with ``coco17_to_shelf14``); ``gt_layout``
+    None = by J. NaN = missing.
+
+    The GT defines the frames. For each actor in ``actors`` present in a frame (a GT entry with a
+    finite joint), the predicted person with the smallest mean joint error over the 14 joints
+    (finite in both) is taken; several actors may take the same prediction. Each of the 10 limbs
+    (``PCP_LIMB_NAMES``: lower/upper legs and arms, head = bottom_head–top_head, torso = hip
+    midpoint–bottom_head) is correct when the mean of its two endpoint errors is
+    <= alpha * GT limb length. No prediction in the frame, or a missing predicted endpoint ->
+    the limb is wrong; a limb with a missing GT endpoint is not counted.
+
+    Returns dict: per_actor {actor: %} (correct limbs / counted limbs over the frames, NaN if the
+    actor never appears), average (mean of per_actor over actors that appear), per_limb
+    {limb: %} and per_limb_group {head, torso, upper_arms, lower_arms, upper_legs, lower_legs: %}
+    pooled over actors, recall (fraction of actor-frames whose matched prediction has mean joint
+    error < ``recall_threshold``, GT units; VoxelPose's Recall@500mm with metres), num_frames
+    (GT frames with at least one scored actor).
+    """
+    actors = tuple(actors)
+    if not alpha > 0:
+        raise ValueError(f"alpha must be > 0, got {alpha!r}.")
+    correct = {a: np.zeros(len(PCP_LIMB_NAMES)) for a in actors}
+    counted = {a: np.zeros(len(PCP_LIMB_NAMES)) for a in actors}
+    matched, scored = 0, 0
+    frames_scored = 0
+    for frame, people in gt.items():
+        preds = [np.asarray(p, dtype=float) for p in (pred.get(frame) or {}).values()]
+        pred14 = (_to_shelf14(np.stack(preds), pred_layout, "pred") if preds
+                  else np.zeros((0, 14, 3)))
+        any_scored = False
+        for actor in actors:
+            if actor not in people:
+                continue
+            joints = np.asarray(people[actor], dtype=float)
+            layout = gt_layout or {14: "SHELF14", 15: "SHELF15", 17: "COCO17"}.get(joints.shape[0])
+            if layout is None:
+                raise ValueError(f"gt frame {frame} actor {actor}: {joints.shape=} but expected 14 "
+                                 "(SHELF14), 15 (SHELF15) or 17 (COCO17) joints; or pass gt_layout.")
+            g = _to_shelf14(joints, layout, "gt")
+            if not np.isfinite(g).any():
+                continue
+            gt_ends = _limb_endpoints(g)                        # [10 x 2 x 3]
+            gt_len = np.linalg.norm(gt_ends[:, 0] - gt_ends[:, 1], axis=-1)
+            has_limb = np.isfinite(gt_len)
+            counted[actor] += has_limb
+            any_scored = True
+            scored += 1
+            if len(pred14) == 0:
+                continue
+            errors = _mean_joint_error(pred14, g)
+            best = int(np.argmin(errors))
+            matched += errors[best] < recall_threshold
+            pred_ends = _limb_endpoints(pred14[best])
+            end_err = np.linalg.norm(pred_ends - gt_ends, axis=-1).mean(axis=-1)   # [10]
+            with np.errstate(invalid="ignore"):
+                ok = has_limb & (end_err <= alpha * gt_len)                        # NaN -> False
+            correct[actor] += ok
+        frames_scored += any_scored
+
+    def pct(c, n):
+        return float(100.0 * c / n) if n > 0 else float("nan")
+
+    per_actor = {a: pct(correct[a].sum(), counted[a].sum()) for a in actors}
+    present = [v for v in per_actor.values() if np.isfinite(v)]
+    for a, v in per_actor.items():
+        if not np.isfinite(v):
+            logger.warning("PCP: actor %s never appears in the GT; left out of the average", a)
+    all_correct = sum(correct.values()) if actors else np.zeros(len(PCP_LIMB_NAMES))
+    all_counted = sum(counted.values()) if actors else np.zeros(len(PCP_LIMB_NAMES))
+    index = {name: i for i, name in enumerate(PCP_LIMB_NAMES)}
+    per_limb = {name: pct(all_correct[i], all_counted[i]) for name, i in index.items()}
+    per_group = {g: pct(sum(all_correct[index[n]] for n in names), sum(all_counted[index[n]] for n in names))
+                 for g, names in PCP_LIMB_GROUPS.items()}
+    return dict(per_actor=per_actor,
+                average=float(np.mean(present)) if present else float("nan"),
+                per_limb=per_limb, per_limb_group=per_group,
+                recall=float(matched / scored) if scored else float("nan"),
+                num_frames=frames_scored)
+
+
+# ----------------------------------------------------------------------------- cameras
+
+def rotation_error_deg(R_a: np.ndarray, R_b: np.ndarray) -> float:
+    """Angle of the relative rotation R_a R_b^T, degrees in [0, 180]. R_a, R_b: [3 x 3]."""
+    R_rel = np.asarray(R_a, dtype=float) @ np.asarray(R_b, dtype=float).T
+    # atan2 of sine and cosine parts: arccos alone loses precision near 0 deg (~1e-6 deg floor).
+    cos = (np.trace(R_rel) - 1.0) / 2.0
+    sin = 0.5 * np.linalg.norm([R_rel[2, 1] - R_rel[1, 2], R_rel[0, 2] - R_rel[2, 0], R_rel[1, 0] - R_rel[0, 1]])
+    return float(np.degrees(np.arctan2(sin, cos)))
+
+
+def camera_errors(est: dict, gt: dict, align: str = "similarity",
+                  points_est: np.ndarray | None = None, points_gt: np.ndarray | None = None) -> dict:
+    """Camera pose errors of an estimate against GT, after an optional similarity alignment.
+
+    est, gt: {camera name: (R [3 x 3], t [3])} world->camera (x_cam = R X + t); GT in metres.
+    align: "similarity" fits est->GT world (``fit_similarity`` with scale) on the camera centres of
+    the cameras in both, or — when ``points_est`` / ``points_gt`` ([N x 3] corresponding world
+    points, e.g. triangulated and GT joints; rows with NaN are dropped) are given — on those
+    points instead (needed when the centres are (nearly) collinear: the rotation about their line
+    is then undetermined). "none" compares the poses as they are.
+
+    Returns dict: per_camera {name: {rotation_deg, position_m}} for cameras in both; rotation_deg_max,
+    rotation_deg_median, position_m_max, position_m_median (GT units); position_rel_max/median
+    (position error / scene size, scene size = max distance between any two GT camera centres);
+    scale (fitted similarity scale; est lengths times scale = GT lengths, 1 = metric scale right;
+    1 for align="none"); scale_error_rel = |1/scale - 1| (relative error of est lengths);
+    scene_size_m; similarity (the fitted est->GT ``Similarity``, apply it to est 3D points);
+    registered (sorted names in both est and gt), missing (GT names absent from est), extra (est
+    names absent from gt). Statistics are NaN when no camera is registered. Raises ValueError when
+    the similarity cannot be fitted (fewer than 3 cameras/points, collinear centres without points).
+    """
+    registered = sorted(set(est) & set(gt))
+    missing = sorted(set(gt) - set(est))
+    extra = sorted(set(est) - set(gt))
+    centers_est = camera_centers({n: est[n] for n in registered})
+    centers_gt_all = camera_centers(gt)
+    gt_c = np.array(list(centers_gt_all.values())).reshape(-1, 3)
+    scene_size = float(np.max(np.linalg.norm(gt_c[:, None] - gt_c[None], axis=-1))) if len(gt_c) > 1 else 0.0
+
+    if align == "none":
+        sim = Similarity.identity()
+    elif align == "similarity":
+        if (points_est is None) != (points_gt is None):
+            raise ValueError("pass both points_est and points_gt, or neither.")
+        if points_est is not None:
+            src = np.asarray(points_est, dtype=float)
+            dst = np.asarray(points_gt, dtype=float)
+            if src.ndim != 2 or src.shape[1:] != (3,) or src.shape != dst.shape:
+                raise ValueError(f"{src.shape=} (points_est) and {dst.shape=} (points_gt) but expected "
+                                 "both (N, 3) with the same N.")
+            keep = np.isfinite(src).all(axis=1) & np.isfinite(dst).all(axis=1)
+            sim = fit_similarity(src[keep], dst[keep])
+        else:
+            src = np.array([centers_est[n] for n in registered]).reshape(-1, 3)
+            dst = np.array([centers_gt_all[n] for n in registered]).reshape(-1, 3)
+            if len(src) >= 3 and line_spread(dst) < 1e-2:
+                logger.warning("camera centres are nearly collinear (spread ratio %.1e): the alignment "
+                               "rotation is ill-determined; pass points_est/points_gt", line_spread(dst))
+            try:
+                sim = fit_similarity(src, dst)
+            except ValueError as e:
+                raise ValueError(f"cannot align on the camera centres of {registered}: {e} "
+                                 "Pass corresponding points (points_est, points_gt) instead.") from None
+    else:
+        raise ValueError(f"align must be 'similarity' or 'none', got {align!r}.")
+
+    per_camera = {}
+    for name in registered:
+        R_al, t_al = sim.apply_to_camera(*est[name])
+        R_gt = np.asarray(gt[name][0], dtype=float).reshape(3, 3)
+        center_al = -R_al.T @ t_al
+        per_camera[name] = {
+            "rotation_deg": rotation_error_deg(R_al, R_gt),
+            "position_m": float(np.linalg.norm(center_al - centers_gt_all[name])),
+        }
+    rot = np.array([v["rotation_deg"] for v in per_camera.values()])
+    pos = np.array([v["position_m"] for v in per_camera.values()])
+
+    def stat(f, x):
+        return float(f(x)) if len(x) else float("nan")
+
+    rel = pos / scene_size if scene_size > 0 else np.full_like(pos, np.nan)
+    return dict(
+        per_camera=per_camera,
+        rotation_deg_max=stat(np.max, rot), rotation_deg_median=stat(np.median, rot),
+        position_m_max=stat(np.max, pos), position_m_median=stat(np.median, pos),
+        position_rel_max=stat(np.max, rel), position_rel_median=stat(np.median, rel),
+        scale=sim.scale, scale_error_rel=abs(1.0 / sim.scale - 1.0),
+        scene_size_m=scene_size, similarity=sim,
+        registered=registered, missing=missing, extra=extra,
+    )
