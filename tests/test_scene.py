@@ -164,3 +164,19 @@ def test_every_layout_maps_its_body_joints(layout):
     assert (index[list(skeleton.BODY_JOINTS)] >= 0).all()
     out = skeleton.to_coco17(np.ones((len(names), 3)), layout, missing=np.nan)
     assert out.shape == (17, 3)
+
+
+def test_outputs_get_the_usual_permissions(tmp_path):
+    import os
+    import stat
+
+    from pme_sfm.atomic import atomic_dir, write_json
+
+    mask = os.umask(0o022)
+    try:
+        with atomic_dir(tmp_path / "out") as tmp:
+            write_json(tmp / "a.json", {"x": 1})
+    finally:
+        os.umask(mask)
+    assert stat.S_IMODE((tmp_path / "out").stat().st_mode) == 0o755
+    assert stat.S_IMODE((tmp_path / "out" / "a.json").stat().st_mode) == 0o644

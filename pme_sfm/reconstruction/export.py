@@ -1,0 +1,143 @@
+"""Output files of the reconstruction: skeletons, PLYs, camera frustums, rig and calibration files.
+
+Poses are ``cam_from_world`` (R [3 x 3], t [3]) in the output world frame, metres.
+Write into a temporary folder (``pme_sfm.atomic.atomic_dir``); nothing here is atomic by itself.
+"""
+from __future__ import annotations
+
+import json
+import logging
+from pathlib import Path
+
+import numpy as np
+
+from pme_sfm.scene import Camera
+
+logger = logging.getLogger(__name__)
+
+# Tableau-like colours, one per person id (cycled).
+PALETTE = np.array([[31, 119, 180], [255, 127, 14], [44, 160, 44], [214, 39, 40], [148, 103, 189],
+                    [140, 86, 75], [227, 119, 194], [127, 127, 127], [188, 189, 34], [23, 190, 207]],
+                   dtype=np.uint8)
+
+
+def person_colour(pid: int) -> np.ndarray:
+    return PALETTE[int(pid) % len(PALETTE)]
+
+
+def rotation_to_quat_wxyz(R: np.ndarray) -> list[float]:
+    from scipy.spatial.transform import Rotation
+
+    x, y, z, w = Rotation.from_matrix(np.asarray(R, float)).as_quat()
+    return [float(w), float(x), float(y), float(z)]
+
+
+def write_joints_ply(path: Path, skeletons: dict[int, dict[int, np.ndarray]]) -> Path:
+    """Every triangulated joint as a PLY vertex coloured by person id (binary PLY, trimesh)."""
+    import trimesh
+
+    pts, cols = [], []
+    for people in skeletons.values():
+        for pid, joints in people.items():
+            ok = np.isfinite(joints).all(1)
+            pts.append(joints[ok])
+            cols.append(np.repeat(person_colour(pid)[None], ok.sum(), axis=0))
+    vertices = np.concatenate(pts) if pts else np.zeros((0, 3))
+    colours = np.concatenate(cols) if cols else np.zeros((0, 3), np.uint8)
+    rgba = np.c_[colours, np.full(len(colours), 255, np.uint8)]
+    Path(path).write_bytes(trimesh.PointCloud(vertices, colors=rgba).export(file_type="ply"))
+    return Path(path)
+
+
+def frustum(cam: Camera, R: np.ndarray, t: np.ndarray, depth_m: float):
+    """Vertices [5 x 3] (centre, then the image corners at ``depth_m``) and triangles [6 x 3]."""
+    corners = np.array([[0, 0], [cam.width, 0], [cam.width, cam.height], [0, cam.height]], float) - 0.5
+    rays = cam.undistort_to_normalized(corners)
+    pts_cam = np.c_[rays, np.ones(4)] * depth_m
+    centre = -R.T @ t
+    verts = np.vstack([centre, (pts_cam - t) @ R])  # X = R^T (x_cam - t)
+    faces = np.array([[0, 1, 2], [0, 2, 3], [0, 3, 4], [0, 4, 1], [1, 3, 2], [1, 4, 3]])
+    return verts, faces
+
+
+def write_cameras_ply(path: Path, cameras: dict[str, Camera], poses: dict, depth_m: float) -> Path:
+    """Camera frustums as one triangle mesh (PLY, trimesh), one colour per camera."""
+    import trimesh
+
+    verts, faces, cols = [], [], []
+    for i, (name, (R, t)) in enumerate(poses.items()):
+        v, f = frustum(cameras[name], np.asarray(R), np.asarray(t), depth_m)
+        faces.append(f + 5 * i)
+        verts.append(v)
+        cols.append(np.repeat(np.r_[PALETTE[i % len(PALETTE)], 255][None], len(f), axis=0))
+    mesh = trimesh.Trimesh(vertices=np.concatenate(verts), faces=np.concatenate(faces),
+                           face_colors=np.concatenate(cols).astype(np.uint8), process=False)
+    Path(path).write_bytes(mesh.export(file_type="ply"))
+    return Path(path)
+
+
+def rig_config(poses: dict, ref_camera: str) -> list[dict]:
+    """All static cameras as one COLMAP rig (``pycolmap.read_rig_config`` format).
+
+    cam_from_rig = cam_from_world * world_from_ref: the rig frame is the reference camera's.
+    ``image_prefix`` is ``<camera>/``, matching image folders ``images/<camera>/<frame>.jpg``.
+    """
+    R_ref, t_ref = (np.asarray(a, float) for a in poses[ref_camera])
+    cams = []
+    for name, (R, t) in poses.items():
+        entry = {"image_prefix": f"{name}/"}
+        if name == ref_camera:
+            entry["ref_sensor"] = True
+        else:
+            R_rel = np.asarray(R) @ R_ref.T
+            t_rel = np.asarray(t).reshape(3) - R_rel @ t_ref
+            entry["cam_from_rig_rotation"] = rotation_to_quat_wxyz(R_rel)
+            entry["cam_from_rig_translation"] = [float(v) for v in t_rel]
+        cams.append(entry)
+    return [{"cameras": cams}]
+
+
+def _toml_value(v) -> str:
+    if isinstance(v, bool):
+        return "true" if v else "false"
+    if isinstance(v, str):
+        return json.dumps(v)  # a JSON string is a valid TOML basic string
+    if isinstance(v, (list, tuple, np.ndarray)):
+        return "[ " + ", ".join(_toml_value(x) for x in v) + ",]"
+    if isinstance(v, (int, np.integer)):
+        return str(int(v))
+    return repr(float(v))
+
+
+def calibration_toml(cameras: dict[str, Camera], poses: dict, metadata: dict) -> str:
+    """aniposelib / Pose2Sim calibration: ``[cam_N]`` name, size, matrix, distortions, rotation
+    (Rodrigues, world->camera), translation (metres), fisheye; then ``[metadata]``.
+
+    Intrinsics in OpenCV pixels (top-left pixel centre = 0, 0), as both tools use them.
+    """
+    import cv2
+
+    lines = []
+    for i, (name, (R, t)) in enumerate(poses.items()):
+        cam = cameras[name]
+        rvec, _ = cv2.Rodrigues(np.asarray(R, float))
+        fields = {"name": name, "size": [int(cam.width), int(cam.height)],
+                  "matrix": cam.K.tolist(), "distortions": cam.dist_coeffs.tolist(),
+                  "rotation": rvec.ravel().tolist(), "translation": np.asarray(t, float).ravel().tolist(),
+                  "fisheye": cam.model == "OPENCV_FISHEYE"}
+        lines.append(f"[cam_{i}]")
+        lines += [f"{k} = {_toml_value(v)}" for k, v in fields.items()]
+        lines.append("")
+    lines.append("[metadata]")
+    lines += [f"{k} = {_toml_value(v)}" for k, v in metadata.items()]
+    return "\n".join(lines) + "\n"
+
+
+def write_keypoints_index(path: Path, keys: dict[str, np.ndarray]) -> Path:
+    """``keypoints_index.npz``: per camera name an int64 [N x 3] (frame, person id, joint); row i =
+    keypoint / point2D_idx i of the image of that name; ``cameras`` = names in image-id order."""
+    arrays = {f"keys_{name}": np.asarray(k, np.int64) for name, k in keys.items()}
+    # uncompressed: zlib's deflate crashed (double free) in a process that had loaded pycolmap 4.2.1
+    with open(path, "wb") as f:
+        np.savez(f, cameras=np.array(list(keys)), **arrays)
+    return Path(path)

@@ -1,0 +1,469 @@
+"""The `reconstruct` stage: camera poses and 3D people from matched 2D joints with COLMAP.
+
+``main(scene_dir, identities_path, out_dir, config) -> out_dir`` reads a scene folder and an
+identities.jsonl, and writes (atomically, all or nothing):
+
+```
+OUT/sparse/0/            COLMAP model (binary; text too with --text), world frame, metres
+OUT/database.db          COLMAP database (one image per camera, joints as keypoints, model units)
+OUT/keypoints_index.npz  row i of camera C = (frame, person id, joint) of keypoint / point2D_idx i
+OUT/skeletons.jsonl      3D people per frame (COCO-17, world frame, metres)
+OUT/joints.ply           all triangulated joints, coloured by person id
+OUT/cameras.ply          camera frustums (mesh)
+OUT/rig.json             the cameras as one COLMAP rig (pycolmap.read_rig_config)
+OUT/cameras.toml         aniposelib / Pose2Sim calibration
+OUT/report.json          registration, reasons for failures, errors, scale, timings
+```
+
+``run_reconstruction`` is the in-memory part (it needs a work folder for COLMAP's database).
+"""
+from __future__ import annotations
+
+import copy
+import json
+import logging
+import shutil
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+
+from pme_sfm import skeleton
+from pme_sfm.atomic import atomic_dir, write_json
+from pme_sfm.errors import InputError
+from pme_sfm.reconstruction import export, mapping, scale
+from pme_sfm.reconstruction.correspondences import (Observations, all_matches, build_observations,
+                                                    min_score_per_joint)
+from pme_sfm.reconstruction.database import estimate_pair_geometry, write_database
+from pme_sfm.scene import Scene, load_scene, read_identities, write_skeletons
+
+logger = logging.getLogger(__name__)
+
+default_conf = {
+    "joints": list(skeleton.BODY_JOINTS),  # COCO-17 joints used as correspondences (face joints off)
+    "min_score": 0.3,                 # detector confidence a joint needs: a float or 17 floats (COCO-17)
+    "joint_noise_px": 3.0,            # expected 2D joint error; every pixel threshold is a multiple of it
+    "two_view_max_error": 3.0,        # essential-matrix RANSAC threshold, x joint_noise_px
+    "two_view_confidence": 0.9999,    # RANSAC confidence
+    "min_num_matches": 30,            # matched joints for a camera pair to be used
+    "min_num_inliers": 30,            # two-view inliers for a pair to be used (also the mapper's min_num_matches)
+    "mapper": "incremental",          # "incremental" (COLMAP) or "global" (GLOMAP)
+    "max_reproj_error": 4.0,          # model points: drop observations beyond this, x joint_noise_px
+    "min_track_length": 3,            # model points seen by fewer cameras are dropped (two-view outliers)
+    "triangulation_max_error": 4.0,   # skeleton DLT: views beyond this are dropped, x joint_noise_px
+    "min_tri_angle_deg": 2.0,         # skeleton DLT: widest ray pair must open this much
+    "skeleton_min_score": 0.1,        # skeleton DLT uses joints down to this score (the SfM keeps min_score)
+    "max_gap_frames": 10,             # skeletons: joints missing for <= this many frames are interpolated
+    "lower_leg_m": 0.5,               # metric scale: the median knee-ankle length
+    "camera_distance": None,          # [cam_a, cam_b, metres]: metric scale from a known distance instead
+    "world_frame": "camera",          # "camera" (origin camera's frame) or "floor" (z up, floor at z = 0)
+    "origin_camera": None,            # camera at the world origin; None = first registered in scene order
+    "ankle_height_m": 0.08,           # floor frame: ankle joint centre above the floor
+    "fixed_cam_from_world": None,     # {camera: [R 3x3, t 3]} metres: poses fixed (GT protocol); no mapper
+    "seed": 0,                        # RANSAC and mapper seed (runs are reproducible)
+    "text": False,                    # also write the model as COLMAP text
+    "incremental_options": {},        # overrides for pycolmap.IncrementalPipelineOptions (nested dict)
+    "global_options": {},             # overrides for pycolmap.GlobalPipelineOptions (nested dict)
+    "overwrite": True,                # replace an existing output folder
+}
+
+
+class ReconstructionError(RuntimeError):
+    """No camera pair could be reconstructed; the message says which cameras failed and why."""
+
+
+@dataclass
+class Reconstruction:
+    """Result of ``run_reconstruction``; poses and skeletons in the output world frame, metres."""
+
+    model: object                                   # pycolmap.Reconstruction
+    cam_from_world: dict[str, tuple[np.ndarray, np.ndarray]]
+    skeletons: dict[int, dict[int, np.ndarray]]     # {frame: {person id: [17 x 3], NaN = missing}}
+    image_ids: dict[str, int]
+    observations: Observations                      # the keypoints in the database
+    report: dict = field(default_factory=dict)
+
+
+def merge_conf(config: dict | None) -> dict:
+    conf = copy.deepcopy(default_conf)
+    unknown = sorted(set(config or {}) - set(conf))
+    if unknown:
+        raise InputError(f"reconstruct: unknown option(s) {unknown}; known: {sorted(conf)}")
+    conf.update(copy.deepcopy(config or {}))
+    if conf["mapper"] not in ("incremental", "global"):
+        raise InputError(f"reconstruct: mapper must be 'incremental' or 'global', got {conf['mapper']!r}")
+    if conf["world_frame"] not in ("camera", "floor"):
+        raise InputError(f"reconstruct: world_frame must be 'camera' or 'floor', got {conf['world_frame']!r}")
+    if not conf["joint_noise_px"] > 0:
+        raise InputError(f"reconstruct: joint_noise_px must be > 0, got {conf['joint_noise_px']}")
+    try:
+        np.broadcast_to(np.asarray(conf["min_score"], float), (skeleton.NUM_JOINTS,))
+    except ValueError:
+        raise InputError(f"reconstruct: min_score must be a number or {skeleton.NUM_JOINTS} numbers") from None
+    return conf
+
+
+def check_camera_names(conf: dict, scene: Scene) -> None:
+    names = set(scene.camera_names)
+    where = f"{scene.root / 'cameras.json'}"
+    if conf["origin_camera"] is not None and conf["origin_camera"] not in names:
+        raise InputError(f"origin camera {conf['origin_camera']!r} is not in {where} (cameras: {sorted(names)})")
+    if conf["camera_distance"] is not None:
+        cd = conf["camera_distance"]
+        if len(cd) != 3 or cd[0] not in names or cd[1] not in names or not float(cd[2]) > 0:
+            raise InputError(f"camera distance {cd!r}: expected two cameras of {where} "
+                             f"({sorted(names)}) and a positive distance in metres")
+    if conf["fixed_cam_from_world"]:
+        missing = sorted(set(conf["fixed_cam_from_world"]) - names)
+        if missing:
+            raise InputError(f"fixed camera poses name camera(s) {missing} that are not in {where}")
+
+
+# ----------------------------------------------------------------------------- the in-memory part
+
+def _camera_diagnostics(obs: Observations, matches, geometries, conf) -> dict[str, dict]:
+    diag = {}
+    for cam in obs.cameras:
+        pairs = {tuple(sorted(p)): m for p, m in matches.items() if cam in p}
+        best_matches = max((len(m) for m in pairs.values()), default=0)
+        verified = [p for p in pairs if geometries.get(p) is not None
+                    and geometries[p].inliers.sum() >= conf["min_num_inliers"]]
+        diag[cam] = {"num_keypoints": int(len(obs.keys[cam])),
+                     "num_people": int(len(np.unique(obs.keys[cam][:, 1]))) if len(obs.keys[cam]) else 0,
+                     "pairs_with_matches": len(pairs), "max_matches_with_a_camera": int(best_matches),
+                     "verified_pairs": len(verified)}
+    return diag
+
+
+def _failure_reason(cam: str, d: dict, all_counts: dict, conf: dict, other_models: dict) -> str:
+    if d["num_keypoints"] == 0:
+        return "no matched joints above the score threshold (no person with an id, or min_score too high)"
+    if all_counts.get(cam, 0) == 0:
+        return "shares no matched people with the other cameras"
+    if d["pairs_with_matches"] == 0:
+        return (f"too few joints shared with any other camera (at most {all_counts[cam]}, "
+                f"need min_num_matches = {conf['min_num_matches']})")
+    if d["verified_pairs"] == 0:
+        return ("two-view geometry failed with every other camera (too few inliers; people all on one side, "
+                "or joint_noise_px too small?)")
+    if cam in other_models:
+        return f"registered only in a separate model with {other_models[cam]} (not connected to the main one)"
+    return "the mapper could not register it (too few 2D-3D correspondences with the registered cameras)"
+
+
+def _skeletons_from(model, image_keys, obs_all: Observations, cameras, poses, conf):
+    """{frame: {id: [17 x 3]}} in the model frame: model points first, DLT for the rest."""
+    noise = conf["joint_noise_px"]
+    allk, X, used, _ = mapping.triangulate_keys(obs_all, cameras, poses, conf["triangulation_max_error"] * noise,
+                                                conf["min_tri_angle_deg"])
+    source = np.where(np.isfinite(X).all(1), 2, 0)  # 2 = DLT
+    key_to_point = {}
+    for pid, key in mapping.point_keys(model, image_keys).items():
+        if model.point3D(pid).track.length() >= conf["min_track_length"]:
+            key_to_point[key] = model.point3D(pid).xyz
+    if key_to_point:
+        mk = np.fromiter(key_to_point, np.int64)
+        idx = np.searchsorted(allk, mk)
+        inside = (idx < len(allk)) & (allk[np.minimum(idx, len(allk) - 1)] == mk)
+        pts = np.stack([key_to_point[k] for k in mk])
+        X[idx[inside]] = pts[inside]
+        source[idx[inside]] = 1  # 1 = model point
+    from pme_sfm.reconstruction.correspondences import unpack_keys
+
+    keys = unpack_keys(allk)
+    out: dict[int, dict[int, np.ndarray]] = {}
+    for (f, p, j), x, s in zip(keys, X, source):
+        if s == 0:
+            continue
+        out.setdefault(int(f), {}).setdefault(int(p), np.full((skeleton.NUM_JOINTS, 3), np.nan))[j] = x
+    return out, {"joints_from_model_points": int((source == 1).sum()),
+                 "joints_from_dlt": int((source == 2).sum()),
+                 "joints_not_triangulated": int((source == 0).sum())}
+
+
+def interpolate_gaps(skeletons: dict[int, dict[int, np.ndarray]], max_gap_frames: int) -> int:
+    """Fill joints missing for at most ``max_gap_frames`` consecutive frames of a person by linear
+    interpolation between the frames around the gap (in place); returns the number filled."""
+    if max_gap_frames <= 0:
+        return 0
+    filled = 0
+    ids = {p for people in skeletons.values() for p in people}
+    for pid in ids:
+        frames = np.array(sorted(f for f, people in skeletons.items() if pid in people))
+        J = np.stack([skeletons[f][pid] for f in frames])  # [F x 17 x 3]
+        for j in range(J.shape[1]):
+            ok = np.isfinite(J[:, j]).all(1)
+            known = np.flatnonzero(ok)
+            for a, b in zip(known[:-1], known[1:]):
+                if b - a <= 1 or frames[b] - frames[a] - 1 > max_gap_frames:
+                    continue
+                w = (frames[a + 1:b] - frames[a]) / (frames[b] - frames[a])
+                J[a + 1:b, j] = (1 - w)[:, None] * J[a, j] + w[:, None] * J[b, j]
+                filled += int(b - a - 1)
+        for i, f in enumerate(frames):
+            skeletons[f][pid] = J[i]
+    return filled
+
+
+def run_reconstruction(scene: Scene, identities: dict[tuple[str, int], np.ndarray], work_dir: Path,
+                       config: dict | None = None) -> Reconstruction:
+    """Correspondences -> database -> mapping -> clean-up -> skeletons -> metric world frame.
+
+    work_dir receives database.db (and mapper scratch in work_dir/.work). Raises
+    ``ReconstructionError`` when fewer than two cameras register.
+    """
+    conf = merge_conf(config)
+    work_dir = Path(work_dir)
+    noise = float(conf["joint_noise_px"])
+    timings: dict[str, float] = {}
+    tic = time.perf_counter()
+
+    def lap(name):
+        nonlocal tic
+        now = time.perf_counter()
+        timings[name] = round(now - tic, 3)
+        tic = now
+
+    obs_all = build_observations(scene, identities, joints=range(skeleton.NUM_JOINTS), min_score=conf["min_score"])
+    obs = obs_all.subset(conf["joints"])
+    raw_counts = all_matches(obs, min_num_matches=1)
+    shared = {c: max([len(m) for p, m in raw_counts.items() if c in p], default=0) for c in obs.cameras}
+    matches = {p: m for p, m in raw_counts.items() if len(m) >= conf["min_num_matches"]}
+    lap("correspondences_s")
+
+    geometries = {}
+    for (a, b), m in matches.items():
+        geo = estimate_pair_geometry(scene.cameras[a], scene.cameras[b], obs.xy[a][m[:, 0]], obs.xy[b][m[:, 1]],
+                                     max_error_px=conf["two_view_max_error"] * noise,
+                                     confidence=conf["two_view_confidence"], seed=conf["seed"])
+        n_in = 0 if geo is None else int(geo.inliers.sum())
+        logger.debug("pair %s-%s: %d matches, %d inliers", a, b, len(m), n_in)
+        if geo is not None and n_in >= conf["min_num_inliers"]:
+            geometries[(a, b)] = geo
+    lap("two_view_geometry_s")
+    diag = _camera_diagnostics(obs, matches, geometries, conf)
+
+    db_path = work_dir / "database.db"
+    image_ids = write_database(db_path, scene.cameras, obs, matches, geometries)
+    image_keys = {image_ids[c]: obs.packed(c) for c in obs.cameras}
+    lap("database_s")
+
+    other_models: dict[str, list[str]] = {}
+    fixed = conf["fixed_cam_from_world"]
+    if fixed:
+        fixed_poses = {c: (np.asarray(R, float).reshape(3, 3), np.asarray(t, float).reshape(3))
+                       for c, (R, t) in fixed.items()}
+        model = mapping.model_from_fixed_poses(scene.cameras, obs, image_ids, fixed_poses,
+                                               conf["triangulation_max_error"] * noise, conf["min_tri_angle_deg"],
+                                               conf["min_track_length"])
+    else:
+        if conf["mapper"] == "incremental":
+            options = mapping.incremental_options(noise, conf["min_num_inliers"], conf["seed"],
+                                                  conf["incremental_options"])
+        else:
+            options = mapping.global_options(noise, conf["min_num_inliers"], conf["seed"], conf["global_options"])
+        import pycolmap
+
+        pycolmap.set_random_seed(int(conf["seed"]))
+        models = mapping.run_mapper(db_path, work_dir / ".work", conf["mapper"], options) if geometries else []
+        if not models or models[0].num_reg_images() < 2:
+            reasons = {c: _failure_reason(c, diag[c], shared, conf, {}) for c in scene.camera_names}
+            raise ReconstructionError("no camera pair could be reconstructed: " +
+                                      "; ".join(f"{c}: {r}" for c, r in reasons.items()))
+        model = models[0]
+        for other in models[1:]:
+            names = sorted(other.image(i).name for i in other.reg_image_ids())
+            for n in names:
+                other_models.setdefault(n, [m for m in names if m != n])
+    lap("mapping_s")
+
+    stats = mapping.clean_model(model, image_keys, conf["max_reproj_error"] * noise, conf["min_track_length"],
+                                constant_poses=bool(fixed))
+    poses = mapping.registered_poses(model, image_ids)
+    if len(poses) < 2:
+        raise ReconstructionError(f"only {sorted(poses)} registered; nothing to reconstruct")
+    lap("bundle_adjustment_s")
+
+    obs_skel = build_observations(scene, identities, joints=range(skeleton.NUM_JOINTS),
+                                  min_score=np.minimum(min_score_per_joint(conf["min_score"]),
+                                                       conf["skeleton_min_score"]))
+    skeletons, skel_stats = _skeletons_from(model, image_keys, obs_skel, scene.cameras, poses, conf)
+    skel_stats["joints_interpolated"] = interpolate_gaps(skeletons, conf["max_gap_frames"])
+    lap("triangulation_s")
+
+    # metric scale and world frame (the fixed poses are already metric, in their own world)
+    origin = conf["origin_camera"] or next(c for c in scene.camera_names if c in poses)
+    if origin not in poses:
+        raise ReconstructionError(f"origin camera {origin} did not register (registered: {sorted(poses)})")
+    if fixed:
+        factor, scale_info = 1.0, {"method": "fixed_cam_from_world"}
+        sim = scale.Similarity3()
+        frame_info = {"world_frame": "fixed_cam_from_world"}
+    else:
+        try:
+            if conf["camera_distance"] is not None:
+                a, b, metres = conf["camera_distance"]
+                factor, scale_info = scale.scale_from_camera_distance(poses, a, b, float(metres))
+            else:
+                factor, scale_info = scale.scale_from_lower_legs(skeletons, conf["lower_leg_m"])
+        except ValueError as e:
+            raise ReconstructionError(f"metric scale: {e}") from None
+        frame_info = {"world_frame": conf["world_frame"], "origin_camera": origin}
+        if conf["world_frame"] == "floor":
+            try:
+                sim, info = scale.floor_frame(skeletons, poses[origin], factor, conf["ankle_height_m"])
+                frame_info.update(info)
+            except ValueError as e:
+                raise ReconstructionError(f"floor frame: {e}") from None
+        else:
+            sim = scale.camera_origin_frame(*poses[origin], factor)
+        model.transform(sim.to_pycolmap())
+        skeletons = {f: {p: sim.apply(j) for p, j in people.items()} for f, people in skeletons.items()}
+        poses = mapping.registered_poses(model, image_ids)
+    lap("scale_s")
+
+    registered = [c for c in scene.camera_names if c in poses]
+    not_registered = {c: _failure_reason(c, diag[c], shared, conf, other_models)
+                      for c in scene.camera_names if c not in poses}
+    for c, why in not_registered.items():
+        logger.warning("camera %s not registered: %s", c, why)
+    report = {
+        "cameras_registered": registered,
+        "cameras_not_registered": not_registered,
+        "mapper": "fixed_cam_from_world" if fixed else conf["mapper"],
+        "mean_reprojection_error_px": float(model.compute_mean_reprojection_error()),
+        "num_points3D": int(model.num_points3D()),
+        "mean_track_length": float(model.compute_mean_track_length()) if model.num_points3D() else 0.0,
+        "num_keypoints": {c: int(len(obs.keys[c])) for c in obs.cameras},
+        "pairs": {f"{a}-{b}": {"matches": int(len(m)),
+                               "inliers": int(geometries[(a, b)].inliers.sum()) if (a, b) in geometries else 0}
+                  for (a, b), m in raw_counts.items()},
+        "cameras": diag,
+        "scale_factor": float(factor),
+        "scale": scale_info,
+        "frame": frame_info,
+        "model_cleanup": stats,
+        "skeletons": {"num_frames": len(skeletons), **skel_stats},
+        "timings_s": timings,
+    }
+    return Reconstruction(model=model, cam_from_world=poses, skeletons=skeletons, image_ids=image_ids,
+                          observations=obs, report=report)
+
+
+# ----------------------------------------------------------------------------- the stage
+
+def scene_extent_m(poses) -> float:
+    centres = np.stack([scale.camera_centre(R, t) for R, t in poses.values()])
+    return float(np.linalg.norm(centres.max(0) - centres.min(0)))
+
+
+def write_outputs(res: Reconstruction, cameras, out: Path, text: bool = False) -> None:
+    """Every output file of the stage into ``out`` (a temporary folder)."""
+    tic = time.perf_counter()
+    sparse = out / "sparse" / "0"
+    sparse.mkdir(parents=True)
+    res.model.write_binary(str(sparse))
+    if text:
+        text_dir = out / "sparse" / "0_text"
+        text_dir.mkdir(parents=True)
+        res.model.write_text(str(text_dir))
+    export.write_keypoints_index(out / "keypoints_index.npz", res.observations.keys)
+    write_skeletons(out / "skeletons.jsonl", res.skeletons)
+    export.write_joints_ply(out / "joints.ply", res.skeletons)
+    depth = max(0.05, 0.1 * scene_extent_m(res.cam_from_world))
+    export.write_cameras_ply(out / "cameras.ply", cameras, res.cam_from_world, depth_m=depth)
+    ref = res.report.get("frame", {}).get("origin_camera") or next(iter(res.cam_from_world))
+    write_json(out / "rig.json", export.rig_config(res.cam_from_world, ref), indent=2)
+    meta = {"adjusted": False, "error": res.report["mean_reprojection_error_px"], "units": "metres",
+            "source": "pme_sfm reconstruct"}
+    (out / "cameras.toml").write_text(export.calibration_toml(cameras, res.cam_from_world, meta))
+    res.report["timings_s"]["export_s"] = round(time.perf_counter() - tic, 3)
+    write_json(out / "report.json", res.report, indent=1)
+
+
+def main(scene_dir, identities_path, out_dir, config: dict | None = None) -> Path:
+    """Reconstruct cameras and people; write ``out_dir`` atomically. Returns ``out_dir``."""
+    conf = merge_conf(config)
+    scene = load_scene(scene_dir)
+    identities = read_identities(identities_path)
+    check_camera_names(conf, scene)
+    unknown = sorted({c for c, _ in identities} - set(scene.camera_names))
+    if unknown:
+        raise InputError(f"{identities_path}: camera(s) {unknown} are not in the scene {scene_dir}")
+    out_dir = Path(out_dir)
+    t0 = time.perf_counter()
+    with atomic_dir(out_dir, overwrite=conf["overwrite"]) as tmp:
+        res = run_reconstruction(scene, identities, tmp, conf)
+        shutil.rmtree(tmp / ".work", ignore_errors=True)
+        write_outputs(res, scene.cameras, tmp, text=conf["text"])
+    logger.info("reconstruct: %d/%d cameras registered, %d points, reprojection %.2f px, scale x%.4g, "
+                "%.1f s -> %s", len(res.report["cameras_registered"]), len(scene.camera_names),
+                res.report["num_points3D"], res.report["mean_reprojection_error_px"],
+                res.report["scale_factor"], time.perf_counter() - t0, out_dir)
+    return out_dir
+
+
+def read_fixed_cameras(path: str | Path) -> dict:
+    """A gt/cameras.json-style file {"cameras": {name: {"R", "t"}}} -> fixed_cam_from_world."""
+    path = Path(path)
+    try:
+        data = json.loads(path.read_text())
+        return {n: [np.asarray(c["R"], float).reshape(3, 3).tolist(), np.asarray(c["t"], float).reshape(3).tolist()]
+                for n, c in data["cameras"].items()}
+    except FileNotFoundError:
+        raise InputError(f"{path}: file not found") from None
+    except (json.JSONDecodeError, KeyError, TypeError, ValueError, AttributeError) as e:
+        raise InputError(f"{path}: expected {{\"cameras\": {{name: {{\"R\": 3x3, \"t\": 3}}}}}} ({e})") from None
+
+
+def add_arguments(parser) -> None:
+    parser.add_argument("scene", type=Path, help="scene folder (cameras.json, poses/)")
+    parser.add_argument("--identities", type=Path, default=None,
+                        help="identities.jsonl from `pme-sfm match` (default: SCENE/identities.jsonl)")
+    parser.add_argument("-o", "--output", type=Path, required=True, help="output folder")
+    parser.add_argument("--mapper", choices=("incremental", "global"), default=default_conf["mapper"])
+    parser.add_argument("--joint-noise-px", type=float, default=default_conf["joint_noise_px"],
+                        help="expected 2D joint error; scales every pixel threshold")
+    parser.add_argument("--min-score", type=float, default=default_conf["min_score"],
+                        help="detector confidence a joint needs to be used")
+    parser.add_argument("--face-joints", action="store_true", help="use the face joints as correspondences too")
+    parser.add_argument("--lower-leg-m", type=float, default=default_conf["lower_leg_m"],
+                        help="metric scale: median knee-ankle length in metres")
+    parser.add_argument("--camera-distance", nargs=3, metavar=("CAM_A", "CAM_B", "METRES"), default=None,
+                        help="metric scale from a known distance between two cameras instead")
+    parser.add_argument("--world-frame", choices=("camera", "floor"), default=default_conf["world_frame"],
+                        help="camera: the origin camera's frame; floor: z up, floor at z = 0")
+    parser.add_argument("--origin-camera", default=None, help="camera at the origin (default: the first registered)")
+    parser.add_argument("--fixed-cameras", type=Path, default=None,
+                        help="cameras.json with world->camera R, t (metres) to keep fixed (e.g. SCENE/gt/cameras.json)")
+    parser.add_argument("--seed", type=int, default=default_conf["seed"])
+    parser.add_argument("--text", action="store_true", help="also write the model as COLMAP text (sparse/0_text)")
+    parser.add_argument("--overwrite", action="store_true", help="replace an existing output folder")
+
+
+def cli(args) -> int:
+    identities = args.identities or args.scene / "identities.jsonl"
+    config = {"mapper": args.mapper, "joint_noise_px": args.joint_noise_px, "min_score": args.min_score,
+              "lower_leg_m": args.lower_leg_m, "world_frame": args.world_frame,
+              "origin_camera": args.origin_camera, "seed": args.seed, "text": args.text,
+              "overwrite": args.overwrite}
+    if args.face_joints:
+        config["joints"] = list(range(skeleton.NUM_JOINTS))
+    if args.camera_distance:
+        a, b, m = args.camera_distance
+        try:
+            config["camera_distance"] = [a, b, float(m)]
+        except ValueError:
+            raise InputError(f"--camera-distance: {m!r} is not a distance in metres") from None
+    if args.fixed_cameras:
+        config["fixed_cam_from_world"] = read_fixed_cameras(args.fixed_cameras)
+    try:
+        out = main(args.scene, identities, args.output, config)
+    except ReconstructionError as e:
+        logger.error("reconstruct failed, nothing written: %s", e)
+        return 1
+    report = json.loads((out / "report.json").read_text())
+    for cam, why in report["cameras_not_registered"].items():
+        logger.warning("%s: not registered: %s", cam, why)
+    return 0

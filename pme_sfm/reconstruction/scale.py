@@ -1,0 +1,144 @@
+"""Metric scale and the world frame of a reconstruction (no I/O).
+
+A transform here is a similarity ``X_new = scale * R @ X + t`` (new_from_old), the convention of
+``pycolmap.Sim3d`` and ``Reconstruction.transform``.
+"""
+from __future__ import annotations
+
+import logging
+from dataclasses import dataclass
+
+import numpy as np
+
+from pme_sfm import skeleton
+
+logger = logging.getLogger(__name__)
+
+
+@dataclass
+class Similarity3:
+    """new_from_old: X_new = scale * R @ X_old + t."""
+
+    scale: float = 1.0
+    R: np.ndarray = None
+    t: np.ndarray = None
+
+    def __post_init__(self):
+        self.R = np.eye(3) if self.R is None else np.asarray(self.R, float)
+        self.t = np.zeros(3) if self.t is None else np.asarray(self.t, float).reshape(3)
+
+    def apply(self, points: np.ndarray) -> np.ndarray:
+        return self.scale * np.asarray(points, float) @ self.R.T + self.t
+
+    def compose(self, first: "Similarity3") -> "Similarity3":
+        """self after first."""
+        return Similarity3(self.scale * first.scale, self.R @ first.R,
+                           self.scale * self.R @ first.t + self.t)
+
+    def cam_from_new(self, R_cam: np.ndarray, t_cam: np.ndarray):
+        """A cam_from_old pose (R, t) re-expressed as cam_from_new, metric when scale is."""
+        # x_cam = R X_old + t, X_old = R_s^T (X_new - t_s) / s; camera units scale with s
+        R_new = R_cam @ self.R.T
+        t_new = self.scale * t_cam - R_new @ self.t
+        return R_new, t_new
+
+    def to_pycolmap(self):
+        import pycolmap
+
+        return pycolmap.Sim3d(float(self.scale), pycolmap.Rotation3d(self.R), self.t)
+
+
+def camera_centre(R: np.ndarray, t: np.ndarray) -> np.ndarray:
+    return -np.asarray(R).T @ np.asarray(t).reshape(3)
+
+
+def stack_people(skeletons: dict[int, dict[int, np.ndarray]]) -> np.ndarray:
+    """{frame: {id: [17 x 3]}} -> [K x 17 x 3] (NaN = missing)."""
+    people = [j for per in skeletons.values() for j in per.values()]
+    return np.stack(people) if people else np.zeros((0, skeleton.NUM_JOINTS, 3))
+
+
+def lower_leg_lengths(skeletons: dict[int, dict[int, np.ndarray]]) -> np.ndarray:
+    """All finite knee-ankle distances [M] (both legs, every person and frame)."""
+    people = stack_people(skeletons)
+    if len(people) == 0:
+        return np.zeros(0)
+    lengths = np.concatenate([np.linalg.norm(people[:, k] - people[:, a], axis=1)
+                              for k, a in skeleton.LOWER_LEGS])
+    return lengths[np.isfinite(lengths)]
+
+
+def scale_from_lower_legs(skeletons, lower_leg_m: float = 0.5, min_count: int = 10) -> tuple[float, dict]:
+    """Factor that makes the median lower leg ``lower_leg_m`` long."""
+    lengths = lower_leg_lengths(skeletons)
+    if len(lengths) < min_count:
+        raise ValueError(f"only {len(lengths)} lower legs (knee and ankle) were triangulated; "
+                         f"at least {min_count} are needed for the metric scale (or give a camera distance)")
+    med = float(np.median(lengths))
+    return lower_leg_m / med, {"method": "lower_leg", "lower_leg_m": lower_leg_m,
+                               "median_lower_leg_model_units": med, "num_lower_legs": int(len(lengths))}
+
+
+def scale_from_camera_distance(poses, cam_a: str, cam_b: str, metres: float) -> tuple[float, dict]:
+    """Factor that puts cameras ``cam_a`` and ``cam_b`` ``metres`` apart."""
+    for c in (cam_a, cam_b):
+        if c not in poses:
+            raise ValueError(f"camera {c!r} of the camera distance is not registered "
+                             f"(registered: {sorted(poses)})")
+    d = float(np.linalg.norm(camera_centre(*poses[cam_a]) - camera_centre(*poses[cam_b])))
+    if d <= 0:
+        raise ValueError(f"cameras {cam_a} and {cam_b} have the same centre")
+    return metres / d, {"method": "camera_distance", "cameras": [cam_a, cam_b], "metres": metres,
+                        "distance_model_units": d}
+
+
+def camera_origin_frame(R: np.ndarray, t: np.ndarray, scale: float) -> Similarity3:
+    """World = the camera's frame (x right, y down, z forward), in metres."""
+    return Similarity3(scale, R, scale * np.asarray(t).reshape(3))
+
+
+def floor_frame(skeletons, origin_pose, scale: float, ankle_height_m: float = 0.08) -> tuple[Similarity3, dict]:
+    """Gravity-aligned world: z up, floor at z = 0, x along the origin camera's x on the floor.
+
+    Up is opposite of the mean hips-to-ankles direction; when the ankles span a plane (people walk
+    around) a plane fit to them refines it. The floor is ``ankle_height_m`` below the low ankles.
+    skeletons must be in the model frame (``scale`` converts model units to metres).
+    """
+    people = stack_people(skeletons)
+    if len(people) == 0:
+        raise ValueError("no triangulated people for the floor")
+    hips = np.nanmean(people[:, [skeleton.JOINT_INDEX["l_hip"], skeleton.JOINT_INDEX["r_hip"]]], axis=1)
+    ankles_mid = np.nanmean(people[:, list(skeleton.ANKLES)], axis=1)
+    down = ankles_mid - hips
+    down = down[np.isfinite(down).all(1)]
+    if len(down) < 5:
+        raise ValueError(f"only {len(down)} people with hips and ankles; cannot tell the floor")
+    down /= np.linalg.norm(down, axis=1, keepdims=True)
+    up = -np.mean(down, axis=0)
+    up /= np.linalg.norm(up)
+    ankles = people[:, list(skeleton.ANKLES)].reshape(-1, 3)
+    ankles = ankles[np.isfinite(ankles).all(1)]
+    info = {"up_from": "hips_to_ankles", "num_ankles": int(len(ankles))}
+    if len(ankles) >= 20:
+        centred = ankles - np.median(ankles, axis=0)
+        _, sv, vt = np.linalg.svd(centred, full_matrices=False)
+        normal = vt[2] * np.sign(vt[2] @ up)
+        # a plane only when the ankles spread in two directions, and it agrees with the body's up
+        if sv[1] > 3 * sv[2] and normal @ up > np.cos(np.radians(20)):
+            up, info["up_from"] = normal, "ankle_plane"
+    info["up_angle_to_hips_ankles_deg"] = float(np.degrees(np.arccos(np.clip(-np.mean(down, 0) @ up /
+                                                                              np.linalg.norm(np.mean(down, 0)), -1, 1))))
+    heights = ankles @ up
+    floor_h = float(np.percentile(heights, 10)) - ankle_height_m / scale
+    R_o, t_o = origin_pose
+    x_cam = R_o[0]  # the origin camera's x axis in world coordinates
+    x = x_cam - (x_cam @ up) * up
+    if np.linalg.norm(x) < 1e-6:
+        x = np.cross(up, [0.0, 0.0, 1.0])
+    x /= np.linalg.norm(x)
+    y = np.cross(up, x)
+    R = np.stack([x, y, up])  # rows: new axes in old coordinates
+    c = camera_centre(R_o, t_o)
+    origin = c - (c @ up - floor_h) * up  # the origin camera's foot point on the floor
+    t = -scale * R @ origin
+    return Similarity3(scale, R, t), info

@@ -1,0 +1,271 @@
+"""End-to-end tests of `pme-sfm reconstruct` on small synthetic scenes with ground truth."""
+from __future__ import annotations
+
+import json
+import tomllib
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from pme_sfm import skeleton
+from pme_sfm.errors import InputError
+from pme_sfm.metrics import camera_errors, mpjpe
+from pme_sfm.reconstruction import export, reconstruct
+from pme_sfm.scene import load_scene, read_gt, read_identities, read_skeletons, write_identities
+
+NUM_FRAMES = 40
+
+
+@pytest.fixture(scope="module")
+def scene(synth_scene):
+    return synth_scene("default", num_frames=NUM_FRAMES)
+
+
+@pytest.fixture(scope="module")
+def gt(scene):
+    return read_gt(scene)
+
+
+@pytest.fixture(scope="module")
+def out(scene, tmp_path_factory):
+    """One reconstruction of the small scene with the default options (GT identities)."""
+    out = tmp_path_factory.mktemp("rec") / "out"
+    return reconstruct.main(scene, scene / "gt" / "identities.jsonl", out)
+
+
+def model_poses(out: Path) -> dict:
+    import pycolmap
+
+    rec = pycolmap.Reconstruction(str(out / "sparse" / "0"))
+    return {im.name: (im.cam_from_world().matrix()[:, :3], im.cam_from_world().matrix()[:, 3])
+            for im in rec.images.values() if im.has_pose}
+
+
+def aligned_mpjpe(out: Path, gt, errors) -> float:
+    sim = errors["similarity"]
+    skel = read_skeletons(out / "skeletons.jsonl")
+    pred, truth = [], []
+    for f, people in skel.items():
+        for pid, joints in people.items():  # GT identities: person ids are the GT ids
+            pred.append(sim.apply(joints))
+            truth.append(gt.joints3d[f][pid])
+    return mpjpe(np.stack(pred), np.stack(truth))
+
+
+def test_all_cameras_registered_and_accurate(out, gt):
+    report = json.loads((out / "report.json").read_text())
+    assert report["cameras_registered"] == sorted(gt.cam_from_world)
+    assert report["cameras_not_registered"] == {}
+    err = camera_errors(model_poses(out), gt.cam_from_world)
+    assert err["missing"] == []
+    assert err["rotation_deg_max"] < 0.3
+    assert err["position_rel_max"] < 0.01
+    assert aligned_mpjpe(out, gt, err) < 0.025
+
+
+def test_metric_scale_from_lower_legs(out):
+    from pme_sfm.reconstruction.scale import lower_leg_lengths
+
+    lengths = lower_leg_lengths(read_skeletons(out / "skeletons.jsonl"))
+    assert np.median(lengths) == pytest.approx(0.5, rel=0.02)  # before interpolation the median is exact
+
+
+def test_metric_scale_from_camera_distance(scene, gt, tmp_path):
+    (Ra, ta), (Rb, tb) = gt.cam_from_world["cam0"], gt.cam_from_world["cam2"]
+    d = float(np.linalg.norm(-Ra.T @ ta + Rb.T @ tb))
+    out = reconstruct.main(scene, scene / "gt" / "identities.jsonl", tmp_path / "out",
+                           {"camera_distance": ["cam0", "cam2", d], "origin_camera": "cam1"})
+    err = camera_errors(model_poses(out), gt.cam_from_world)
+    assert err["scale_error_rel"] < 0.01
+    R1, t1 = model_poses(out)["cam1"]
+    np.testing.assert_allclose(R1, np.eye(3), atol=1e-9)  # the origin camera is the world frame
+    np.testing.assert_allclose(t1, 0, atol=1e-9)
+
+
+def test_floor_world_frame(scene, gt, tmp_path):
+    out = reconstruct.main(scene, scene / "gt" / "identities.jsonl", tmp_path / "out",
+                           {"world_frame": "floor", "ankle_height_m": 0.0})
+    err = camera_errors(model_poses(out), gt.cam_from_world)
+    # the synthetic world is z up with the floor at z = 0: est up must map onto GT up
+    up_in_gt = err["similarity"].R @ np.array([0.0, 0.0, 1.0])
+    assert np.degrees(np.arccos(up_in_gt[2])) < 3.0
+    skel = read_skeletons(out / "skeletons.jsonl")
+    ankles_est = np.array([j[list(skeleton.ANKLES), 2] for p in skel.values() for j in p.values()]).ravel()
+    ankles_gt = np.array([j[list(skeleton.ANKLES), 2] for p in gt.joints3d.values() for j in p.values()]).ravel()
+    assert np.nanpercentile(ankles_est, 10) == pytest.approx(0.0, abs=0.01)  # the floor is z = 0
+    assert abs(np.nanmedian(ankles_est) - (np.nanmedian(ankles_gt) - np.nanpercentile(ankles_gt, 10))) < 0.03
+
+
+def test_outputs_are_readable(out, scene, gt):
+    import pycolmap
+    import trimesh
+
+    poses = model_poses(out)
+    report = json.loads((out / "report.json").read_text())
+    rec = pycolmap.Reconstruction(str(out / "sparse" / "0"))
+    assert rec.num_points3D() == report["num_points3D"] > 0
+    # rig.json round-trips through COLMAP's reader and encodes cam_from_rig = cam_from_world * world_from_ref
+    rigs = pycolmap.read_rig_config(out / "rig.json")
+    assert len(rigs) == 1 and len(rigs[0].cameras) == len(poses)
+    ref = report["frame"]["origin_camera"]
+    for rc in rigs[0].cameras:
+        name = rc.image_prefix.rstrip("/")
+        if name == ref:
+            assert rc.ref_sensor
+            continue
+        R_rel = poses[name][0] @ poses[ref][0].T
+        np.testing.assert_allclose(rc.cam_from_rig.rotation.matrix(), R_rel, atol=1e-6)
+        np.testing.assert_allclose(rc.cam_from_rig.translation, poses[name][1] - R_rel @ poses[ref][1], atol=1e-6)
+    # cameras.toml: aniposelib / Pose2Sim layout
+    import cv2
+
+    calib = tomllib.loads((out / "cameras.toml").read_text())
+    sections = [k for k in calib if k.startswith("cam_")]
+    assert len(sections) == len(poses) and "metadata" in calib
+    cameras = load_scene(scene).cameras
+    for key in sections:
+        c = calib[key]
+        R, _ = cv2.Rodrigues(np.array(c["rotation"]))
+        np.testing.assert_allclose(R, poses[c["name"]][0], atol=1e-6)
+        np.testing.assert_allclose(c["translation"], poses[c["name"]][1], atol=1e-6)
+        np.testing.assert_allclose(c["matrix"], cameras[c["name"]].K)
+        assert c["size"] == [cameras[c["name"]].width, cameras[c["name"]].height]
+    # PLYs
+    joints = trimesh.load(out / "joints.ply")
+    skel = read_skeletons(out / "skeletons.jsonl")
+    n_joints = sum(int(np.isfinite(j).all(1).sum()) for p in skel.values() for j in p.values())
+    assert len(joints.vertices) == n_joints
+    frusta = trimesh.load(out / "cameras.ply")
+    assert len(frusta.faces) == 6 * len(poses)
+    centres = {n: -R.T @ t for n, (R, t) in poses.items()}
+    for c in centres.values():
+        assert np.min(np.linalg.norm(frusta.vertices - c, axis=1)) < 1e-4
+    # skeletons: COCO-17, every GT frame present
+    assert set(skel) == set(gt.joints3d)
+    assert all(j.shape == (17, 3) for p in skel.values() for j in p.values())
+
+
+def test_keypoint_index_maps_database_rows(out, scene):
+    """Row r of the database's keypoints of a camera is the joint named by keypoints_index.npz."""
+    import pycolmap
+
+    index = np.load(out / "keypoints_index.npz")
+    s = load_scene(scene)
+    ids = read_identities(scene / "gt" / "identities.jsonl")
+    with pycolmap.Database.open(str(out / "database.db")) as db:
+        for cam in index["cameras"]:
+            image = db.read_image_with_name(str(cam))
+            kps = db.read_keypoints(image.image_id)
+            keys = index[f"keys_{cam}"]
+            assert len(kps) == len(keys) > 0
+            for r in np.linspace(0, len(keys) - 1, 20).astype(int):
+                f, pid, j = keys[r]
+                entry = list(ids[(str(cam), int(f))]).index(pid)
+                xy = s.poses[str(cam)][int(f)].keypoints[entry, j, :2]
+                np.testing.assert_allclose(kps[r, :2], xy + 0.5, atol=1e-3)  # COLMAP pixel convention
+            assert not np.isin(keys[:, 2], skeleton.FACE_JOINTS).any()  # face joints off by default
+
+
+def test_fixed_cameras_keep_the_gt_poses(scene, gt, tmp_path):
+    fixed = {n: [R.tolist(), t.tolist()] for n, (R, t) in gt.cam_from_world.items()}
+    out = reconstruct.main(scene, scene / "gt" / "identities.jsonl", tmp_path / "out",
+                           {"fixed_cam_from_world": fixed})
+    poses = model_poses(out)
+    for n, (R, t) in gt.cam_from_world.items():
+        np.testing.assert_allclose(poses[n][0], R, atol=1e-9)
+        np.testing.assert_allclose(poses[n][1], t, atol=1e-9)
+    skel = read_skeletons(out / "skeletons.jsonl")
+    pred = np.stack([j for p in skel.values() for j in p.values()])
+    truth = np.stack([gt.joints3d[f][i] for f, p in skel.items() for i in p])
+    assert mpjpe(pred, truth) < 0.025  # GT world frame, metres, no alignment
+
+
+# ----------------------------------------------------------------------------- failures
+
+def test_camera_sharing_no_one_is_reported(scene, tmp_path):
+    ids = read_identities(scene / "gt" / "identities.jsonl")
+    lonely = {k: (np.where(v >= 0, v + 100, v) if k[0] == "cam3" else v) for k, v in ids.items()}
+    write_identities(tmp_path / "ids.jsonl", lonely)
+    out = reconstruct.main(scene, tmp_path / "ids.jsonl", tmp_path / "out")
+    report = json.loads((out / "report.json").read_text())
+    assert "cam3" not in report["cameras_registered"] and len(report["cameras_registered"]) == 4
+    assert "shares no matched people" in report["cameras_not_registered"]["cam3"]
+    rigs = json.loads((out / "rig.json").read_text())
+    assert len(rigs[0]["cameras"]) == 4
+
+
+def test_nothing_registered_fails_and_writes_nothing(scene, tmp_path, caplog):
+    from pme_sfm import cli
+
+    ids = read_identities(scene / "gt" / "identities.jsonl")
+    # every camera sees different ids: no correspondences at all
+    cams = sorted({c for c, _ in ids})
+    disjoint = {k: np.where(v >= 0, v + 100 * cams.index(k[0]), v) for k, v in ids.items()}
+    write_identities(tmp_path / "ids.jsonl", disjoint)
+    with pytest.raises(reconstruct.ReconstructionError, match="shares no matched people"):
+        reconstruct.main(scene, tmp_path / "ids.jsonl", tmp_path / "out")
+    assert not (tmp_path / "out").exists()
+    assert [p.name for p in tmp_path.iterdir()] == ["ids.jsonl"]  # no temporary folder left
+    code = cli.main(["reconstruct", str(scene), "--identities", str(tmp_path / "ids.jsonl"),
+                     "-o", str(tmp_path / "out")])
+    assert code == 1 and not (tmp_path / "out").exists()
+    assert "cam0: shares no matched people" in caplog.text
+
+
+def test_interrupted_export_leaves_no_output(scene, tmp_path, monkeypatch):
+    (tmp_path / "out").mkdir()
+    (tmp_path / "out" / "old.txt").write_text("previous run")
+
+    def interrupted(*args, **kwargs):
+        raise KeyboardInterrupt
+
+    monkeypatch.setattr(export, "write_cameras_ply", interrupted)
+    with pytest.raises(KeyboardInterrupt):
+        reconstruct.main(scene, scene / "gt" / "identities.jsonl", tmp_path / "out")
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["out"]
+    assert [p.name for p in (tmp_path / "out").iterdir()] == ["old.txt"]  # the previous output is intact
+
+
+@pytest.mark.parametrize("config, message", [
+    ({"mapper": "magic"}, "mapper"),
+    ({"no_such_option": 1}, "unknown option"),
+    ({"origin_camera": "camX"}, "origin camera 'camX'"),
+    ({"camera_distance": ["cam0", "camX", 1.0]}, "camera distance"),
+    ({"joint_noise_px": 0}, "joint_noise_px"),
+])
+def test_bad_options_raise_input_error(scene, tmp_path, config, message):
+    with pytest.raises(InputError, match=message):
+        reconstruct.main(scene, scene / "gt" / "identities.jsonl", tmp_path / "out", config)
+    assert not (tmp_path / "out").exists()
+
+
+def test_missing_identities_file(scene, tmp_path):
+    with pytest.raises(InputError, match="nope.jsonl"):
+        reconstruct.main(scene, tmp_path / "nope.jsonl", tmp_path / "out")
+
+
+# ----------------------------------------------------------------------------- CLI
+
+def test_cli_runs_and_refuses_to_overwrite(scene, tmp_path):
+    from pme_sfm import cli
+
+    args = ["reconstruct", str(scene), "--identities", str(scene / "gt" / "identities.jsonl"),
+            "-o", str(tmp_path / "out"), "--text", "--world-frame", "floor", "--joint-noise-px", "2.5"]
+    assert cli.main(args) == 0
+    import pycolmap
+
+    text = pycolmap.Reconstruction(str(tmp_path / "out" / "sparse" / "0_text"))
+    assert text.num_reg_images() == 5
+    assert json.loads((tmp_path / "out" / "report.json").read_text())["frame"]["world_frame"] == "floor"
+    assert cli.main(args) == 2  # exists, no --overwrite
+    assert cli.main(args + ["--overwrite"]) == 0
+
+
+def test_cli_help(capsys):
+    from pme_sfm import cli
+
+    with pytest.raises(SystemExit) as e:
+        cli.main(["reconstruct", "--help"])
+    assert e.value.code == 0
+    assert "--camera-distance" in capsys.readouterr().out
