@@ -1,0 +1,54 @@
+"""MoveNet SinglePose (ONNX) run on one square crop per detected person."""
+from __future__ import annotations
+
+import numpy as np
+
+from plugins import (PoseEstimator, apply_affine, crop_affine, fixed_hw, invert_affine, onnx_session,
+                     register, resolve_model, run_batched)
+
+
+def crop_people(image: np.ndarray, boxes: np.ndarray, out_wh: tuple[int, int], scale: float):
+    """Crops [N x h x w x 3] (same channel order as ``image``) and their image->crop affines [N x 2 x 3]."""
+    import cv2
+
+    mats = np.stack([crop_affine(b, out_wh, scale) for b in boxes]) if len(boxes) else np.zeros((0, 2, 3))
+    crops = [cv2.warpAffine(image, M, out_wh, flags=cv2.INTER_LINEAR, borderMode=cv2.BORDER_CONSTANT,
+                            borderValue=(0, 0, 0)) for M in mats]
+    crops = np.stack(crops) if crops else np.zeros((0, out_wh[1], out_wh[0], 3), image.dtype)
+    return crops, mats
+
+
+def crop_to_image(xy_crop: np.ndarray, mats: np.ndarray) -> np.ndarray:
+    """Crop pixels [N x J x 2] -> image pixels with the inverse of each crop's affine [N x 2 x 3]."""
+    return np.stack([apply_affine(invert_affine(M), p) for M, p in zip(mats, xy_crop)]) \
+        if len(mats) else np.zeros((0,) + xy_crop.shape[1:])
+
+
+@register("pose", "movenet")
+class MoveNet(PoseEstimator):
+    default_conf = {
+        "model": "movenet_lightning_int8w_floatact.onnx",  # file name in --models-dir, or a path
+        "crop_scale": 1.25,  # square crop side = crop_scale x max(box w, h), centred on the box
+    }
+    model_source = ("MoveNet SinglePose Lightning (TF Hub google/movenet/singlepose/lightning, Apache-2.0) "
+                    "converted to ONNX with tf2onnx; input uint8 [1,192,192,3] RGB, output [1,1,17,3]")
+
+    def _setup(self):
+        self.model_path = resolve_model(self.conf["model"], self.models_dir, "MoveNet pose",
+                                        self.model_source)
+        self.session = onnx_session(self.model_path, {"image": (4, "tensor(uint8)", {0: 1, 3: 3})},
+                                    self.num_threads)
+        self.input_hw = fixed_hw(self.session, 1, 2, (192, 192))
+
+    def __call__(self, image: np.ndarray, boxes: np.ndarray) -> np.ndarray:
+        boxes = np.asarray(boxes, np.float32).reshape(-1, 5)
+        h, w = self.input_hw
+        crops, mats = crop_people(image, boxes, (w, h), self.conf["crop_scale"])
+        if not len(crops):
+            return np.zeros((0, 17, 3), np.float32)
+        rgb = np.ascontiguousarray(crops[..., ::-1])
+        out = run_batched(self.session, rgb).reshape(len(crops), -1, 3)  # (y, x, score), 0..1
+        # Normalised crop coordinates -> crop pixel centres (OpenCV convention).
+        xy_crop = np.stack([out[..., 1] * w - 0.5, out[..., 0] * h - 0.5], -1)
+        joints = np.concatenate([crop_to_image(xy_crop, mats), out[..., 2:3]], -1)
+        return joints.astype(np.float32)

@@ -1,0 +1,262 @@
+"""Stage `detect`: people, COCO-17 joints and appearance features from each camera's video or images.
+
+Reads ``SCENE/videos/<camera>.<ext>`` or ``SCENE/images/<camera>/<frame>.<ext>``, runs a person
+detector, a pose estimator and a re-ID embedder (backends from the ``plugins`` registry), and
+writes ``SCENE/poses/<camera>/<frame:06d>.json`` (OpenPose JSON, COCO-17, a "feature" per person).
+The poses folder appears only complete (written inside ``atomic_dir``).
+"""
+from __future__ import annotations
+
+import argparse
+import json
+import logging
+import os
+from pathlib import Path
+
+import numpy as np
+
+from pme_sfm.atomic import atomic_dir
+from pme_sfm.errors import InputError
+from pme_sfm.scene import PoseFrame, read_cameras, write_pose_frames
+
+logger = logging.getLogger(__name__)
+
+default_conf = {
+    "models_dir": None,     # folder with the model files (else $PME_SFM_MODELS); nothing is downloaded
+    "detector": "yolox",    # person detector backend (plugins registry name)
+    "detector_conf": {},    # options of the detector backend (its default_conf keys)
+    "pose": "movenet",      # pose backend: movenet, rtmpose, precomputed (joints from disk)
+    "pose_conf": {},        # options of the pose backend
+    "reid": None,           # re-ID backend; None = reid_onnx if its model file is found, else color_histogram
+    "reid_conf": {},        # options of the re-ID backend
+    "every": 1,             # process every N-th frame (frame indices are kept)
+    "max_frames": None,     # at most this many processed frames per camera (None = all)
+    "max_people": 20,       # keep at most this many detections per frame (highest scores)
+    "cameras": None,        # names of the cameras to process (None = every camera with media)
+    "workers": 1,           # cameras processed in parallel processes
+    "threads": 0,           # onnxruntime threads per process (0 = CPU cores / workers)
+    "overwrite": False,     # replace an existing SCENE/poses
+    "progress": True,       # a tqdm bar per camera
+}
+
+
+def _merge_conf(config: dict | None) -> dict:
+    config = dict(config or {})
+    unknown = sorted(set(config) - set(default_conf))
+    if unknown:
+        raise InputError(f"detect: unknown option(s) {unknown}; known: {sorted(default_conf)}")
+    conf = {**default_conf, **config}
+    for key in ("every", "workers"):
+        if not isinstance(conf[key], int) or conf[key] < 1:
+            raise InputError(f"detect: {key} must be a positive integer, got {conf[key]!r}")
+    if conf["max_frames"] is not None and (not isinstance(conf["max_frames"], int) or conf["max_frames"] < 1):
+        raise InputError(f"detect: max_frames must be a positive integer or None, got {conf['max_frames']!r}")
+    return conf
+
+
+def choose_reid(conf: dict) -> str:
+    """The re-ID backend: as configured, or reid_onnx when its model file exists, else color_histogram."""
+    if conf["reid"]:
+        return conf["reid"]
+    import plugins
+
+    cls = plugins.get("reid", "reid_onnx")
+    try:
+        plugins.resolve_model(conf["reid_conf"].get("model", cls.default_conf["model"]),
+                              conf["models_dir"], "re-ID", cls.model_source)
+        return "reid_onnx"
+    except InputError:
+        logger.info("no re-ID model file found; using the weight-free color_histogram features")
+        return "color_histogram"
+
+
+class Models:
+    """The backends of one process, created once and reused for every frame and camera."""
+
+    def __init__(self, conf: dict, num_threads: int = 0):
+        import plugins
+
+        kw = {"models_dir": conf["models_dir"], "num_threads": num_threads}
+        self.pose = plugins.create("pose", conf["pose"], conf["pose_conf"], **kw)
+        self.detector = None if self.pose.provides_people else \
+            plugins.create("detector", conf["detector"], conf["detector_conf"], **kw)
+        self.reid = plugins.create("reid", conf["reid"], conf["reid_conf"], **kw)
+        self.max_people = int(conf["max_people"])
+
+    def people(self, camera: str, frame: int, image: np.ndarray, timings: dict | None = None) -> PoseFrame:
+        """Detect + pose + re-ID on one image -> PoseFrame (keypoints [P x 17 x 3], features [P x D])."""
+        import time
+
+        import plugins
+
+        t0 = time.perf_counter()
+        if self.pose.provides_people:
+            joints = self.pose.people(camera, frame)
+            boxes = plugins.boxes_from_joints(joints)
+            t1 = t2 = time.perf_counter()
+        else:
+            boxes = self.detector(image)
+            boxes = boxes[np.argsort(-boxes[:, 4], kind="stable")][: self.max_people]
+            t1 = time.perf_counter()
+            joints = self.pose(image, boxes)
+            t2 = time.perf_counter()
+        feats = self.reid(image, boxes, joints)
+        t3 = time.perf_counter()
+        if timings is not None:
+            for key, dt in (("detect", t1 - t0), ("pose", t2 - t1), ("reid", t3 - t2)):
+                timings.setdefault(key, []).append(dt)
+        return PoseFrame(keypoints=np.asarray(joints, float).reshape(-1, 17, 3),
+                         features=np.asarray(feats, float).reshape(len(joints), -1))
+
+
+def detect_camera(camera: str, media_path: Path, conf: dict, models: Models | None = None,
+                  position: int = 0, size_wh: tuple[int, int] | None = None) -> dict[int, PoseFrame]:
+    """All processed frames of one camera -> {frame: PoseFrame}. Decodes each frame once."""
+    from tqdm import tqdm
+
+    from pme_sfm.media import open_media
+
+    media = open_media(media_path)
+    info = media.info()
+    if size_wh is not None:
+        _check_size(camera, info, size_wh)
+    if models is None:
+        models = Models(conf, num_threads=_threads(conf))
+    total = -(-info.num_frames // conf["every"])
+    if conf["max_frames"]:
+        total = min(total, conf["max_frames"])
+    out: dict[int, PoseFrame] = {}
+    bar = tqdm(media.frames(conf["every"], conf["max_frames"]), total=total, desc=camera, unit="frame",
+               position=position, leave=True, disable=not conf["progress"])
+    for frame, image in bar:
+        out[frame] = models.people(camera, frame, image)
+    return out
+
+
+def _check_size(camera: str, info, size_wh: tuple[int, int]) -> None:
+    if (info.width, info.height) != tuple(size_wh):
+        raise InputError(f"{info.path}: frames are {info.width}x{info.height} but cameras.json gives "
+                         f"camera {camera!r} as {size_wh[0]}x{size_wh[1]}; the intrinsics must belong to "
+                         "the frames")
+
+
+def _threads(conf: dict) -> int:
+    return int(conf["threads"]) or max(1, (os.cpu_count() or 1) // conf["workers"])
+
+
+def _worker(args):
+    camera, media_path, conf, position, size_wh = args
+    return camera, detect_camera(camera, media_path, conf, position=position, size_wh=size_wh)
+
+
+def main(scene_dir: str | Path, config: dict | None = None) -> Path:
+    """Detect people in every camera of ``scene_dir`` -> the written ``scene_dir/poses`` folder."""
+    from pme_sfm.media import check_alignment, open_media, scene_media
+
+    conf = _merge_conf(config)
+    root = Path(scene_dir)
+    if not root.is_dir():
+        raise InputError(f"{root}: scene folder not found")
+    cameras = read_cameras(root / "cameras.json")
+    media = scene_media(root)
+    if not media:
+        raise InputError(f"{root}: no media; expected videos/<camera>.<ext> or images/<camera>/<frame>.<ext>")
+    missing = sorted(set(media) - set(cameras))
+    if missing:
+        raise InputError(f"{root / 'cameras.json'}: no entry for camera(s) {missing} that have media "
+                         f"({', '.join(str(media[c]) for c in missing)}); add their intrinsics")
+    if conf["cameras"] is not None:
+        unknown = sorted(set(conf["cameras"]) - set(media))
+        if unknown:
+            raise InputError(f"detect: camera(s) {unknown} have no media in {root}; with media: {sorted(media)}")
+        media = {c: media[c] for c in conf["cameras"]}
+    for cam in sorted(set(cameras) - set(media)):
+        logger.warning("camera %r is in cameras.json but has no video or images; it gets no poses", cam)
+    poses_dir = root / "poses"
+    if poses_dir.exists() and not conf["overwrite"]:
+        raise FileExistsError(f"{poses_dir} exists (use --overwrite to replace it)")
+    infos = {cam: open_media(p).info() for cam, p in media.items()}
+    for cam, info in infos.items():  # fail before any detection work
+        _check_size(cam, info, (cameras[cam].width, cameras[cam].height))
+    check_alignment(infos)
+    conf["reid"] = choose_reid(conf)
+    # Built here first so missing or wrong model files fail before any decoding.
+    models = Models(conf, num_threads=_threads(conf))
+    sizes = {cam: (cameras[cam].width, cameras[cam].height) for cam in media}
+    logger.info("detect: %d camera(s), detector %s, pose %s, re-ID %s", len(media),
+                None if models.detector is None else conf["detector"], conf["pose"], conf["reid"])
+
+    results: dict[str, dict[int, PoseFrame]] = {}
+    workers = min(conf["workers"], len(media))
+    if workers == 1:
+        for cam, path in media.items():
+            results[cam] = detect_camera(cam, path, conf, models, position=0, size_wh=sizes[cam])
+    else:
+        import multiprocessing as mp
+        from concurrent.futures import ProcessPoolExecutor
+
+        del models  # each worker process builds its own sessions
+        # spawn: onnxruntime's thread pools do not survive fork reliably.
+        with ProcessPoolExecutor(workers, mp_context=mp.get_context("spawn")) as pool:
+            jobs = [(cam, path, conf, pos, sizes[cam]) for pos, (cam, path) in enumerate(media.items())]
+            for cam, frames in pool.map(_worker, jobs):
+                results[cam] = frames
+
+    with atomic_dir(poses_dir, overwrite=conf["overwrite"]) as tmp:
+        for cam, frames in results.items():
+            write_pose_frames(tmp / cam, frames)
+    n_people = sum(len(pf) for frames in results.values() for pf in frames.values())
+    logger.info("detect: wrote %s (%d frames, %d person detections)", poses_dir,
+                sum(len(f) for f in results.values()), n_people)
+    return poses_dir
+
+
+# ----------------------------------------------------------------------------- CLI
+
+def _key_values(items: list[str] | None, option: str) -> dict:
+    """["key=value", ...] -> dict; values parsed as JSON when they are JSON, else kept as strings."""
+    out = {}
+    for item in items or []:
+        key, sep, value = item.partition("=")
+        if not sep or not key:
+            raise InputError(f"{option}: expected KEY=VALUE, got {item!r}")
+        try:
+            out[key] = json.loads(value)
+        except json.JSONDecodeError:
+            out[key] = value
+    return out
+
+
+def add_arguments(parser: argparse.ArgumentParser) -> None:
+    parser.add_argument("scene", type=Path, help="scene folder with cameras.json and videos/ or images/")
+    parser.add_argument("--models-dir", type=Path, default=None,
+                        help="folder with the ONNX model files (default: $PME_SFM_MODELS)")
+    parser.add_argument("--detector", default=default_conf["detector"], help="person detector backend")
+    parser.add_argument("--pose", default=default_conf["pose"],
+                        help="pose backend (movenet, rtmpose, precomputed)")
+    parser.add_argument("--reid", default=None,
+                        help="re-ID backend (reid_onnx, color_histogram); default: reid_onnx when its model "
+                             "file is in the models folder, else color_histogram")
+    for kind in ("detector", "pose", "reid"):
+        parser.add_argument(f"--{kind}-conf", action="append", metavar="KEY=VALUE",
+                            help=f"an option of the {kind} backend, e.g. model=FILE (repeatable)")
+    parser.add_argument("--workers", type=int, default=1, help="cameras processed in parallel processes")
+    parser.add_argument("--every", type=int, default=1, help="process every N-th frame")
+    parser.add_argument("--max-frames", type=int, default=None, help="at most N processed frames per camera")
+    parser.add_argument("--cameras", nargs="+", default=None, help="only these cameras")
+    parser.add_argument("--overwrite", action="store_true", help="replace an existing SCENE/poses")
+    parser.add_argument("--no-progress", action="store_true", help="no progress bars")
+
+
+def cli(args: argparse.Namespace) -> int:
+    config = {
+        "models_dir": args.models_dir, "detector": args.detector, "pose": args.pose, "reid": args.reid,
+        "detector_conf": _key_values(args.detector_conf, "--detector-conf"),
+        "pose_conf": _key_values(args.pose_conf, "--pose-conf"),
+        "reid_conf": _key_values(args.reid_conf, "--reid-conf"),
+        "workers": args.workers, "every": args.every, "max_frames": args.max_frames,
+        "cameras": args.cameras, "overwrite": args.overwrite, "progress": not args.no_progress,
+    }
+    out = main(args.scene, config)
+    logger.info("poses written to %s", out)
+    return 0

@@ -1,0 +1,303 @@
+"""The plugins registry and each backend, on real views (panoptic_pizza) and synthetic arrays."""
+from __future__ import annotations
+
+import json
+
+import numpy as np
+import pytest
+
+import plugins
+from conftest import shared_path
+from pme_sfm.errors import InputError
+from plugins.rtmpose import decode_simcc
+from plugins.yolox import decode_grid, nms
+
+# Hand-labelled person boxes (x1, y1, x2, y2) of the 4 people in the 5 pizza views, 960x512:
+# A = maroon shirt, B = blue plaid shirt, C = pink checked shirt, D = grey T-shirt.
+PIZZA = {
+    0: {"D": (520, 170, 640, 511), "A": (345, 150, 445, 385), "B": (110, 115, 300, 511), "C": (85, 115, 215, 410)},
+    1: {"D": (240, 185, 375, 410), "A": (305, 435, 430, 511), "C": (590, 255, 810, 511), "B": (620, 200, 750, 430)},
+    2: {"D": (630, 155, 770, 511), "A": (605, 75, 705, 360), "B": (290, 100, 420, 460), "C": (340, 80, 440, 370)},
+    3: {"A": (635, 180, 785, 490), "B": (360, 0, 470, 227), "C": (475, 0, 595, 278), "D": (275, 255, 465, 511)},
+    4: {"A": (112, 82, 247, 511), "C": (232, 10, 440, 511), "B": (432, 56, 682, 511), "D": (395, 116, 456, 343)},
+}
+# Fully visible, upright people (for the anatomy check).
+UPRIGHT = {0: ("D", "A"), 2: ("D", "A", "B"), 4: ("A",)}  # views 1, 3 look down
+
+
+def iou(a, b) -> float:
+    iw = max(0.0, min(a[2], b[2]) - max(a[0], b[0]))
+    ih = max(0.0, min(a[3], b[3]) - max(a[1], b[1]))
+    inter = iw * ih
+    return inter / ((a[2] - a[0]) * (a[3] - a[1]) + (b[2] - b[0]) * (b[3] - b[1]) - inter)
+
+
+@pytest.fixture(scope="module")
+def models_dir():
+    return shared_path("models")
+
+
+@pytest.fixture(scope="module")
+def pizza():
+    import cv2
+
+    folder = shared_path("data", "panoptic_pizza")
+    return {v: cv2.imread(str(folder / f"view_{v}.jpg")) for v in PIZZA}
+
+
+def labelled_boxes(view: int) -> np.ndarray:
+    return np.array([(*b, 1.0) for b in PIZZA[view].values()], np.float32)
+
+
+@pytest.fixture(scope="module")
+def movenet(models_dir):
+    return plugins.create("pose", "movenet", models_dir=models_dir)
+
+
+# ----------------------------------------------------------------------------- registry
+
+def test_registry_lists_every_backend():
+    assert set(plugins.available("detector")) >= {"yolox"}
+    assert set(plugins.available("pose")) >= {"movenet", "rtmpose", "precomputed"}
+    assert set(plugins.available("reid")) >= {"reid_onnx", "color_histogram"}
+
+
+def test_registry_unknown_name_lists_the_available_ones():
+    with pytest.raises(InputError, match="available.*yolox"):
+        plugins.create("detector", "no_such_detector")
+
+
+def test_a_new_backend_is_one_registered_class(monkeypatch):
+    monkeypatch.setitem(plugins._REGISTRY, "detector", dict(plugins._REGISTRY["detector"]))
+
+    @plugins.register("detector", "whole_image")
+    class WholeImage(plugins.Detector):
+        default_conf = {"score": 0.5}
+
+        def __call__(self, image):
+            h, w = image.shape[:2]
+            return np.array([[0, 0, w - 1, h - 1, self.conf["score"]]], np.float32)
+
+    det = plugins.create("detector", "whole_image", {"score": 0.7})
+    np.testing.assert_allclose(det(np.zeros((10, 20, 3), np.uint8)), [[0, 0, 19, 9, 0.7]], rtol=1e-6)
+    with pytest.raises(ValueError, match="registered twice"):
+        plugins.register("detector", "whole_image")(type("Other", (plugins.Detector,), {}))
+    with pytest.raises(InputError, match="unknown option.*'scor'"):
+        plugins.create("detector", "whole_image", {"scor": 1})
+
+
+# ----------------------------------------------------------------------------- model files
+
+def test_missing_model_names_the_path_and_the_source(tmp_path, monkeypatch):
+    monkeypatch.delenv(plugins.MODELS_ENV, raising=False)
+    with pytest.raises(InputError) as e:
+        plugins.create("detector", "yolox", models_dir=tmp_path)
+    msg = str(e.value)
+    assert str(tmp_path / "yolox_nano.onnx") in msg and "Get it from" in msg and "YOLOX" in msg
+
+
+def test_models_dir_from_environment(models_dir, monkeypatch):
+    monkeypatch.setenv(plugins.MODELS_ENV, str(models_dir))
+    det = plugins.create("detector", "yolox")
+    assert det.model_path == models_dir / "yolox_nano.onnx"
+
+
+@pytest.mark.parametrize("kind,name,wrong_file", [
+    ("detector", "yolox", "movenet_lightning_int8w_floatact.onnx"),
+    ("pose", "movenet", "yolox_nano.onnx"),
+])
+def test_wrong_model_signature_is_named(models_dir, kind, name, wrong_file):
+    with pytest.raises(InputError) as e:
+        plugins.create(kind, name, {"model": wrong_file}, models_dir=models_dir)
+    msg = str(e.value)
+    assert wrong_file in msg and "expected" in msg and "got" in msg
+
+
+def test_not_an_onnx_file(tmp_path):
+    bad = tmp_path / "broken.onnx"
+    bad.write_text("not a model")
+    with pytest.raises(InputError, match="broken.onnx.*not a loadable ONNX"):
+        plugins.create("reid", "reid_onnx", {"model": str(bad)})
+
+
+# ----------------------------------------------------------------------------- YOLOX
+
+def test_yolox_grid_decoding_and_nms():
+    raw = np.zeros((3549, 85), np.float32)
+    # Anchor 52*3 + 5 on stride 8 is grid cell (x=5, y=3); offsets 0.5 and log-size 0 -> 8 px box.
+    raw[52 * 3 + 5, :4] = (0.5, 0.5, 0.0, np.log(4.0))
+    cxcywh = decode_grid(raw, (416, 416))
+    np.testing.assert_allclose(cxcywh[52 * 3 + 5], [44.0, 28.0, 8.0, 32.0])
+    # First stride-32 anchor is cell (0, 0) with stride 32.
+    np.testing.assert_allclose(cxcywh[52 * 52 + 26 * 26, :2], [0.0, 0.0])
+    boxes = np.array([[0, 0, 10, 10], [1, 1, 10, 10], [20, 20, 30, 30]], float)
+    assert nms(boxes, np.array([0.9, 0.8, 0.7]), 0.5).tolist() == [0, 2]
+    assert nms(boxes, np.array([0.7, 0.8, 0.9]), 0.5).tolist() == [2, 1]
+
+
+def test_yolox_finds_the_four_people_in_each_pizza_view(models_dir, pizza):
+    det = plugins.create("detector", "yolox", {"score_threshold": 0.15}, models_dir=models_dir)
+    confident = 0
+    for view, image in pizza.items():
+        boxes = det(image)
+        assert boxes.shape[1] == 5 and boxes.dtype == np.float32
+        h, w = image.shape[:2]
+        assert (boxes[:, [0, 2]] >= 0).all() and (boxes[:, [0, 2]] <= w - 1).all()
+        assert (boxes[:, [1, 3]] >= 0).all() and (boxes[:, [1, 3]] <= h - 1).all()
+        assert np.all(np.diff(boxes[:, 4]) <= 0), "boxes are returned best first"
+        for person, ref in PIZZA[view].items():
+            overlaps = [iou(b, ref) for b in boxes]
+            best = int(np.argmax(overlaps))
+            assert overlaps[best] > 0.5, f"view {view}: person {person} not found ({max(overlaps):.2f})"
+            confident += boxes[best, 4] >= 0.3
+    # Occluded people score low; the default threshold (0.3) still keeps most of the 20.
+    assert confident >= 17
+
+
+# ----------------------------------------------------------------------------- poses
+
+def test_movenet_joints_inside_boxes_in_anatomical_order(movenet, pizza):
+    from pme_sfm.skeleton import JOINT_INDEX as J
+
+    for view, image in pizza.items():
+        boxes = labelled_boxes(view)
+        joints = movenet(image, boxes)
+        assert joints.shape == (len(boxes), 17, 3)
+        assert ((joints[..., 2] >= 0) & (joints[..., 2] <= 1)).all()
+        for name, box, kp in zip(PIZZA[view], boxes, joints):
+            good = kp[:, 2] > 0.3
+            assert good.sum() >= 3, f"view {view} person {name}: only {good.sum()} confident joints"
+            margin = 0.1 * (box[3] - box[1])
+            inside = ((kp[good, 0] > box[0] - margin) & (kp[good, 0] < box[2] + margin)
+                      & (kp[good, 1] > box[1] - margin) & (kp[good, 1] < box[3] + margin))
+            # Occluded people lend a few joints to whoever stands in front of them.
+            assert inside.mean() > 0.75, f"view {view} person {name}: joints outside the box"
+            if name in UPRIGHT.get(view, ()):
+                assert inside.all() and good.sum() >= 8, f"view {view} person {name}: {kp}"
+                y = kp[:, 1]
+                assert max(y[J["l_shoulder"]], y[J["r_shoulder"]]) < min(y[J["l_hip"]], y[J["r_hip"]])
+                assert max(y[J["l_hip"]], y[J["r_hip"]]) < min(y[J["l_ankle"]], y[J["r_ankle"]])
+                assert y[J["nose"]] < min(y[J["l_shoulder"]], y[J["r_shoulder"]])
+                assert kp[list(range(5, 13)), 2].mean() > 0.25
+
+
+def test_movenet_no_boxes(movenet):
+    assert movenet(np.zeros((64, 64, 3), np.uint8), np.zeros((0, 5))).shape == (0, 17, 3)
+
+
+def test_crop_affine_maps_box_centre_to_crop_centre_and_keeps_the_square():
+    M = plugins.crop_affine(np.array([100, 50, 140, 250]), (192, 192), 1.25)
+    np.testing.assert_allclose(plugins.apply_affine(M, [[120, 150]]), [[95.5, 95.5]])
+    # Side = 1.25 x max(w, h) = 250 px -> 192 crop px.
+    np.testing.assert_allclose(M[0, 0], 192 / 250)
+    back = plugins.apply_affine(plugins.invert_affine(M), plugins.apply_affine(M, [[3.0, 7.0]]))
+    np.testing.assert_allclose(back, [[3.0, 7.0]])
+
+
+def test_rtmpose_simcc_decoding_synthetic():
+    """Not real RTMPose weights (none on this machine): SimCC decoding + crop mapping on synthetic arrays."""
+    rng = np.random.default_rng(0)
+    n, j, w, h, ratio = 2, 17, 192, 256, 2.0
+    xs, ys = rng.uniform(0, w - 1, (n, j)), rng.uniform(0, h - 1, (n, j))
+    bins_x, bins_y = np.arange(int(w * ratio)), np.arange(int(h * ratio))
+    peak = rng.uniform(0.3, 0.9, (n, j))
+    simcc_x = peak[..., None] * np.exp(-0.5 * ((bins_x - xs[..., None] * ratio) / 3) ** 2)
+    simcc_y = np.exp(-0.5 * ((bins_y - ys[..., None] * ratio) / 3) ** 2)
+    simcc_y[0, 3] = -1.0  # a joint the model did not see
+    out = decode_simcc(simcc_x, simcc_y, ratio)
+    assert out.shape == (n, j, 3)
+    seen = np.ones((n, j), bool)
+    seen[0, 3] = False
+    np.testing.assert_allclose(out[..., 0], xs, atol=0.5 / ratio + 1e-6)
+    np.testing.assert_allclose(out[..., 1][seen], ys[seen], atol=0.5 / ratio + 1e-6)
+    expect = peak.copy()
+    expect[0, 3] = 0.0
+    np.testing.assert_allclose(out[..., 2], expect, atol=0.02)  # peaks fall between bins
+    # Crop pixels back to the image through the same affine the backend uses.
+    from plugins.movenet import crop_to_image
+
+    box = np.array([300, 100, 400, 400, 1.0])
+    M = plugins.crop_affine(box, (w, h), 1.25)
+    image_xy = np.array([[[350.0, 250.0], [320.0, 120.0]]])
+    crop_xy = plugins.apply_affine(M, image_xy[0])[None]
+    np.testing.assert_allclose(crop_to_image(crop_xy, M[None]), image_xy)
+    with pytest.raises(ValueError, match="simcc_x.shape"):
+        decode_simcc(np.zeros((1, 17)), np.zeros((1, 17, 4)))
+
+
+def test_rtmpose_missing_model_names_the_source(tmp_path):
+    with pytest.raises(InputError, match="rtmpose.*Get it from.*mmpose"):
+        plugins.create("pose", "rtmpose", models_dir=tmp_path)
+
+
+# ----------------------------------------------------------------------------- re-ID
+
+def _cross_view_similarity(reid, movenet, pizza):
+    feats, ids, views = [], [], []
+    for view, image in pizza.items():
+        boxes = labelled_boxes(view)
+        e = reid(image, boxes, movenet(image, boxes))
+        np.testing.assert_allclose(np.linalg.norm(e, axis=1), 1.0, atol=1e-5)
+        feats.append(e)
+        ids += list(PIZZA[view])
+        views += [view] * len(boxes)
+    e, ids, views = np.concatenate(feats), np.array(ids), np.array(views)
+    sim = e @ e.T
+    cross, same = views[:, None] != views[None], ids[:, None] == ids[None]
+    # Nearest neighbour in each other view: how often is it the same person?
+    hits = [ids[np.flatnonzero(views == v)[np.argmax(sim[i, views == v])]] == ids[i]
+            for i in range(len(e)) for v in set(views.tolist()) - {views[i]}]
+    return sim[cross & same].mean(), sim[cross & ~same].mean(), np.mean(hits)
+
+
+def test_reid_onnx_same_person_more_similar_across_views(models_dir, movenet, pizza):
+    reid = plugins.create("reid", "reid_onnx", models_dir=models_dir)
+    same, diff, nn = _cross_view_similarity(reid, movenet, pizza)
+    # The models README measured 0.37 vs 0.08 on these views.
+    assert same > 0.3 and diff < 0.15 and same - diff > 0.2
+    assert nn > 0.7  # chance is 0.25
+
+
+def test_color_histogram_same_person_more_similar_across_views(movenet, pizza):
+    reid = plugins.create("reid", "color_histogram")
+    same, diff, nn = _cross_view_similarity(reid, movenet, pizza)
+    assert same - diff > 0.1 and nn > 0.5  # weaker than a learnt embedding, well above chance 0.25
+
+
+def test_color_histogram_without_joints_and_degenerate_boxes():
+    reid = plugins.create("reid", "color_histogram")
+    image = np.zeros((100, 60, 3), np.uint8)
+    image[:50] = (0, 0, 255)
+    image[50:] = (255, 0, 0)
+    boxes = np.array([[0, 0, 59, 99, 1], [10, 10, 50, 90, 1], [70, 0, 80, 10, 1]], np.float32)
+    e = reid(image, boxes)
+    assert e.shape == (3, reid.dim)
+    assert e[0] @ e[1] > 0.95          # the same two-colour figure, another box
+    assert not e[2].any()              # a box outside the image has no colours
+
+
+def test_reid_batch_of_none(models_dir):
+    reid = plugins.create("reid", "reid_onnx", models_dir=models_dir)
+    assert reid(np.zeros((64, 64, 3), np.uint8), np.zeros((0, 5))).shape[0] == 0
+
+
+# ----------------------------------------------------------------------------- precomputed
+
+def test_precomputed_reads_openpose_and_coco(tmp_path):
+    kp = np.arange(17 * 3, dtype=float).reshape(17, 3) % 7
+    (tmp_path / "cam_a").mkdir()
+    (tmp_path / "cam_a" / "clip_000004_keypoints.json").write_text(json.dumps(
+        {"people": [{"pose_keypoints_2d": kp.ravel().tolist()}]}))
+    (tmp_path / "cam_b.json").write_text(json.dumps({
+        "images": [{"id": 11, "file_name": "frame_0007.jpg"}],
+        "annotations": [{"image_id": 11, "keypoints": kp.ravel().tolist()}] * 2}))
+    pose = plugins.create("pose", "precomputed", {"path": str(tmp_path)})
+    assert pose.provides_people
+    np.testing.assert_allclose(pose.people("cam_a", 4)[0], kp)
+    assert pose.people("cam_a", 5).shape == (0, 17, 3)
+    got = pose.people("cam_b", 7)
+    assert got.shape == (2, 17, 3) and (got[..., 2] <= 1).all()
+    with pytest.raises(InputError, match="cam_c"):
+        pose.people("cam_c", 0)
+    with pytest.raises(InputError, match="needs the keypoint folder"):
+        plugins.create("pose", "precomputed")
