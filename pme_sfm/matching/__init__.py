@@ -1,0 +1,1 @@
+"""Cross-view person matching: single-view tracking, track features, geometry, clustering."""

@@ -1,0 +1,333 @@
+"""Size- and source-constrained multi-step clustering (paper Sec. 3.2).
+
+Step 1, size-constrained pre-clustering: k-means whose assignment step gives every
+cluster between ``min_size`` and ``max_size`` members. As in Bradley, Bennett & Demiriz
+(2000, "Constrained k-means clustering") the assignment step is a min-cost-flow
+(transportation) problem, solved exactly every iteration:
+- ``solver="assignment"`` (default): the transportation problem with unit supplies written
+  as an assignment problem (cluster k becomes ``max_size`` slots, its first ``min_size``
+  slots carry a large bonus so they are all filled), solved by
+  ``scipy.optimize.linear_sum_assignment``. Exact and ~50x faster than an LP for a frame.
+- ``solver="linprog"``: the transportation LP solved by HiGHS (``scipy.optimize.linprog``);
+  its constraint matrix is totally unimodular, so the vertex solution is integral.
+k-means++ seeding, ``n_init`` restarts, the lowest objective (sum of 1/2 squared
+distances) is kept.
+
+Step 2, false-match detection: members of one cluster that come from the same camera
+(``groups``) violate the source constraint.
+
+Step 3, source-constrained post-clustering: in each violating (cluster, camera) group the
+member nearest the cluster centre is kept ("correct"); the others are removed, the centres
+are recomputed from the kept members and the removed samples are re-assigned one at a
+time, the one with the highest Sample Distinguishability Score first (SDS = second-smallest
+over smallest distance to the admissible centres; +inf when only one cluster is admissible),
+each to its nearest admissible centre. Admissible = no member from the sample's camera and
+fewer than ``max_size`` members. A sample with no admissible cluster stays unmatched (-1).
+
+The output never violates the source constraint or ``max_size``; ``min_size`` holds for
+step 1 (``step1_labels_``) but step 3 can leave a cluster smaller (e.g. two people of one
+camera that step 1 put alone together).
+"""
+from __future__ import annotations
+
+import logging
+
+import numpy as np
+from scipy.optimize import linear_sum_assignment
+from sklearn.base import BaseEstimator, ClusterMixin
+
+logger = logging.getLogger(__name__)
+
+SOLVERS = ("assignment", "linprog")
+REASSIGN_ORDERS = ("sds", "input")
+
+
+# ----------------------------------------------------------------------------- step 1
+
+def half_sq_distances(X: np.ndarray, centers: np.ndarray) -> np.ndarray:
+    """1/2 ||x_i - c_k||^2, [N x K] (the paper's objective term)."""
+    d2 = (X * X).sum(1)[:, None] - 2.0 * X @ centers.T + (centers * centers).sum(1)[None, :]
+    return 0.5 * np.maximum(d2, 0.0)
+
+
+def size_constrained_assignment(cost: np.ndarray, min_size: int, max_size: int,
+                                solver: str = "assignment") -> np.ndarray:
+    """Exact min-cost assignment of N samples to K clusters with min_size <= |cluster| <= max_size.
+
+    cost: [N x K] finite. Returns labels [N]. Raises ValueError when the bounds are infeasible.
+    """
+    n, k = cost.shape
+    if n < k * min_size or n > k * max_size:
+        raise ValueError(f"cannot put {n} samples into {k} clusters of {min_size}..{max_size} "
+                         "members each.")
+    if solver == "assignment":
+        # At most n - (k - 1) * min_size members fit in one cluster anyway.
+        slots = min(max_size, n - (k - 1) * min_size)
+        span = float(cost.max() - cost.min()) if cost.size else 0.0
+        # Bonus so large that any solution leaving a mandatory slot empty costs more.
+        bonus = n * span + 1.0
+        slot_cost = np.repeat(cost, slots, axis=1)  # column k * slots + s
+        mandatory = (np.arange(k * slots) % slots) < min_size
+        slot_cost[:, mandatory] -= bonus
+        _, cols = linear_sum_assignment(slot_cost)
+        return cols // slots
+    if solver == "linprog":
+        from scipy.optimize import linprog
+        from scipy.sparse import coo_matrix, vstack
+
+        idx = np.arange(n * k).reshape(n, k)  # variable A[i, k]
+        rows_eq = np.repeat(np.arange(n), k)
+        a_eq = coo_matrix((np.ones(n * k), (rows_eq, idx.ravel())), shape=(n, n * k))
+        col_sum = coo_matrix((np.ones(n * k), (np.tile(np.arange(k), n), idx.ravel())),
+                             shape=(k, n * k))
+        a_ub = vstack([col_sum, -col_sum]).tocsr()
+        b_ub = np.concatenate([np.full(k, max_size), np.full(k, -min_size)])
+        res = linprog(cost.ravel(), A_ub=a_ub, b_ub=b_ub, A_eq=a_eq.tocsr(), b_eq=np.ones(n),
+                      bounds=(0, 1), method="highs")
+        if res.status != 0:
+            raise ValueError(f"size-constrained assignment LP failed: {res.message}")
+        return res.x.reshape(n, k).argmax(1)
+    raise ValueError(f"{solver=} but expected one of {SOLVERS}.")
+
+
+def kmeans_plusplus_seeds(X: np.ndarray, n_clusters: int, rng: np.random.Generator) -> np.ndarray:
+    """k-means++ seeding (Arthur & Vassilvitskii 2007): indices [K] of the initial centres."""
+    n = len(X)
+    seeds = [int(rng.integers(n))]
+    d2 = ((X - X[seeds[0]]) ** 2).sum(1)
+    for _ in range(1, n_clusters):
+        total = d2.sum()
+        nxt = int(rng.choice(n, p=d2 / total)) if total > 0 else int(rng.integers(n))
+        seeds.append(nxt)
+        d2 = np.minimum(d2, ((X - X[nxt]) ** 2).sum(1))
+    return np.array(seeds)
+
+
+def cluster_means(X: np.ndarray, labels: np.ndarray, fallback: np.ndarray) -> np.ndarray:
+    """Mean of each cluster's members [K x D]; clusters without members keep ``fallback``."""
+    k = len(fallback)
+    valid = labels >= 0
+    sums = np.zeros_like(fallback)
+    np.add.at(sums, labels[valid], X[valid])
+    counts = np.bincount(labels[valid], minlength=k)
+    out = fallback.copy()
+    has = counts > 0
+    out[has] = sums[has] / counts[has, None]
+    return out
+
+
+def pair_cost_to_clusters(pair_cost: np.ndarray, labels: np.ndarray, groups: np.ndarray,
+                          n_clusters: int, neutral: float) -> np.ndarray:
+    """Mean pairwise cost [N x K] of each sample to the other-camera members of each cluster.
+
+    pair_cost [N x N] (NaN = unknown); a cluster with no usable member gets ``neutral``.
+    """
+    n = len(labels)
+    onehot = np.zeros((n, n_clusters))
+    valid = labels >= 0
+    onehot[np.flatnonzero(valid), labels[valid]] = 1.0
+    usable = np.isfinite(pair_cost) & (groups[:, None] != groups[None, :])
+    c = np.where(usable, pair_cost, 0.0)
+    total = c @ onehot
+    count = usable.astype(float) @ onehot
+    return np.where(count > 0, total / np.maximum(count, 1), neutral)
+
+
+# ----------------------------------------------------------------------------- steps 2, 3
+
+def source_violations(labels: np.ndarray, groups: np.ndarray, dist: np.ndarray) -> np.ndarray:
+    """Step 2: indices of samples sharing a cluster with a sample of the same group.
+
+    In each violating (cluster, group) the member with the smallest ``dist[i, label_i]`` is
+    the correct one and is not returned; the others are, in input order.
+    """
+    order = np.lexsort((dist[np.arange(len(labels)), np.maximum(labels, 0)], groups, labels))
+    lab, grp = labels[order], groups[order]
+    repeat = np.zeros(len(order), dtype=bool)
+    repeat[1:] = (lab[1:] == lab[:-1]) & (grp[1:] == grp[:-1]) & (lab[1:] >= 0)
+    return np.sort(order[repeat])
+
+
+def sample_distinguishability(dist_row: np.ndarray, admissible: np.ndarray) -> float:
+    """SDS of one sample: 2nd-smallest / smallest distance to admissible centres.
+
+    +inf with one admissible cluster (or a zero smallest distance); -inf with none.
+    """
+    d = np.sort(dist_row[admissible])
+    if len(d) == 0:
+        return -np.inf
+    if len(d) == 1 or d[0] <= 0:
+        return np.inf
+    return float(d[1] / d[0])
+
+
+def reassign_violators(dist: np.ndarray, labels: np.ndarray, groups: np.ndarray,
+                       violators: np.ndarray, max_size: int, order: str = "sds") -> np.ndarray:
+    """Step 3: assign ``violators`` (label -1 in ``labels``) one by one; returns new labels.
+
+    dist: [N x K] distances to the centres of the kept members.
+    order: "sds" (highest SDS first, the paper's) or "input" (as given; for ablation).
+    """
+    if order not in REASSIGN_ORDERS:
+        raise ValueError(f"{order=} but expected one of {REASSIGN_ORDERS}.")
+    labels = labels.copy()
+    k = dist.shape[1]
+    n_groups = int(groups.max()) + 1 if len(groups) else 0
+    # has_group[k, g]: cluster k already holds a sample of group g.
+    has_group = np.zeros((k, n_groups), dtype=bool)
+    valid = labels >= 0
+    has_group[labels[valid], groups[valid]] = True
+    size = np.bincount(labels[valid], minlength=k)
+    pending = list(violators)
+    while pending:
+        adm = [~has_group[:, groups[i]] & (size < max_size) for i in pending]
+        if order == "sds":
+            scores = [sample_distinguishability(dist[i], a) for i, a in zip(pending, adm)]
+            pick = int(np.argmax(scores))  # ties: the first in input order
+        else:
+            pick = 0
+        i, a = pending.pop(pick), adm[pick]
+        if not a.any():
+            continue  # no cluster can take it: stays unmatched
+        c = int(np.flatnonzero(a)[np.argmin(dist[i, a])])
+        labels[i] = c
+        has_group[c, groups[i]] = True
+        size[c] += 1
+    return labels
+
+
+# ----------------------------------------------------------------------------- estimator
+
+class MultiStepClustering(ClusterMixin, BaseEstimator):
+    """PME's size- and source-constrained clustering of one frame's detections.
+
+    n_clusters: K, the number of people.
+    min_size: fewest members per cluster in step 1 (paper: 2, a person needs two views).
+    max_size: most members per cluster; None = the number of distinct groups (cameras).
+    n_init: k-means restarts; the lowest step-1 objective is kept.
+    max_iter: k-means iterations per restart (stops earlier when the assignment is stable).
+    solver: "assignment" or "linprog" (see the module docstring); both exact.
+    reassign_order: "sds" (the paper's) or "input" (ablation).
+    pair_weight: weight of ``fit``'s optional pairwise cost in the assignment costs.
+    random_state: seed of the k-means++ seeding.
+
+    Attributes after ``fit``: labels_ [N] (-1 = no admissible cluster), cluster_centers_ [K x D]
+    (means of the final members), step1_labels_ [N], violators_ (indices re-assigned in step 3),
+    inertia_ (step-1 objective), n_iter_ (k-means iterations of the kept restart).
+    """
+
+    def __init__(self, n_clusters: int, min_size: int = 2, max_size: int | None = None,
+                 n_init: int = 4, max_iter: int = 30, solver: str = "assignment",
+                 reassign_order: str = "sds", pair_weight: float = 1.0, random_state=0):
+        self.n_clusters = n_clusters
+        self.min_size = min_size
+        self.max_size = max_size
+        self.n_init = n_init
+        self.max_iter = max_iter
+        self.solver = solver
+        self.reassign_order = reassign_order
+        self.pair_weight = pair_weight
+        self.random_state = random_state
+
+    def _validate(self, X, groups, pair_cost):
+        X = np.asarray(X, dtype=float)
+        if X.ndim != 2:
+            raise ValueError(f"{X.shape=} but expected (N, D).")
+        if not np.isfinite(X).all():
+            raise ValueError("X contains NaN or infinity.")
+        n = len(X)
+        if groups is None:
+            groups = np.arange(n)
+        groups = np.asarray(groups)
+        if groups.shape != (n,):
+            raise ValueError(f"{groups.shape=} but expected ({n},), one group (camera) per sample.")
+        _, groups = np.unique(groups, return_inverse=True)
+        if pair_cost is not None:
+            pair_cost = np.asarray(pair_cost, dtype=float)
+            if pair_cost.shape != (n, n):
+                raise ValueError(f"{pair_cost.shape=} but expected ({n}, {n}).")
+        k = int(self.n_clusters)
+        if k < 1:
+            raise ValueError(f"n_clusters={self.n_clusters} but expected >= 1.")
+        if k > n:
+            raise ValueError(f"n_clusters={k} but only {n} samples.")
+        max_size = len(np.unique(groups)) if self.max_size is None else int(self.max_size)
+        min_size = int(self.min_size)
+        if min_size < 0 or max_size < max(min_size, 1):
+            raise ValueError(f"min_size={min_size}, max_size={max_size}: expected "
+                             "0 <= min_size <= max_size, max_size >= 1.")
+        if n < k * min_size:
+            raise ValueError(f"{n} samples cannot fill {k} clusters of at least {min_size}; "
+                             "lower n_clusters or min_size.")
+        if n > k * max_size:
+            raise ValueError(f"{n} samples do not fit into {k} clusters of at most {max_size}; "
+                             "raise n_clusters or max_size.")
+        if self.solver not in SOLVERS:
+            raise ValueError(f"solver={self.solver!r} but expected one of {SOLVERS}.")
+        if self.reassign_order not in REASSIGN_ORDERS:
+            raise ValueError(f"reassign_order={self.reassign_order!r} but expected one of "
+                             f"{REASSIGN_ORDERS}.")
+        return X, groups, pair_cost, k, min_size, max_size
+
+    def _kmeans(self, X, groups, pair_cost, k, min_size, max_size, rng):
+        centers = X[kmeans_plusplus_seeds(X, k, rng)].copy()
+        labels = None
+        neutral = float(np.nanmedian(pair_cost)) if pair_cost is not None and \
+            np.isfinite(pair_cost).any() else 0.0
+        for it in range(1, int(self.max_iter) + 1):
+            cost = half_sq_distances(X, centers)
+            if pair_cost is not None and labels is not None:
+                cost = cost + self.pair_weight * pair_cost_to_clusters(pair_cost, labels, groups,
+                                                                       k, neutral)
+            new = size_constrained_assignment(cost, min_size, max_size, self.solver)
+            centers = cluster_means(X, new, centers)
+            if labels is not None and np.array_equal(new, labels):
+                labels = new
+                break
+            labels = new
+        cost = half_sq_distances(X, centers)
+        if pair_cost is not None:
+            cost = cost + self.pair_weight * pair_cost_to_clusters(pair_cost, labels, groups, k,
+                                                                   neutral)
+        return labels, centers, float(cost[np.arange(len(X)), labels].sum()), it, cost
+
+    def fit(self, X, y=None, groups=None, pair_cost=None):
+        """Cluster X [N x D]; groups [N] = camera of each sample (None = all distinct).
+
+        pair_cost: optional [N x N] extra cost between samples (e.g. an epipolar distance,
+        NaN = unknown), added, times ``pair_weight``, as each sample's mean cost to a
+        cluster's members from other cameras.
+        """
+        X, groups, pair_cost, k, min_size, max_size = self._validate(X, groups, pair_cost)
+        rng = np.random.default_rng(self.random_state)
+        best = None
+        for _ in range(max(int(self.n_init), 1)):
+            run = self._kmeans(X, groups, pair_cost, k, min_size, max_size, rng)
+            if best is None or run[2] < best[2] - 1e-12:
+                best = run
+        labels, centers, self.inertia_, self.n_iter_, cost = best
+        self.step1_labels_ = labels.copy()
+
+        # Distances for steps 2-3: Euclidean without a pair cost (cost = d^2 / 2).
+        dist = np.sqrt(2.0 * np.maximum(cost, 0.0))
+        violators = source_violations(labels, groups, dist)
+        self.violators_ = violators
+        if len(violators):
+            kept = labels.copy()
+            kept[violators] = -1
+            centers = cluster_means(X, kept, centers)
+            cost = half_sq_distances(X, centers)
+            if pair_cost is not None:
+                neutral = float(np.nanmedian(pair_cost)) if np.isfinite(pair_cost).any() else 0.0
+                cost = cost + self.pair_weight * pair_cost_to_clusters(pair_cost, kept, groups, k,
+                                                                       neutral)
+            dist = np.sqrt(2.0 * np.maximum(cost, 0.0))
+            labels = reassign_violators(dist, kept, groups, violators, max_size,
+                                        self.reassign_order)
+            centers = cluster_means(X, labels, centers)
+        self.labels_ = labels
+        self.cluster_centers_ = centers
+        return self
+
+    def fit_predict(self, X, y=None, groups=None, pair_cost=None):
+        return self.fit(X, groups=groups, pair_cost=pair_cost).labels_

@@ -1,0 +1,117 @@
+"""Global person ids over time from per-frame clusters (no I/O).
+
+Each frame is clustered on its own, so cluster labels mean nothing across frames. Long
+single-view tracklets carry identity through time:
+
+1. Two tracklets of different cameras vote for each other in every frame where one
+   cluster holds both. Tracklet pairs with at least ``min_votes`` votes and agreeing in at
+   least ``min_agreement`` of the frames where both were matched are joined, strongest first,
+   unless the join would put two tracklets of one camera that overlap in time into one person.
+   (Offline and order-free: one wrong frame cannot re-label a tracklet.)
+2. Each frame's clusters take, by the Hungarian algorithm on their members' votes, the
+   person of their tracklets; a cluster whose people are all taken gets a fresh id.
+Ids are renumbered 0, 1, ... in order of first appearance.
+"""
+from __future__ import annotations
+
+import logging
+from collections import defaultdict
+
+import numpy as np
+from scipy.optimize import linear_sum_assignment
+
+logger = logging.getLogger(__name__)
+
+
+def link_identities(labels: dict[int, np.ndarray], tracklets: dict[int, np.ndarray],
+                    groups: dict[int, np.ndarray] | None = None, min_votes: int = 2,
+                    min_agreement: float = 0.5) -> dict[int, np.ndarray]:
+    """Global ids per frame.
+
+    labels: {frame: [N_f] per-frame cluster label per sample, -1 = unmatched}.
+    tracklets: {frame: [N_f] tracklet id per sample (unique over cameras), -1 = none}.
+    groups: {frame: [N_f] camera per sample}; needed to refuse joining two tracklets of one
+        camera seen in the same frame (None = a tracklet id never repeats within a frame,
+        so only same-frame co-occurrence is checked).
+    Returns {frame: [N_f] global id per sample, -1 where the label is -1}.
+    """
+    votes: dict[tuple[int, int], int] = defaultdict(int)
+    matched_both: dict[tuple[int, int], int] = defaultdict(int)
+    frames_of: dict[int, set[int]] = defaultdict(set)  # tracklet -> frames (for conflicts)
+    camera_of: dict[int, int] = {}
+    for f in sorted(labels):
+        lab = np.asarray(labels[f], dtype=int)
+        trk = np.asarray(tracklets[f], dtype=int)
+        if trk.shape != lab.shape:
+            raise ValueError(f"frame {f}: {lab.shape=} but {trk.shape=}; expected the same.")
+        grp = np.asarray(groups[f]) if groups is not None else np.arange(len(lab))
+        for t, g in zip(trk, grp):
+            if t >= 0:
+                frames_of[int(t)].add(f)
+                camera_of[int(t)] = int(g)
+        m = np.flatnonzero((lab >= 0) & (trk >= 0))
+        for a_i, a in enumerate(m):
+            for b in m[a_i + 1:]:
+                if grp[a] == grp[b]:
+                    continue
+                key = (min(trk[a], trk[b]), max(trk[a], trk[b]))
+                matched_both[key] += 1
+                votes[key] += int(lab[a] == lab[b])
+
+    # 1. join tracklets, strongest links first, never two overlapping tracklets of one camera
+    parent: dict[int, int] = {t: t for t in frames_of}
+    occupied: dict[int, dict[int, set[int]]] = {t: {camera_of[t]: set(frames_of[t])}
+                                                for t in frames_of}
+
+    def root(t: int) -> int:
+        while parent[t] != t:
+            parent[t] = parent[parent[t]]
+            t = parent[t]
+        return t
+
+    edges = sorted(((v, key) for key, v in votes.items()
+                    if v >= min_votes and v >= min_agreement * matched_both[key]),
+                   key=lambda e: (-e[0], e[1]))
+    for _, (a, b) in edges:
+        ra, rb = root(a), root(b)
+        if ra == rb:
+            continue
+        occ_a, occ_b = occupied[ra], occupied[rb]
+        if any(cam in occ_a and occ_a[cam] & frames for cam, frames in occ_b.items()):
+            continue
+        parent[rb] = ra
+        for cam, frames in occ_b.items():
+            occ_a.setdefault(cam, set()).update(frames)
+        del occupied[rb]
+
+    # 2. per frame, clusters take their tracklets' person
+    out: dict[int, np.ndarray] = {}
+    fresh = -2  # temporary ids of clusters left without a person, renumbered below
+    for f in sorted(labels):
+        lab = np.asarray(labels[f], dtype=int)
+        trk = np.asarray(tracklets[f], dtype=int)
+        gids = np.full(len(lab), -1, dtype=int)
+        clusters = np.unique(lab[lab >= 0])
+        person = np.array([root(int(t)) if t >= 0 else -1 for t in trk])
+        cands = np.unique(person[(lab >= 0) & (person >= 0)])
+        assigned = np.full(len(clusters), -1, dtype=int)
+        if len(clusters) and len(cands):
+            v = np.array([[np.sum((lab == c) & (person == p)) for p in cands] for c in clusters])
+            rows, cols = linear_sum_assignment(-v)
+            for r, c in zip(rows, cols):
+                if v[r, c] > 0:
+                    assigned[r] = cands[c]
+        for ci, c in enumerate(clusters):
+            if assigned[ci] < 0:
+                assigned[ci] = fresh
+                fresh -= 1
+            gids[lab == c] = assigned[ci]
+        out[f] = gids
+
+    renumber: dict[int, int] = {}
+    for f in sorted(out):
+        out[f] = np.array([renumber.setdefault(int(g), len(renumber)) if g != -1 else -1
+                           for g in out[f]], dtype=int)
+    logger.debug("linked %d frames into %d identities (%d tracklet links)", len(out),
+                 len(renumber), len(edges))
+    return out

@@ -1,0 +1,165 @@
+"""Size- and source-constrained multi-step clustering (paper Sec. 3.2)."""
+from __future__ import annotations
+
+import itertools
+
+import numpy as np
+import pytest
+from sklearn.metrics import adjusted_rand_score
+
+from pme_sfm.matching.clustering import (MultiStepClustering, reassign_violators,
+                                         sample_distinguishability, size_constrained_assignment,
+                                         source_violations)
+
+
+def people_frame(n_people=6, n_cams=5, dim=64, noise=0.15, seed=0, visible=1.0):
+    """Unit features of n_people seen by n_cams cameras; returns X, cameras, person ids."""
+    rng = np.random.default_rng(seed)
+    proto = rng.normal(size=(n_people, dim))
+    proto /= np.linalg.norm(proto, axis=1, keepdims=True)
+    cams, ids = np.meshgrid(np.arange(n_cams), np.arange(n_people), indexing="ij")
+    keep = rng.random(cams.shape) < visible
+    cams, ids = cams[keep], ids[keep]
+    X = proto[ids] + rng.normal(size=(len(ids), dim)) * noise
+    return X / np.linalg.norm(X, axis=1, keepdims=True), cams, ids
+
+
+def test_recovers_separable_people():
+    X, cams, ids = people_frame(noise=0.05)
+    est = MultiStepClustering(6).fit(X, groups=cams)
+    assert adjusted_rand_score(ids, est.labels_) == 1.0
+    assert est.cluster_centers_.shape == (6, 64)
+    np.testing.assert_array_equal(est.fit_predict(X, groups=cams), est.labels_)
+
+
+@pytest.mark.parametrize("seed", range(12))
+def test_source_constraint_and_sizes_always_hold(seed):
+    # Hard frames (heavy noise, occlusion) where step 1 does violate the source constraint.
+    X, cams, _ = people_frame(noise=0.6, seed=seed, visible=0.8)
+    n_cams = len(np.unique(cams))
+    k = max(np.bincount(cams).max(), int(np.ceil(len(X) / n_cams)))
+    est = MultiStepClustering(k, random_state=seed).fit(X, groups=cams)
+    step1 = np.bincount(est.step1_labels_, minlength=k)
+    assert step1.min() >= 2 and step1.max() <= n_cams
+    labels = est.labels_
+    assert (labels >= -1).all() and (labels < k).all()
+    for c in range(k):
+        members = cams[labels == c]
+        assert len(members) == len(np.unique(members)), f"cluster {c} has two of one camera"
+        assert len(members) <= n_cams
+    # Only violators move; everyone else keeps its step-1 cluster.
+    moved = np.flatnonzero(labels != est.step1_labels_)
+    assert set(moved) <= set(est.violators_)
+
+
+def test_violations_happen_in_step1_and_are_repaired():
+    found = 0
+    for seed in range(20):
+        X, cams, ids = people_frame(noise=0.55, seed=seed)
+        est = MultiStepClustering(6, random_state=seed).fit(X, groups=cams)
+        found += len(est.violators_) > 0
+    assert found > 0  # the source-constrained step is exercised by such frames
+
+
+@pytest.mark.parametrize("min_size, max_size", [(2, 5), (3, 6), (5, 5), (0, 30), (1, 2)])
+def test_assignment_is_exact(min_size, max_size):
+    rng = np.random.default_rng(min_size * 10 + max_size)
+    n, k = (30, 6) if max_size > 2 else (12, 6)
+    cost = rng.random((n, k))
+    a = size_constrained_assignment(cost, min_size, max_size, "assignment")
+    b = size_constrained_assignment(cost, min_size, max_size, "linprog")
+    for labels in (a, b):
+        sizes = np.bincount(labels, minlength=k)
+        assert sizes.min() >= min_size and sizes.max() <= max_size
+    assert cost[np.arange(n), a].sum() == pytest.approx(cost[np.arange(n), b].sum())
+
+
+def test_assignment_matches_brute_force():
+    rng = np.random.default_rng(3)
+    cost = rng.random((7, 3))
+    best = min((cost[np.arange(7), list(lab)].sum(), lab)
+               for lab in itertools.product(range(3), repeat=7)
+               if np.bincount(lab, minlength=3).min() >= 2 and np.bincount(lab, minlength=3).max() <= 3)
+    labels = size_constrained_assignment(cost, 2, 3)
+    assert cost[np.arange(7), labels].sum() == pytest.approx(best[0])
+
+
+def test_step2_keeps_the_member_nearest_the_centre():
+    labels = np.array([0, 0, 0, 1, 1])
+    groups = np.array([0, 0, 1, 0, 0])
+    dist = np.array([[0.9, 1], [0.2, 1], [0.5, 1], [1, 0.3], [1, 0.1]])
+    np.testing.assert_array_equal(source_violations(labels, groups, dist), [0, 3])
+
+
+def test_sds_order_beats_input_order():
+    # Clusters 0 and 1 hold cameras 0 and 1; samples 2 and 3 both come from camera 2 and
+    # cannot share a cluster. Sample 2 is ambiguous (1.0 vs 1.1), sample 3 clearly
+    # belongs to cluster 0 (1.0 vs 3.0). In input order sample 2 takes cluster 0 and pushes
+    # sample 3 to its far cluster; in SDS order sample 3 goes first.
+    dist = np.array([[0.1, 2.0], [2.0, 0.1], [1.0, 1.1], [1.0, 3.0]])
+    groups = np.array([0, 1, 2, 2])
+    kept = np.array([0, 1, -1, -1])
+    assert sample_distinguishability(dist[3], np.array([True, True])) == pytest.approx(3.0)
+    sds = reassign_violators(dist, kept, groups, np.array([2, 3]), max_size=3, order="sds")
+    fifo = reassign_violators(dist, kept, groups, np.array([2, 3]), max_size=3, order="input")
+    np.testing.assert_array_equal(sds, [0, 1, 1, 0])
+    np.testing.assert_array_equal(fifo, [0, 1, 0, 1])
+    total = lambda lab: dist[np.arange(4), lab].sum()
+    assert total(sds) < total(fifo)
+
+
+def test_sds_is_infinite_with_one_admissible_cluster_and_unplaceable_stays_unmatched():
+    assert sample_distinguishability(np.array([1.0, 5.0]), np.array([False, True])) == np.inf
+    dist = np.array([[0.1, 2.0], [2.0, 0.1], [1.0, 1.1]])
+    groups = np.array([0, 0, 0])  # one camera: the third sample has nowhere to go
+    labels = reassign_violators(dist, np.array([0, 1, -1]), groups, np.array([2]), max_size=3)
+    np.testing.assert_array_equal(labels, [0, 1, -1])
+
+
+def test_degenerate_inputs():
+    X, cams, ids = people_frame(n_people=1, n_cams=4, noise=0.1)
+    np.testing.assert_array_equal(MultiStepClustering(1).fit_predict(X, groups=cams), 0)
+    # One camera: max_size = 1 -> each sample alone (min_size 1) or an error (min_size 2).
+    X, cams, _ = people_frame(n_people=3, n_cams=1)
+    np.testing.assert_array_equal(np.sort(MultiStepClustering(3, min_size=1).fit_predict(
+        X, groups=cams)), [0, 1, 2])
+    with pytest.raises(ValueError, match="min_size=2, max_size=1"):
+        MultiStepClustering(3).fit(X, groups=cams)
+    with pytest.raises(ValueError, match="only 3 samples"):
+        MultiStepClustering(4, min_size=0).fit(X, groups=cams)
+    with pytest.raises(ValueError, match="only 0 samples"):
+        MultiStepClustering(1).fit(np.zeros((0, 8)), groups=np.zeros(0))
+    with pytest.raises(ValueError, match="do not fit"):
+        MultiStepClustering(1, max_size=2).fit(np.eye(3), groups=[0, 1, 2])
+    with pytest.raises(ValueError, match="groups.shape"):
+        MultiStepClustering(1).fit(np.eye(3), groups=[0, 1])
+
+
+def test_more_people_than_a_camera_sees_leaves_extra_unmatched():
+    # K smaller than one camera's count: the source constraint cannot place everyone.
+    X, cams, _ = people_frame(n_people=3, n_cams=2, noise=0.05)
+    labels = MultiStepClustering(2, min_size=2, max_size=3).fit_predict(X, groups=cams)
+    assert (labels == -1).sum() == 2
+    for c in (0, 1):
+        assert len(np.unique(cams[labels == c])) == (labels == c).sum()
+
+
+def test_deterministic_and_honours_random_state():
+    X, cams, _ = people_frame(noise=0.5, seed=4)
+    a = MultiStepClustering(6, random_state=7).fit(X, groups=cams)
+    b = MultiStepClustering(6, random_state=7).fit(X, groups=cams)
+    np.testing.assert_array_equal(a.labels_, b.labels_)
+    assert MultiStepClustering(6).get_params()["max_size"] is None  # __init__ only stores
+
+
+def test_pair_cost_can_override_ambiguous_appearance():
+    # Two people with identical appearance in two cameras: only the pair cost tells them apart.
+    X = np.array([[1.0, 0], [1.0, 0], [1.0, 0], [1.0, 0]])
+    groups = np.array([0, 0, 1, 1])
+    pair = np.full((4, 4), np.nan)
+    pair[0, 3] = pair[3, 0] = pair[1, 2] = pair[2, 1] = 0.0
+    pair[0, 2] = pair[2, 0] = pair[1, 3] = pair[3, 1] = 5.0
+    for seed in range(5):
+        labels = MultiStepClustering(2, pair_weight=1.0, random_state=seed).fit_predict(
+            X, groups=groups, pair_cost=pair)
+        assert labels[0] == labels[3] and labels[1] == labels[2] and labels[0] != labels[1]
