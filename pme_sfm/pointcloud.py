@@ -1,0 +1,145 @@
+"""One PLY of the scene points and the people's joints, and camera frustums as a mesh (Open3D, trimesh).
+
+Colours: scene points keep their own (RGB, e.g. from the COLMAP model); joints get one colour per
+person id from ``PERSON_PALETTE`` (``person_color``). Outlier removal and down-sampling apply to
+the scene points only: joints are few and each one matters.
+"""
+from __future__ import annotations
+
+import logging
+import os
+from pathlib import Path
+
+import numpy as np
+
+from pme_sfm.scene import Camera
+
+logger = logging.getLogger(__name__)
+
+# Distinct, saturated colours (RGB 0..255) for person ids; repeats after its length.
+PERSON_PALETTE = np.array([
+    (230, 25, 75), (60, 180, 75), (255, 225, 25), (0, 130, 200), (245, 130, 48), (145, 30, 180),
+    (70, 240, 240), (240, 50, 230), (210, 245, 60), (250, 190, 212), (0, 128, 128), (220, 190, 255),
+    (170, 110, 40), (128, 0, 0), (170, 255, 195), (128, 128, 0), (0, 0, 128), (255, 215, 180),
+], dtype=np.uint8)
+
+
+def person_color(person_id: int) -> np.ndarray:
+    """RGB uint8 [3] of a person id (negative ids: grey)."""
+    if person_id < 0:
+        return np.array([128, 128, 128], np.uint8)
+    return PERSON_PALETTE[int(person_id) % len(PERSON_PALETTE)]
+
+
+def _as_rgb_uint8(colors, n: int) -> np.ndarray:
+    if colors is None:
+        return np.full((n, 3), 160, np.uint8)
+    c = np.asarray(colors)
+    if c.shape != (n, 3):
+        raise ValueError(f"{c.shape=} but expected ({n}, 3) colours.")
+    if np.issubdtype(c.dtype, np.floating) and c.size and c.max() <= 1.0:
+        c = c * 255.0
+    return np.clip(np.round(c), 0, 255).astype(np.uint8)
+
+
+def clean_points(points: np.ndarray, colors: np.ndarray, voxel_size: float | None = None,
+                 outlier_std: float | None = 2.0, nb_neighbors: int = 20) -> tuple[np.ndarray, np.ndarray]:
+    """Statistical outlier removal (points whose mean distance to ``nb_neighbors`` neighbours is above
+    mean + outlier_std * std) then optional voxel down-sampling. Returns (points [K x 3], RGB uint8 [K x 3])."""
+    import open3d as o3d
+
+    pts = np.asarray(points, float).reshape(-1, 3)
+    cols = _as_rgb_uint8(colors, len(pts))
+    keep = np.isfinite(pts).all(axis=1)
+    pts, cols = pts[keep], cols[keep]
+    if not len(pts):
+        return pts, cols
+    pcd = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(pts))
+    pcd.colors = o3d.utility.Vector3dVector(cols / 255.0)
+    if outlier_std is not None and len(pts) > nb_neighbors:
+        pcd, _ = pcd.remove_statistical_outlier(nb_neighbors=nb_neighbors, std_ratio=float(outlier_std))
+    if voxel_size:
+        pcd = pcd.voxel_down_sample(float(voxel_size))
+    return (np.asarray(pcd.points), np.clip(np.round(np.asarray(pcd.colors) * 255), 0, 255).astype(np.uint8))
+
+
+def write_point_cloud(out_ply: str | Path, scene_points: np.ndarray, scene_colors=None,
+                      joints_by_person: dict[int, np.ndarray] | None = None,
+                      voxel_size: float | None = None, outlier_std: float | None = 2.0) -> Path:
+    """Write one binary PLY: cleaned scene points [N x 3] with their colours (RGB, uint8 or 0..1
+    floats) followed by the joints {person id: [M x 3]} (NaN rows dropped) in the person's colour.
+    Returns the path."""
+    import open3d as o3d
+
+    pts, cols = clean_points(np.asarray(scene_points, float).reshape(-1, 3),
+                             None if scene_colors is None else np.asarray(scene_colors).reshape(-1, 3),
+                             voxel_size, outlier_std)
+    n_scene = len(pts)
+    parts, colparts = [pts], [cols]
+    for pid, joints in sorted((joints_by_person or {}).items()):
+        j = np.asarray(joints, float).reshape(-1, 3)
+        j = j[np.isfinite(j).all(axis=1)]
+        parts.append(j)
+        colparts.append(np.tile(person_color(int(pid)), (len(j), 1)))
+    all_pts, all_cols = np.vstack(parts), np.vstack(colparts)
+    pcd = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(all_pts))
+    pcd.colors = o3d.utility.Vector3dVector(all_cols / 255.0)
+    out_ply = Path(out_ply)
+    out_ply.parent.mkdir(parents=True, exist_ok=True)
+    # open3d writes by file name: write a hidden sibling, then rename (the PLY appears complete)
+    tmp = out_ply.with_name(f".tmp-{os.getpid()}-{out_ply.name}")
+    try:
+        if not o3d.io.write_point_cloud(str(tmp), pcd, write_ascii=False):
+            raise OSError(f"{out_ply}: open3d could not write the point cloud")
+        os.replace(tmp, out_ply)
+    finally:
+        tmp.unlink(missing_ok=True)
+    logger.info("point cloud %s: %d scene points, %d joints", out_ply, n_scene, len(all_pts) - n_scene)
+    return out_ply
+
+
+def frustum_corners(camera: Camera, R: np.ndarray, t: np.ndarray, size_m: float) -> np.ndarray:
+    """World points [5 x 3]: camera centre, then the image corners (tl, tr, br, bl) at depth ``size_m``."""
+    R = np.asarray(R, float).reshape(3, 3)
+    t = np.asarray(t, float).reshape(3)
+    K = camera.K
+    w, h = camera.width, camera.height
+    px = np.array([[-0.5, -0.5], [w - 0.5, -0.5], [w - 0.5, h - 0.5], [-0.5, h - 0.5]])
+    rays = np.c_[(px[:, 0] - K[0, 2]) / K[0, 0], (px[:, 1] - K[1, 2]) / K[1, 1], np.ones(4)]
+    center = -R.T @ t
+    corners_cam = rays * size_m
+    return np.vstack([center, corners_cam @ R + center])   # R^T x + C, written row-wise
+
+
+def camera_frustums_mesh(cameras: dict[str, tuple[Camera, np.ndarray, np.ndarray]], size_m: float = 0.3,
+                         color=(40, 40, 40)):
+    """trimesh.Trimesh of one pyramid per camera {name: (Camera, R, t)} (world->camera), apex at the
+    centre, base = image rectangle at depth ``size_m``; the top edge's face is red so "up" is visible."""
+    import trimesh
+
+    verts, faces, fcols = [], [], []
+    for cam, R, t in cameras.values():
+        base = len(verts) * 5
+        verts.append(frustum_corners(cam, R, t, size_m))
+        # sides (0 = apex; 1 tl, 2 tr, 3 br, 4 bl) and the base, both windings so both sides render
+        tri = [(0, 1, 2), (0, 2, 3), (0, 3, 4), (0, 4, 1), (1, 3, 2), (1, 4, 3)]
+        tri += [(a, c, b) for a, b, c in tri]
+        faces += [(base + a, base + b, base + c) for a, b, c in tri]
+        side_colors = [(220, 40, 40)] + [color] * 5
+        fcols += [(*c, 255) for c in side_colors * 2]
+    if not verts:
+        return trimesh.Trimesh()
+    mesh = trimesh.Trimesh(vertices=np.vstack(verts), faces=np.array(faces), process=False)
+    mesh.visual.face_colors = np.array(fcols, np.uint8)
+    return mesh
+
+
+def write_frustums(out_ply: str | Path, cameras: dict[str, tuple[Camera, np.ndarray, np.ndarray]],
+                   size_m: float = 0.3) -> Path:
+    """Write ``camera_frustums_mesh`` as a PLY mesh. Returns the path."""
+    from pme_sfm.atomic import atomic_file
+
+    data = camera_frustums_mesh(cameras, size_m).export(file_type="ply")
+    with atomic_file(out_ply, "wb") as f:
+        f.write(data)
+    return Path(out_ply)

@@ -1,0 +1,91 @@
+"""Point cloud PLY, camera frustums and the preview picture."""
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from pme_sfm.scene import Camera
+from pme_sfm.synth.rig import look_at
+
+o3d = pytest.importorskip("open3d")
+cv2 = pytest.importorskip("cv2")
+
+
+def _cameras():
+    out = {}
+    for i, yaw in enumerate(np.radians([0, 90, 180])):
+        R, t = look_at(np.array([5 * np.cos(yaw), 5 * np.sin(yaw), 2.5]), np.array([0.0, 0.0, 0.8]))
+        out[f"cam{i}"] = (Camera(f"cam{i}", "PINHOLE", 640, 360, [450, 450, 319.5, 179.5]), R, t)
+    return out
+
+
+def _scene_points(rng, n=2000):
+    pts = np.c_[rng.uniform(-3, 3, (n, 2)), np.zeros(n)]
+    cols = np.tile([90, 140, 200], (n, 1)) + rng.integers(-20, 20, (n, 3))
+    return pts, cols
+
+
+def test_point_cloud_colours_counts_and_outliers(tmp_path):
+    from pme_sfm.pointcloud import person_color, write_point_cloud
+
+    rng = np.random.default_rng(0)
+    pts, cols = _scene_points(rng)
+    outliers = rng.uniform(40, 60, (10, 3))
+    joints = {0: rng.normal([0, 0, 1], 0.3, (17, 3)), 5: rng.normal([1, 1, 1], 0.3, (17, 3))}
+    joints[5][3] = np.nan   # missing joint: dropped
+    out = write_point_cloud(tmp_path / "cloud.ply", np.vstack([pts, outliers]),
+                            np.vstack([cols, np.full((10, 3), 255)]), joints)
+    pcd = o3d.io.read_point_cloud(str(out))
+    xyz, rgb = np.asarray(pcd.points), np.round(np.asarray(pcd.colors) * 255).astype(int)
+    n_scene = len(xyz) - 33
+    assert 0.9 * len(pts) <= n_scene <= len(pts)           # outliers gone, the floor kept
+    assert np.abs(xyz[:n_scene]).max() < 10
+    np.testing.assert_array_equal(rgb[n_scene:n_scene + 17], np.tile(person_color(0), (17, 1)))
+    np.testing.assert_array_equal(rgb[n_scene + 17:], np.tile(person_color(5), (16, 1)))
+    assert not np.array_equal(person_color(0), person_color(5))
+    np.testing.assert_allclose(xyz[n_scene:n_scene + 17], joints[0], atol=1e-6)
+    # scene colours kept
+    assert np.abs(rgb[:n_scene].mean(axis=0) - [90, 140, 200]).max() < 5
+
+    down = write_point_cloud(tmp_path / "down.ply", pts, cols, voxel_size=0.5, outlier_std=None)
+    n_down = len(o3d.io.read_point_cloud(str(down)).points)
+    assert n_down < len(pts) / 4 and n_down <= 12 * 12 + 30
+
+
+def test_camera_frustums_mesh(tmp_path):
+    import trimesh
+
+    from pme_sfm.pointcloud import camera_frustums_mesh, write_frustums
+
+    cams = _cameras()
+    mesh = camera_frustums_mesh(cams, size_m=0.4)
+    assert len(mesh.vertices) == 5 * len(cams)
+    for k, (cam, R, t) in enumerate(cams.values()):
+        apex = mesh.vertices[5 * k]
+        np.testing.assert_allclose(apex, -R.T @ t, atol=1e-9)
+        corners = mesh.vertices[5 * k + 1:5 * k + 5]
+        depth = (corners - apex) @ R[2]
+        np.testing.assert_allclose(depth, 0.4, atol=1e-9)   # base at the frustum depth, in front
+    loaded = trimesh.load(write_frustums(tmp_path / "cams.ply", cams, 0.4), process=False)
+    assert len(loaded.vertices) == 15 and len(loaded.faces) == len(mesh.faces)
+
+
+def test_preview_png(tmp_path):
+    from pme_sfm.pointcloud import person_color
+    from pme_sfm.preview import render_preview
+
+    rng = np.random.default_rng(1)
+    pts, cols = _scene_points(rng, 5000)
+    person = rng.normal([0, 0, 1], 0.25, (17, 3))
+    out = render_preview(tmp_path / "preview.png", pts, cols, _cameras(), {2: person}, size=(800, 450))
+    img = cv2.imread(str(out))
+    assert img.shape == (450, 800, 3)
+    # the floor points, white frustum lines and the person's colour are all in the picture
+    floor_like = np.all(np.abs(img.astype(int) - [200, 140, 90]) < 60, axis=2)  # BGR of the points
+    assert floor_like.mean() > 0.05
+    assert (img.min(axis=2) > 200).sum() > 50
+    pc = person_color(2)[::-1].astype(int)
+    assert np.all(np.abs(img.astype(int) - pc) < 20, axis=2).sum() > 30
+    # empty input still gives a picture (just the background)
+    empty = render_preview(tmp_path / "empty.png", np.zeros((0, 3)), None, {}, size=(320, 200))
+    assert cv2.imread(str(empty)).shape == (200, 320, 3)
