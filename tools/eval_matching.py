@@ -160,7 +160,8 @@ def evaluate_scene(scene_dir, seed):
 
         def samples_for(method):
             feats = detection_track_features(scene.poses, all_short, method)
-            ss = [s for s in mp.build_frame_samples(scene, feats, link) if len(s)]
+            ss = [s for s in mp.build_frame_samples(scene, feats, link, mp.default_conf["min_confident_joints"],
+                                                    mp.default_conf["min_joint_score"]) if len(s)]
             return ss, [frame_truth(s, gt) for s in ss]
 
         base, truths = samples_for("max_sign_voting")
@@ -182,11 +183,12 @@ def evaluate_scene(scene_dir, seed):
         cues = "both"
     else:
         cues = "geometry"
-    per_frame, whole, ms, report = stage_scores(scene, gt, {"num_people": k, "cues": cues,
-                                                            "random_state": seed})
-    label = "+".join(report["cues"])
-    rows.append((f"Stage `match` ({label}), per frame", per_frame, ms))
-    rows.append((f"Stage `match` ({label}), ids over all frames", whole, ms))
+    for stage_cues in (["appearance", cues] if cues == "both" else [cues]):
+        per_frame, whole, ms, report = stage_scores(scene, gt, {"num_people": k, "cues": stage_cues,
+                                                                "random_state": seed})
+        label = "+".join(report["cues"])
+        rows.append((f"Stage `match` ({label}), per frame", per_frame, ms))
+        rows.append((f"Stage `match` ({label}), ids over all frames", whole, ms))
     return rows, k, scene
 
 

@@ -48,6 +48,8 @@ default_conf = {
     "n_init": 4,                 # k-means restarts per frame
     "random_state": 0,           # seed of the k-means++ seeding
     "link_min_votes": 2,         # frames two tracklets must share a cluster in to be one person
+    "min_confident_joints": 5,   # a detection needs this many joints scoring >= min_joint_score to
+    "min_joint_score": 0.3,      #   be matched; fragments and ghosts stay unmatched (-1)
     "overwrite": False,          # replace existing outputs
 }
 
@@ -78,7 +80,17 @@ def image_diagonal_px(camera) -> float:
     return float(np.hypot(camera.width, camera.height))
 
 
-def estimate_num_people(scene: Scene, quantile: float = 0.5) -> tuple[int, dict]:
+def confident_detections(keypoints: np.ndarray, min_joints: int, min_score: float) -> np.ndarray:
+    """[P] True for detections with at least ``min_joints`` joints scoring >= ``min_score``.
+
+    Real people keep most joints above a moderate score; detector fragments and ghosts do not
+    (on Shelf's real OpenPose output 5 joints >= 0.3 keeps 99.6% of the GT person views).
+    """
+    return (np.asarray(keypoints)[..., 2] >= min_score).sum(-1) >= min_joints
+
+
+def estimate_num_people(scene: Scene, quantile: float = 0.5, min_joints: int = 0,
+                        min_score: float = 0.0) -> tuple[int, dict]:
     """K from the data: a quantile (default the median) over frames of the largest per-camera count.
 
     The largest count of one camera is a lower bound of the people present; the median over
@@ -89,7 +101,8 @@ def estimate_num_people(scene: Scene, quantile: float = 0.5) -> tuple[int, dict]
     """
     per_frame = []
     for f in scene.frames:
-        counts = [len(frames[f]) for frames in scene.poses.values() if f in frames]
+        counts = [int(confident_detections(frames[f].keypoints, min_joints, min_score).sum())
+                  for frames in scene.poses.values() if f in frames]
         per_frame.append(max(counts, default=0))
     per_frame = np.array(per_frame, dtype=int)
     if not len(per_frame) or per_frame.max() == 0:
@@ -154,8 +167,10 @@ def build_tracks(scene: Scene, max_length: int | None) -> dict[str, list]:
 
 
 def build_frame_samples(scene: Scene, features: dict | None,
-                        link_tracks: dict[str, list] | None = None) -> list[FrameSamples]:
-    """One FrameSamples per frame (cameras in scene order, people in file order)."""
+                        link_tracks: dict[str, list] | None = None, min_joints: int = 0,
+                        min_score: float = 0.0) -> list[FrameSamples]:
+    """One FrameSamples per frame (cameras in scene order, people in file order), holding the
+    detections with ``min_joints`` joints scoring >= ``min_score`` (the others stay -1)."""
     tracklet_of: dict[tuple[str, int, int], int] = {}
     for n, tr in enumerate(t for tracks in (link_tracks or {}).values() for t in tracks):
         for f, d in zip(tr.frames, tr.detections):
@@ -168,10 +183,11 @@ def build_frame_samples(scene: Scene, features: dict | None,
             pf = scene.poses.get(cam, {}).get(f)
             if pf is None or not len(pf):
                 continue
-            keys += [(cam, d) for d in range(len(pf))]
-            groups += [cam_index[cam]] * len(pf)
+            keep = np.flatnonzero(confident_detections(pf.keypoints, min_joints, min_score))
+            keys += [(cam, int(d)) for d in keep]
+            groups += [cam_index[cam]] * len(keep)
             if features is not None:
-                feats.append(features[(cam, f)])
+                feats.append(features[(cam, f)][keep])
         X = np.concatenate(feats) if features is not None and feats else None
         trk = np.array([tracklet_of.get((c, f, d), -1) for c, d in keys], dtype=int)
         out.append(FrameSamples(f, keys, np.array(groups, dtype=int), X, trk))
@@ -185,10 +201,11 @@ def epipolar_pair_cost(scene: Scene, samples: FrameSamples, geometries: dict, co
 
     n = len(samples)
     cost = np.full((n, n), np.nan)
-    cams = [c for c, _ in samples.keys]
-    idx: dict[str, np.ndarray] = {}
-    for i, c in enumerate(cams):
+    idx: dict[str, list] = {}
+    det: dict[str, list] = {}  # person entry of each sample: filtered detections are not samples
+    for i, (c, d) in enumerate(samples.keys):
         idx.setdefault(c, []).append(i)
+        det.setdefault(c, []).append(d)
     names = list(idx)
     for ai, a in enumerate(names):
         for b in names[ai + 1:]:
@@ -198,8 +215,8 @@ def epipolar_pair_cost(scene: Scene, samples: FrameSamples, geometries: dict, co
             if geo is None:
                 continue
             ia, ib = np.array(idx[a]), np.array(idx[b])
-            kps_a = scene.poses[a][samples.frame].keypoints
-            kps_b = scene.poses[b][samples.frame].keypoints
+            kps_a = scene.poses[a][samples.frame].keypoints[det[a]]
+            kps_b = scene.poses[b][samples.frame].keypoints[det[b]]
             d = (epipolar_cost(scene.cameras[b], kps_b, scene.cameras[a], kps_a, geo).T if flip
                  else epipolar_cost(scene.cameras[a], kps_a, scene.cameras[b], kps_b, geo))
             scale = conf["epipolar_scale_frac"] * 0.5 * (image_diagonal_px(scene.cameras[a])
@@ -283,7 +300,9 @@ def match_scene(scene: Scene, conf: dict, progress: bool = True) -> tuple[dict, 
     if conf["num_people"] is not None:
         k, k_report = int(conf["num_people"]), {"method": "given (num_people)"}
     else:
-        k, k_report = estimate_num_people(scene, float(conf["num_people_quantile"]))
+        k, k_report = estimate_num_people(scene, float(conf["num_people_quantile"]),
+                                          int(conf["min_confident_joints"]),
+                                          float(conf["min_joint_score"]))
     report["num_people"] = k
     report["num_people_source"] = k_report
     logger.info("matching with %s; K = %d (%s)", "+".join(cues), k, k_report["method"])
@@ -312,7 +331,9 @@ def match_scene(scene: Scene, conf: dict, progress: bool = True) -> tuple[dict, 
     else:
         features = detection_track_features(
             scene.poses, [t for ts in short_tracks.values() for t in ts], method if tracking else "none")
-        samples = [s for s in build_frame_samples(scene, features, link_tracks) if len(s)]
+        samples = [s for s in build_frame_samples(scene, features, link_tracks,
+                                                  int(conf["min_confident_joints"]),
+                                                  float(conf["min_joint_score"])) if len(s)]
         t0 = time.perf_counter()
         per_frame_ms = []
         labels = {}
