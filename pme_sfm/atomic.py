@@ -43,6 +43,36 @@ def atomic_dir(path: str | Path, overwrite: bool = True) -> Iterator[Path]:
 
 
 @contextlib.contextmanager
+def staged_outputs(out_dir: str | Path, overwrite: bool = True,
+                   last: tuple[str, ...] = ("report.json",)) -> Iterator[Path]:
+    """Yield a temporary folder; when the block succeeds, move each of its entries into
+    ``out_dir`` (replacing entries of the same name), the ``last`` names at the end.
+
+    Unlike ``atomic_dir`` the other files of ``out_dir`` stay: stages of one run share OUT/
+    (matching writes identities.jsonl, reconstruction sparse/ and skeletons.jsonl). Each entry
+    appears complete, and the marker written last (report.json) appears only when all did.
+    """
+    out_dir = Path(out_dir)
+    with atomic_dir(out_dir.parent / f".stage-{out_dir.name}-{os.getpid()}") as tmp:
+        yield tmp
+        out_dir.mkdir(parents=True, exist_ok=True)
+        entries = sorted(tmp.iterdir(), key=lambda p: (p.name in last, p.name))
+        clashes = [p.name for p in entries if (out_dir / p.name).exists()]
+        if clashes and not overwrite:
+            raise FileExistsError(f"{out_dir} already holds {clashes} (use --overwrite to replace)")
+        for entry in entries:
+            target = out_dir / entry.name
+            if target.is_dir() and not target.is_symlink():
+                old = target.with_name(f".old-{target.name}-{os.getpid()}")
+                os.replace(target, old)
+                os.replace(entry, target)
+                shutil.rmtree(old, ignore_errors=True)
+            else:
+                os.replace(entry, target)
+    shutil.rmtree(out_dir.parent / f".stage-{out_dir.name}-{os.getpid()}", ignore_errors=True)
+
+
+@contextlib.contextmanager
 def atomic_file(path: str | Path, mode: str = "w") -> Iterator:
     """Yield an open file whose content replaces ``path`` only once fully written."""
     path = Path(path)

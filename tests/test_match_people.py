@@ -119,3 +119,16 @@ def test_cli_runs_and_skips_existing(scene, tmp_path, caplog):
     assert cli.main(argv + ["--overwrite", "--track-length", "5"]) == 0
     assert json.loads((out / "matching.json").read_text())["tracking"]["enabled"] is False
     assert cli.main(["match", str(tmp_path / "nowhere"), "-o", str(out), "--overwrite"]) == 2
+
+
+def test_short_lived_ids_are_dropped_and_renumbered():
+    import numpy as np
+
+    from pme_sfm.matching.match_people import drop_short_lived_ids
+
+    ids = {("a", f): np.array([7, 9 if f == 2 else -1]) for f in range(5)}
+    ids[("b", 3)] = np.array([4, 7])
+    out, dropped = drop_short_lived_ids(ids, 3)
+    assert dropped == 2  # id 9 (one frame) and id 4 (one frame)
+    assert all(v[0] == 0 for k, v in out.items() if k[0] == "a")
+    assert out[("a", 2)][1] == -1 and list(out[("b", 3)]) == [-1, 0]

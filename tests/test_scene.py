@@ -180,3 +180,25 @@ def test_outputs_get_the_usual_permissions(tmp_path):
         os.umask(mask)
     assert stat.S_IMODE((tmp_path / "out").stat().st_mode) == 0o755
     assert stat.S_IMODE((tmp_path / "out" / "a.json").stat().st_mode) == 0o644
+
+
+def test_staged_outputs_keep_other_stages_files(tmp_path):
+    from pme_sfm.atomic import staged_outputs, write_json
+
+    out = tmp_path / "out"
+    out.mkdir()
+    (out / "identities.jsonl").write_text("{}\n")
+    with staged_outputs(out) as tmp:
+        (tmp / "sparse").mkdir()
+        write_json(tmp / "report.json", {"ok": True})
+    assert (out / "identities.jsonl").is_file() and (out / "sparse").is_dir()
+    assert (out / "report.json").is_file()
+    with pytest.raises(RuntimeError):
+        with staged_outputs(out) as tmp:
+            write_json(tmp / "skeletons.jsonl", {})
+            raise RuntimeError("interrupted")
+    assert not (out / "skeletons.jsonl").exists(), "a failed stage publishes nothing"
+    with pytest.raises(FileExistsError, match="report.json"):
+        with staged_outputs(out, overwrite=False) as tmp:
+            write_json(tmp / "report.json", {})
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["out"], "no temporary folders left"

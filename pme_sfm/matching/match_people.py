@@ -50,6 +50,7 @@ default_conf = {
     "link_min_votes": 2,         # frames two tracklets must share a cluster in to be one person
     "min_confident_joints": 5,   # a detection needs this many joints scoring >= min_joint_score to
     "min_joint_score": 0.3,      #   be matched; fragments and ghosts stay unmatched (-1)
+    "min_identity_frames": 3,    # ids seen in fewer frames (a chance cluster) become -1
     "overwrite": False,          # replace existing outputs
 }
 
@@ -373,6 +374,8 @@ def match_scene(scene: Scene, conf: dict, progress: bool = True) -> tuple[dict, 
             report["num_pair_geometries"] = len(geometries)
             timing["geometry_s"] = time.perf_counter() - t0
 
+    ids, report["short_lived_ids_dropped"] = drop_short_lived_ids(
+        ids, min(int(conf["min_identity_frames"]), len(scene.frames)))
     # Every (camera, frame) of the scene gets a line, also frames with nobody.
     for cam, frames in scene.poses.items():
         for f, pf in frames.items():
@@ -385,6 +388,20 @@ def match_scene(scene: Scene, conf: dict, progress: bool = True) -> tuple[dict, 
                         "unmatched": int((all_ids < 0).sum()),
                         "identities": int(len(np.unique(all_ids[all_ids >= 0])))}
     return ids, report
+
+
+def drop_short_lived_ids(ids: dict[tuple[str, int], np.ndarray], min_frames: int
+                         ) -> tuple[dict[tuple[str, int], np.ndarray], int]:
+    """Unmatch ids seen in fewer than ``min_frames`` frames and number the rest 0, 1, ...
+    by first appearance. Returns (ids, number of ids dropped)."""
+    frames_of: dict[int, set] = {}
+    for (_, f), v in ids.items():
+        for i in v[v >= 0]:
+            frames_of.setdefault(int(i), set()).add(f)
+    kept = sorted((min(fs), i) for i, fs in frames_of.items() if len(fs) >= min_frames)
+    new_id = {i: n for n, (_, i) in enumerate(kept)}
+    out = {key: np.array([new_id.get(int(i), -1) for i in v], dtype=int) for key, v in ids.items()}
+    return out, len(frames_of) - len(kept)
 
 
 def _to_ids(samples: list[FrameSamples], gids: dict[int, np.ndarray], scene: Scene) -> dict:

@@ -121,7 +121,17 @@ def bundle_adjust(rec, constant_poses: bool = False, max_num_iterations: int = 1
     opts.print_summary = False
     if rec.num_points3D() == 0:
         return
-    pycolmap.bundle_adjustment(rec, opts)
+    # The low-level adjuster, not pycolmap.bundle_adjustment(): that one resets COLMAP's log
+    # level to INFO (seen with 4.2.1) and floods the terminal.
+    cfg = pycolmap.BundleAdjustmentConfig()
+    for image_id, image in rec.images.items():
+        if image.has_pose:
+            cfg.add_image(image_id)
+    for camera_id in rec.cameras:
+        cfg.set_constant_cam_intrinsics(camera_id)
+    if not constant_poses:
+        cfg.fix_gauge(pycolmap.BundleAdjustmentGauge.TWO_CAMS_FROM_WORLD)
+    pycolmap.create_default_bundle_adjuster(opts, cfg, rec).solve()
 
 
 def filter_points(rec, max_reproj_error_px: float, min_track_length: int) -> dict:

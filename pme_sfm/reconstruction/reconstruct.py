@@ -30,7 +30,7 @@ from pathlib import Path
 import numpy as np
 
 from pme_sfm import skeleton
-from pme_sfm.atomic import atomic_dir, write_json
+from pme_sfm.atomic import staged_outputs, write_json
 from pme_sfm.errors import InputError
 from pme_sfm.reconstruction import export, mapping, scale
 from pme_sfm.reconstruction.correspondences import (Observations, all_matches, build_observations,
@@ -55,7 +55,9 @@ default_conf = {
     "min_tri_angle_deg": 2.0,         # skeleton DLT: widest ray pair must open this much
     "skeleton_min_score": 0.1,        # skeleton DLT uses joints down to this score (the SfM keeps min_score)
     "max_gap_frames": 10,             # skeletons: joints missing for <= this many frames are interpolated
-    "lower_leg_m": 0.5,               # metric scale: the median knee-ankle length
+    "lower_leg_m": 0.43,              # metric scale: median knee-ankle length; 0.246 x 1.75 m stature
+                                      # (Drillis & Contini). The paper assumes 0.5 m, which over-scales
+                                      # real people: the Shelf GT lower legs have a median of 0.39 m
     "camera_distance": None,          # [cam_a, cam_b, metres]: metric scale from a known distance instead
     "world_frame": "camera",          # "camera" (origin camera's frame) or "floor" (z up, floor at z = 0)
     "origin_camera": None,            # camera at the world origin; None = first registered in scene order
@@ -383,7 +385,8 @@ def write_outputs(res: Reconstruction, cameras, out: Path, text: bool = False) -
 
 
 def main(scene_dir, identities_path, out_dir, config: dict | None = None) -> Path:
-    """Reconstruct cameras and people; write ``out_dir`` atomically. Returns ``out_dir``."""
+    """Reconstruct cameras and people into ``out_dir`` (each output appears complete, report.json
+    last; other files there, e.g. the matching stage's, stay). Returns ``out_dir``."""
     conf = merge_conf(config)
     scene = load_scene(scene_dir)
     identities = read_identities(identities_path)
@@ -393,7 +396,7 @@ def main(scene_dir, identities_path, out_dir, config: dict | None = None) -> Pat
         raise InputError(f"{identities_path}: camera(s) {unknown} are not in the scene {scene_dir}")
     out_dir = Path(out_dir)
     t0 = time.perf_counter()
-    with atomic_dir(out_dir, overwrite=conf["overwrite"]) as tmp:
+    with staged_outputs(out_dir, overwrite=conf["overwrite"]) as tmp:
         res = run_reconstruction(scene, identities, tmp, conf)
         shutil.rmtree(tmp / ".work", ignore_errors=True)
         write_outputs(res, scene.cameras, tmp, text=conf["text"])

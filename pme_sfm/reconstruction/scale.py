@@ -68,7 +68,7 @@ def lower_leg_lengths(skeletons: dict[int, dict[int, np.ndarray]]) -> np.ndarray
     return lengths[np.isfinite(lengths)]
 
 
-def scale_from_lower_legs(skeletons, lower_leg_m: float = 0.5, min_count: int = 10) -> tuple[float, dict]:
+def scale_from_lower_legs(skeletons, lower_leg_m: float = 0.43, min_count: int = 10) -> tuple[float, dict]:
     """Factor that makes the median lower leg ``lower_leg_m`` long."""
     lengths = lower_leg_lengths(skeletons)
     if len(lengths) < min_count:

@@ -1,0 +1,651 @@
+"""Cross-view person matching from pose and time alone (no appearance).
+
+For users with keypoints only (e.g. Shelf: OpenPose detections, no images). Three steps:
+
+1. ``estimate_pair_geometries``: per camera pair, one essential matrix found by RANSAC over
+   *tracklet pairs*. A hypothesis is a pair of long single-view tracks (camera a, camera b)
+   overlapping in time; its joints over the common frames give an essential matrix
+   (``cv2.findEssentialMat`` on normalised points, known intrinsics). The hypothesis scores
+   the common frames of all the other tracklet pairs whose joints agree with it (symmetric
+   epipolar distance in pixels) over most of their common frames; the best one is refined on
+   the correspondences of all its agreeing pairs. With labels from an appearance matching,
+   the labelled correspondences are used instead of hypotheses.
+2. Per frame, the cross-view cost of two detections is the mean symmetric epipolar distance
+   of the joints both see, smoothed over a short window along their tracklets (median), and
+   detections are grouped across cameras by average-linkage agglomeration under the source
+   constraint (one detection per camera per person) with every cross-camera link of a group
+   below a threshold (cycle consistency). Groups need >= 2 cameras; singletons stay -1.
+3. The per-frame groups vote for links between tracklets; tracklets are clustered into
+   people (tracklets of one camera that overlap in time never join); each frame's groups then
+   take the person id of their tracklets by Hungarian assignment on those votes, so a person
+   keeps one id across the sequence.
+
+Pure: no I/O. Deterministic.
+"""
+from __future__ import annotations
+
+import itertools
+import logging
+from dataclasses import dataclass, field
+
+import numpy as np
+from scipy.optimize import linear_sum_assignment
+
+from pme_sfm import skeleton
+from pme_sfm.matching.tracking import Track, track_camera
+from pme_sfm.scene import Camera, PoseFrame
+
+logger = logging.getLogger(__name__)
+
+default_conf = {
+    "min_joint_score": 0.2,        # joints with a lower detector score are ignored
+    "use_face_joints": False,      # face joints (nose, eyes, ears) are small and badly localised
+    "ransac_threshold_px": 4.0,    # findEssentialMat inlier threshold (px, divided by the focal)
+    "ransac_iterations": 100,      # RANSAC iterations per hypothesis (the refit uses 1000)
+    "agree_threshold_px": 15.0,    # a frame of a tracklet pair agrees with E when its mean
+                                   # symmetric epipolar distance (px) is below this ...
+    "agree_min_fraction": 0.7,     # ... and the pair agrees when this fraction of its common frames do
+    "min_common_frames": 10,       # tracklet pairs sharing fewer frames neither hypothesise nor vote
+    "max_hypotheses": 50,          # single tracklet-pair hypotheses per camera pair (longest first)
+    "max_pair_hypotheses": 12,     # ... plus unions of two of the this many longest tracklet pairs
+    "max_fit_points": 400,         # E is fitted on at most this many correspondences, evenly
+                                   # spread over the frames (RANSAC time grows with the points)
+    "min_agreeing_pairs": 2,       # a camera pair needs this many agreeing tracklet pairs (else no E)
+    "refine_iterations": 2,        # re-select agreeing pairs and refit E this many times
+    "min_common_joints": 3,        # detections sharing fewer joints get no cross-view cost
+    "match_threshold_px": 40.0,    # a group's mean cross-view cost must be below this (px) ...
+    "link_threshold_px": 80.0,     # ... and every single cross-camera link of it below this (px)
+    "temporal_window": 5,          # cost = median over +- this many frames along both tracklets
+    "min_link_votes": 3,           # tracklets join one person when grouped together in >= this many frames
+    "tracking": {"max_length": None, "max_gap_frames": 2},  # passed to track_camera
+}
+
+
+@dataclass
+class PairGeometry:
+    """The relative geometry of one camera pair, from correspondences in normalised coordinates.
+
+    E: [3 x 3] essential matrix, x_b^T E x_a = 0 (x normalised homogeneous).
+    R, t: cam_b_from_cam_a (x_b = R x_a + t), |t| = 1 (the scale is unknown).
+    num_inliers: joint correspondences within the RANSAC threshold of E.
+    inlier_ratio: num_inliers / the correspondences E was refined on.
+    num_inlier_pairs: tracklet pairs (or labelled person pairs) that agree with E.
+    """
+
+    E: np.ndarray
+    R: np.ndarray
+    t: np.ndarray
+    num_inliers: int
+    inlier_ratio: float
+    num_inlier_pairs: int = 0
+
+
+@dataclass
+class GeometricMatching:
+    """What ``match_by_geometry`` returns.
+
+    ids: {(camera, frame): [P] person id per pose entry in file order, -1 = unmatched}.
+    geometries: {(cam_a, cam_b): PairGeometry} for the camera pairs with a geometry.
+    tracks: {camera: [Track]} the tracklets used.
+    info: diagnostics (counts of groups, people, camera pairs without geometry, ...).
+    """
+
+    ids: dict[tuple[str, int], np.ndarray]
+    geometries: dict[tuple[str, str], PairGeometry]
+    tracks: dict[str, list[Track]]
+    info: dict = field(default_factory=dict)
+
+
+def _config(config: dict | None) -> dict:
+    conf = {**default_conf, "tracking": dict(default_conf["tracking"])}
+    for key, value in (config or {}).items():
+        if key not in default_conf:
+            raise ValueError(f"unknown geometric matching option {key!r}; known: {sorted(default_conf)}")
+        conf[key] = {**conf["tracking"], **value} if key == "tracking" else value
+    return conf
+
+
+def _check_poses(cameras: dict[str, Camera], poses: dict) -> dict:
+    """The poses in camera order; a camera without intrinsics is an error."""
+    unknown = sorted(set(poses) - set(cameras))
+    if unknown:
+        raise ValueError(f"poses of camera(s) {unknown} but no intrinsics for them "
+                         f"(cameras: {sorted(cameras)}).")
+    return {cam: poses[cam] for cam in cameras if cam in poses}
+
+
+def _joint_mask(conf: dict) -> np.ndarray:
+    mask = np.zeros(skeleton.NUM_JOINTS, bool)
+    mask[list(range(skeleton.NUM_JOINTS) if conf["use_face_joints"] else skeleton.BODY_JOINTS)] = True
+    return mask
+
+
+def _focal(camera: Camera) -> float:
+    K = camera.K
+    return float((K[0, 0] + K[1, 1]) / 2)
+
+
+def _normalise(camera: Camera, kps: np.ndarray, min_score: float, joints: np.ndarray):
+    """Keypoints [P x 17 x 3] -> normalised xy [P x 17 x 2] and usable-joint mask [P x 17]."""
+    kps = np.asarray(kps, float)
+    if kps.size == 0:
+        kps = kps.reshape(0, skeleton.NUM_JOINTS, 3)
+    if kps.ndim != 3 or kps.shape[1:] != (skeleton.NUM_JOINTS, 3):
+        raise ValueError(f"{kps.shape=} but expected (P, {skeleton.NUM_JOINTS}, 3) COCO-17 keypoints.")
+    xy = camera.undistort_to_normalized(kps[..., :2].reshape(-1, 2)).reshape(len(kps), skeleton.NUM_JOINTS, 2)
+    seen = (kps[..., 2] > min_score) & joints[None]
+    return xy, seen
+
+
+def _symmetric_epipolar_px(E: np.ndarray, xa: np.ndarray, xb: np.ndarray, fa: float,
+                           fb: float) -> np.ndarray:
+    """Symmetric epipolar distance (px) of normalised correspondences xa, xb [... x 2]."""
+    ha = np.concatenate([xa, np.ones(xa.shape[:-1] + (1,))], -1)
+    hb = np.concatenate([xb, np.ones(xb.shape[:-1] + (1,))], -1)
+    line_b = ha @ E.T   # E x_a: the line in b
+    line_a = hb @ E     # E^T x_b: the line in a
+    num = np.abs((hb * line_b).sum(-1))
+    d_b = num / np.maximum(np.linalg.norm(line_b[..., :2], axis=-1), 1e-12) * fb
+    d_a = num / np.maximum(np.linalg.norm(line_a[..., :2], axis=-1), 1e-12) * fa
+    return (d_a + d_b) / 2
+
+
+def _cost_normalised(xa, sa, xb, sb, E, fa, fb, min_common_joints: int = 1) -> np.ndarray:
+    """[Pa x Pb] mean symmetric epipolar distance (px) over shared joints; inf without enough."""
+    out = np.full((len(xa), len(xb)), np.inf)
+    if not len(xa) or not len(xb):
+        return out
+    d = _symmetric_epipolar_px(E, xa[:, None], xb[None], fa, fb)  # [Pa x Pb x J]
+    both = sa[:, None] & sb[None]
+    n = both.sum(-1)
+    mean = np.where(both, d, 0.0).sum(-1) / np.maximum(n, 1)
+    ok = n >= max(min_common_joints, 1)
+    out[ok] = mean[ok]
+    return out
+
+
+def epipolar_cost(camera_a: Camera, kps_a: np.ndarray, camera_b: Camera, kps_b: np.ndarray,
+                  geometry: PairGeometry, min_score: float = default_conf["min_joint_score"],
+                  min_common_joints: int = 1, use_face_joints: bool = False) -> np.ndarray:
+    """Cross-view cost of the people of two cameras at one instant.
+
+    kps_a: [Pa x 17 x 3], kps_b: [Pb x 17 x 3] COCO-17 (x, y, score) in OpenCV pixels.
+    geometry: the pair's geometry with E mapping camera a to camera b.
+    Returns [Pa x Pb]: the mean symmetric epipolar distance in pixels over the joints both
+    see with score > min_score (body joints unless ``use_face_joints``); inf where they share
+    fewer than ``min_common_joints``.
+    """
+    joints = _joint_mask({"use_face_joints": use_face_joints})
+    xa, sa = _normalise(camera_a, kps_a, min_score, joints)
+    xb, sb = _normalise(camera_b, kps_b, min_score, joints)
+    return _cost_normalised(xa, sa, xb, sb, geometry.E, _focal(camera_a), _focal(camera_b),
+                            min_common_joints)
+
+
+# ----------------------------------------------------------------------------- pair geometry
+
+class _Normalised:
+    """Normalised keypoints of every detection, computed once: [(cam, frame)] -> (xy, seen)."""
+
+    def __init__(self, cameras, poses, conf):
+        joints = _joint_mask(conf)
+        self.data = {}
+        for cam, frames in poses.items():
+            if cam not in cameras:
+                continue
+            for f, pf in frames.items():
+                self.data[(cam, f)] = _normalise(cameras[cam], pf.keypoints, conf["min_joint_score"],
+                                                 joints)
+
+    def __getitem__(self, key):
+        return self.data[key]
+
+
+def _track_maps(tracks: dict[str, list[Track]]):
+    """{(cam, frame, det): track index in its camera} and per track {frame: det}."""
+    owner, per_track = {}, {}
+    for cam, tlist in tracks.items():
+        for k, t in enumerate(tlist):
+            per_track[(cam, k)] = dict(zip(t.frames, t.detections))
+            for f, d in zip(t.frames, t.detections):
+                owner[(cam, f, d)] = k
+    return owner, per_track
+
+
+@dataclass
+class _PairCorrespondences:
+    """All joint correspondences of all tracklet pairs of one camera pair, stacked."""
+
+    xa: np.ndarray          # [N x 2] normalised
+    xb: np.ndarray          # [N x 2]
+    group: np.ndarray       # [N] index of the (tracklet pair, frame) the correspondence belongs to
+    group_pair: np.ndarray  # [G] tracklet-pair index of each group
+    pair_groups: np.ndarray  # [T] number of groups (common frames) per tracklet pair
+    pair_slices: list        # per tracklet pair: slice into xa / xb
+    pairs: list              # per tracklet pair: (track a, track b)
+
+
+def _collect(cam_a, cam_b, tracks, norm, conf, detection_pairs=None) -> _PairCorrespondences | None:
+    """Correspondences of (tracklet a, tracklet b) pairs with enough common frames.
+
+    ``detection_pairs``: instead of tracklet pairs, a list of "pairs" each being a list of
+    (frame, det_a, det_b) (labelled correspondences).
+    """
+    if detection_pairs is None:
+        _, per_track = _track_maps({cam_a: tracks[cam_a], cam_b: tracks[cam_b]})
+        detection_pairs, pair_ids = [], []
+        for i, j in itertools.product(range(len(tracks[cam_a])), range(len(tracks[cam_b]))):
+            ma, mb = per_track[(cam_a, i)], per_track[(cam_b, j)]
+            common = sorted(set(ma) & set(mb))
+            if len(common) >= conf["min_common_frames"]:
+                detection_pairs.append([(f, ma[f], mb[f]) for f in common])
+                pair_ids.append((i, j))
+    else:
+        pair_ids = list(range(len(detection_pairs)))
+    xa, xb, group, group_pair, pair_groups, slices, pairs = [], [], [], [], [], [], []
+    n = g = 0
+    for pid, triples in zip(pair_ids, detection_pairs):
+        start, n_groups = n, 0
+        for f, da, db in triples:
+            (pa, sa), (pb, sb) = norm[(cam_a, f)], norm[(cam_b, f)]
+            both = sa[da] & sb[db]
+            k = int(both.sum())
+            if k < conf["min_common_joints"]:
+                continue
+            xa.append(pa[da][both]); xb.append(pb[db][both])
+            group.append(np.full(k, g)); group_pair.append(len(pairs))
+            g += 1; n += k; n_groups += 1
+        if n_groups:
+            slices.append(slice(start, n)); pairs.append(pid); pair_groups.append(n_groups)
+    if not pairs:
+        return None
+    return _PairCorrespondences(np.concatenate(xa), np.concatenate(xb), np.concatenate(group),
+                                np.array(group_pair), np.array(pair_groups), slices, pairs)
+
+
+def _spread(sel: np.ndarray, max_points: int) -> np.ndarray:
+    """At most ``max_points`` of the indices ``sel``, evenly spaced (deterministic)."""
+    if len(sel) <= max_points:
+        return sel
+    return sel[np.linspace(0, len(sel) - 1, max_points).round().astype(int)]
+
+
+def _find_essential(xa: np.ndarray, xb: np.ndarray, threshold_px: float, focal: float,
+                    max_iters: int = 1000):
+    """E and inlier mask from normalised correspondences; (None, None) when degenerate or too few."""
+    import cv2
+
+    if len(xa) < 8:
+        return None, None
+    E, mask = cv2.findEssentialMat(xa, xb, focal=1.0, pp=(0.0, 0.0), method=cv2.RANSAC,
+                                   prob=0.999, threshold=threshold_px / focal, maxIters=max_iters)
+    if E is None or E.shape[0] < 3:
+        return None, None
+    return E[:3], mask.ravel().astype(bool)
+
+
+def _skew(t: np.ndarray) -> np.ndarray:
+    return np.array([[0, -t[2], t[1]], [t[2], 0, -t[0]], [-t[1], t[0], 0]])
+
+
+def _refine_pose(xa, xb, R, t, fa, fb, scale_px):
+    """Robust least squares of the symmetric epipolar distance (px) over R, t (|t| = 1)."""
+    from scipy.optimize import least_squares
+    from scipy.spatial.transform import Rotation
+
+    def residuals(x):
+        E = _skew(x[3:] / np.linalg.norm(x[3:])) @ Rotation.from_rotvec(x[:3]).as_matrix()
+        return _symmetric_epipolar_px(E, xa, xb, fa, fb)
+
+    x0 = np.concatenate([Rotation.from_matrix(R).as_rotvec(), t / np.linalg.norm(t)])
+    sol = least_squares(residuals, x0, loss="soft_l1", f_scale=scale_px, max_nfev=100)
+    # the refinement must not make things worse (it can only fail on degenerate input)
+    if np.sum(np.minimum(sol.fun, 3 * scale_px)) > np.sum(np.minimum(residuals(x0), 3 * scale_px)):
+        return R, t / np.linalg.norm(t)
+    return Rotation.from_rotvec(sol.x[:3]).as_matrix(), sol.x[3:] / np.linalg.norm(sol.x[3:])
+
+
+def _agreement(E, corr: _PairCorrespondences, fa, fb, conf):
+    """Per tracklet pair: the fraction of its common frames that agree with E [T];
+    per (pair, frame) group: whether it agrees [G]."""
+    d = _symmetric_epipolar_px(E, corr.xa, corr.xb, fa, fb)
+    n_groups = len(corr.group_pair)
+    frame_mean = (np.bincount(corr.group, weights=d, minlength=n_groups)
+                  / np.maximum(np.bincount(corr.group, minlength=n_groups), 1))
+    good = frame_mean < conf["agree_threshold_px"]
+    fraction = np.bincount(corr.group_pair, weights=good.astype(float),
+                           minlength=len(corr.pairs)) / corr.pair_groups
+    return fraction, good
+
+
+def _fit_pair(cam_a: Camera, cam_b: Camera, corr: _PairCorrespondences, conf,
+              hypotheses: list[np.ndarray]) -> PairGeometry | None:
+    """RANSAC over hypotheses (each: indices of the correspondences E is fitted on)."""
+    import cv2
+
+    fa, fb = _focal(cam_a), _focal(cam_b)
+    focal = (fa + fb) / 2
+    best, best_score = None, -1.0
+    for sel in hypotheses:
+        sel = _spread(sel, conf["max_fit_points"])
+        E, _ = _find_essential(corr.xa[sel], corr.xb[sel], conf["ransac_threshold_px"], focal,
+                               conf["ransac_iterations"])
+        if E is None:
+            continue
+        agree = _agreement(E, corr, fa, fb, conf)[0] >= conf["agree_min_fraction"]
+        # score = common frames of agreeing pairs: long consistent overlaps count most
+        score = float(corr.pair_groups[agree].sum())
+        if score > best_score:
+            best, best_score = E, score
+    if best is None:
+        return None
+    E, sel = best, None
+    for _ in range(max(conf["refine_iterations"], 1)):
+        fraction, good = _agreement(E, corr, fa, fb, conf)
+        agree = fraction >= conf["agree_min_fraction"]
+        if agree.sum() < conf["min_agreeing_pairs"]:
+            return None
+        # refit on the agreeing frames of the agreeing pairs only
+        sel_new = np.flatnonzero(agree[corr.group_pair[corr.group]] & good[corr.group])
+        fit = _spread(sel_new, 5 * conf["max_fit_points"])
+        E_new, _ = _find_essential(corr.xa[fit], corr.xb[fit], conf["ransac_threshold_px"], focal)
+        if E_new is None:
+            break
+        E, sel = E_new, sel_new
+    agree = _agreement(E, corr, fa, fb, conf)[0] >= conf["agree_min_fraction"]
+    if sel is None or agree.sum() < conf["min_agreeing_pairs"]:
+        return None
+    d = _symmetric_epipolar_px(E, corr.xa[sel], corr.xb[sel], fa, fb)
+    inl = sel[d < conf["ransac_threshold_px"]]
+    if len(inl) < 8:
+        return None
+    fit = _spread(inl, 5 * conf["max_fit_points"])
+    _, R, t, _ = cv2.recoverPose(E, corr.xa[fit], corr.xb[fit])
+    # RANSAC's E comes from a minimal sample: refine it on all agreeing correspondences
+    fit = _spread(sel, 5 * conf["max_fit_points"])
+    R, t = _refine_pose(corr.xa[fit], corr.xb[fit], R, t.ravel(), fa, fb, conf["ransac_threshold_px"])
+    E = _skew(t) @ R
+    d = _symmetric_epipolar_px(E, corr.xa[sel], corr.xb[sel], fa, fb)
+    inl = sel[d < conf["ransac_threshold_px"]]
+    agree = _agreement(E, corr, fa, fb, conf)[0] >= conf["agree_min_fraction"]
+    return PairGeometry(E=E, R=R, t=t, num_inliers=len(inl),
+                        inlier_ratio=len(inl) / len(sel), num_inlier_pairs=int(agree.sum()))
+
+
+def estimate_pair_geometries(cameras: dict[str, Camera], poses: dict[str, dict[int, PoseFrame]],
+                             tracks: dict[str, list[Track]] | None = None, config: dict | None = None,
+                             labels: dict[tuple[str, int], np.ndarray] | None = None,
+                             ) -> dict[tuple[str, str], PairGeometry]:
+    """One essential matrix per camera pair (cam_a < cam_b in ``cameras`` order).
+
+    poses: {camera: {frame: PoseFrame}}. tracks: {camera: [Track]} (long tracklets; made with
+    ``track_camera(max_length=None)`` when None). labels: {(camera, frame): [P] person ids,
+    -1 = none} from another matching; when given, the detections sharing an id give the
+    correspondences (one "pair" per person and camera pair) instead of tracklet hypotheses.
+    Camera pairs without a consistent geometry are left out of the result.
+    """
+    conf = _config(config)
+    poses = _check_poses(cameras, poses)
+    if tracks is None and labels is None:
+        tracks = _make_tracks(cameras, poses, conf)
+    return _estimate(cameras, poses, tracks, conf, _Normalised(cameras, poses, conf), labels)
+
+
+def _estimate(cameras, poses, tracks, conf, norm, labels=None):
+    names = [c for c in cameras if c in poses]
+    out = {}
+    for cam_a, cam_b in itertools.combinations(names, 2):
+        if labels is not None:
+            corr = _collect(cam_a, cam_b, None, norm, conf, _labelled_pairs(cam_a, cam_b, poses, labels))
+            pair_conf = {**conf, "min_agreeing_pairs": 1}  # one labelled person can suffice
+        else:
+            corr, pair_conf = _collect(cam_a, cam_b, tracks, norm, conf), conf
+        if corr is None:
+            logger.info("cameras %s-%s: no common tracklets", cam_a, cam_b)
+            continue
+        if labels is not None:
+            # the labelled correspondences are trusted: one hypothesis made of all of them
+            hyps = [np.arange(len(corr.xa))]
+        else:
+            hyps = _hypotheses(corr, conf)
+        geom = _fit_pair(cameras[cam_a], cameras[cam_b], corr, pair_conf, hyps)
+        if geom is None:
+            logger.info("cameras %s-%s: no consistent epipolar geometry", cam_a, cam_b)
+            continue
+        logger.info("cameras %s-%s: %d agreeing pairs, %d inlier joints (%.0f%%)", cam_a, cam_b,
+                    geom.num_inlier_pairs, geom.num_inliers, 100 * geom.inlier_ratio)
+        out[(cam_a, cam_b)] = geom
+    return out
+
+
+def _hypotheses(corr: _PairCorrespondences, conf) -> list[np.ndarray]:
+    """Correspondence index sets to fit E on: single tracklet pairs (longest overlap first),
+    then unions of two pairs of distinct people (a person standing still alone is a nearly
+    degenerate structure; two people apart constrain E much better)."""
+    order = np.argsort(-corr.pair_groups, kind="stable")
+    span = [np.arange(corr.pair_slices[p].start, corr.pair_slices[p].stop) for p in range(len(corr.pairs))]
+    hyps = [span[p] for p in order[:conf["max_hypotheses"]]]
+    top = order[:conf["max_pair_hypotheses"]]
+    for p, q in itertools.combinations(top, 2):
+        (ia, ib), (ja, jb) = corr.pairs[p], corr.pairs[q]
+        if ia != ja and ib != jb:
+            half = conf["max_fit_points"] // 2
+            hyps.append(np.concatenate([_spread(span[p], half), _spread(span[q], half)]))
+    return hyps
+
+
+def _labelled_pairs(cam_a, cam_b, poses, labels):
+    """Per person id, the (frame, det_a, det_b) where both cameras labelled that id."""
+    per_id: dict[int, list] = {}
+    for f in sorted(set(poses[cam_a]) & set(poses[cam_b])):
+        ia, ib = labels.get((cam_a, f)), labels.get((cam_b, f))
+        if ia is None or ib is None:
+            continue
+        for da, pid in enumerate(np.asarray(ia)):
+            if pid < 0:
+                continue
+            hits = np.flatnonzero(np.asarray(ib) == pid)
+            if len(hits) == 1:
+                per_id.setdefault(int(pid), []).append((f, da, int(hits[0])))
+    return [per_id[k] for k in sorted(per_id)]
+
+
+def make_tracks(cameras: dict[str, Camera], poses: dict[str, dict[int, PoseFrame]],
+                config: dict | None = None) -> dict[str, list[Track]]:
+    """Long single-view tracklets per camera (``config["tracking"]`` is passed to track_camera)."""
+    return _make_tracks(cameras, poses, _config(config))
+
+
+def _make_tracks(cameras, poses, conf) -> dict[str, list[Track]]:
+    return {cam: track_camera(poses[cam], cam, float(np.hypot(cameras[cam].width, cameras[cam].height)),
+                              **conf["tracking"])
+            for cam in cameras if cam in poses}
+
+
+# ----------------------------------------------------------------------------- matching
+
+def _frame_costs(cameras, poses, geometries, norm, conf):
+    """Raw per-frame costs {(cam_a, cam_b, frame): [Pa x Pb]} for the pairs with a geometry."""
+    raw = {}
+    for (cam_a, cam_b), geom in geometries.items():
+        fa, fb = _focal(cameras[cam_a]), _focal(cameras[cam_b])
+        for f in sorted(set(poses[cam_a]) & set(poses[cam_b])):
+            (xa, sa), (xb, sb) = norm[(cam_a, f)], norm[(cam_b, f)]
+            raw[(cam_a, cam_b, f)] = _cost_normalised(xa, sa, xb, sb, geom.E, fa, fb,
+                                                      conf["min_common_joints"])
+    return raw
+
+
+def _smoothed_cost(raw, cam_a, cam_b, f, owner, per_track, window: int) -> np.ndarray:
+    """Median of the raw cost along both tracklets over frames f - window .. f + window."""
+    cost = raw[(cam_a, cam_b, f)]
+    if window <= 0:
+        return cost
+    out = np.full(cost.shape, np.inf)
+    for da, db in itertools.product(range(cost.shape[0]), range(cost.shape[1])):
+        ma = per_track[(cam_a, owner[(cam_a, f, da)])]
+        mb = per_track[(cam_b, owner[(cam_b, f, db)])]
+        vals = [raw[(cam_a, cam_b, g)][ma[g], mb[g]] for g in range(f - window, f + window + 1)
+                if g in ma and g in mb and (cam_a, cam_b, g) in raw]
+        vals = [v for v in vals if np.isfinite(v)]
+        if vals and np.isfinite(cost[da, db]):
+            out[da, db] = float(np.median(vals))
+    return out
+
+
+def group_frame(nodes: list[tuple[str, int]], cost: np.ndarray, match_threshold_px: float,
+                link_threshold_px: float) -> list[list[int]]:
+    """Group the detections of one frame across cameras.
+
+    nodes: [(camera, detection)] N entries; cost: [N x N] symmetric cross-view cost (px), inf
+    where unknown (same camera, no geometry, no shared joints).
+    Average-linkage agglomeration under the source constraint: two groups merge when they
+    share no camera, the mean of their finite cross costs is below ``match_threshold_px`` and
+    every finite cross cost is below ``link_threshold_px`` (cycle consistency).
+    Returns groups (lists of node indices) with >= 2 cameras, each sorted.
+    """
+    clusters = [[i] for i in range(len(nodes))]
+    cams = [{nodes[i][0]} for i in range(len(nodes))]
+    while True:
+        best, best_ij = match_threshold_px, None
+        for i, j in itertools.combinations(range(len(clusters)), 2):
+            if cams[i] & cams[j]:
+                continue
+            cross = cost[np.ix_(clusters[i], clusters[j])]
+            finite = cross[np.isfinite(cross)]
+            if not finite.size or finite.max() >= link_threshold_px:
+                continue
+            mean = float(finite.mean())
+            if mean < best:
+                best, best_ij = mean, (i, j)
+        if best_ij is None:
+            break
+        i, j = best_ij
+        clusters[i] = sorted(clusters[i] + clusters[j])
+        cams[i] |= cams[j]
+        del clusters[j], cams[j]
+    return [c for c in clusters if len(c) >= 2]
+
+
+def _cluster_tracklets(votes: dict, per_track: dict, min_votes: int) -> dict:
+    """Union tracklets (cam, k) into people, strongest votes first, never joining two
+    tracklets of one camera that overlap in time. Returns {(cam, k): person index}."""
+    parent = {t: t for t in per_track}
+    frames_of = {t: {t[0]: set(per_track[t])} for t in per_track}  # root -> {cam: frames}
+
+    def root(t):
+        while parent[t] != t:
+            parent[t] = parent[parent[t]]
+            t = parent[t]
+        return t
+
+    for (ta, tb), n in sorted(votes.items(), key=lambda kv: (-kv[1], kv[0])):
+        if n < min_votes:
+            break
+        ra, rb = root(ta), root(tb)
+        if ra == rb:
+            continue
+        fa, fb = frames_of[ra], frames_of[rb]
+        if any(fa[c] & fb[c] for c in fa.keys() & fb.keys()):
+            continue
+        parent[rb] = ra
+        for c, fr in fb.items():
+            fa.setdefault(c, set()).update(fr)
+        del frames_of[rb]
+    roots = sorted({root(t) for t in per_track})
+    index = {r: k for k, r in enumerate(roots)}
+    return {t: index[root(t)] for t in per_track}
+
+
+def match_by_geometry(cameras: dict[str, Camera], poses: dict[str, dict[int, PoseFrame]],
+                      tracks: dict[str, list[Track]] | None = None,
+                      config: dict | None = None) -> GeometricMatching:
+    """Match people across cameras from keypoints and time alone.
+
+    cameras: {name: Camera} (intrinsics only); poses: {camera: {frame: PoseFrame}};
+    tracks: long tracklets per camera (made with ``config["tracking"]`` when None);
+    config: overrides of ``default_conf`` (unknown keys raise ValueError).
+    Returns a ``GeometricMatching``: ``.ids[(camera, frame)]`` holds one person id per pose
+    entry in file order (-1 = unmatched; ids are consistent over the sequence),
+    ``.geometries`` the camera-pair geometries, ``.tracks`` the tracklets, ``.info`` counts.
+    """
+    conf = _config(config)
+    poses = _check_poses(cameras, poses)
+    if tracks is None:
+        tracks = _make_tracks(cameras, poses, conf)
+    owner, per_track = _track_maps(tracks)
+    for cam, frames in poses.items():
+        for f, pf in frames.items():
+            for d in range(len(pf)):
+                if (cam, f, d) not in owner:
+                    raise ValueError(f"detection {d} of camera {cam!r} frame {f} is in no track; "
+                                     "tracks must cover every detection (see track_camera).")
+    norm = _Normalised(cameras, poses, conf)
+    geometries = _estimate(cameras, poses, tracks, conf, norm)
+    raw = _frame_costs(cameras, poses, geometries, norm, conf)
+
+    # 1. per-frame groups
+    all_frames = sorted({f for frames in poses.values() for f in frames})
+    groups_by_frame: dict[int, list[list[tuple[str, int]]]] = {}
+    votes: dict = {}
+    for f in all_frames:
+        nodes = [(cam, d) for cam in poses if f in poses[cam] for d in range(len(poses[cam][f]))]
+        index = {n: i for i, n in enumerate(nodes)}
+        cost = np.full((len(nodes), len(nodes)), np.inf)
+        for cam_a, cam_b in geometries:
+            if (cam_a, cam_b, f) not in raw:
+                continue
+            c = _smoothed_cost(raw, cam_a, cam_b, f, owner, per_track, conf["temporal_window"])
+            for da, db in zip(*np.nonzero(np.isfinite(c))):
+                i, j = index[(cam_a, da)], index[(cam_b, db)]
+                cost[i, j] = cost[j, i] = c[da, db]
+        groups = [[nodes[i] for i in g] for g in group_frame(nodes, cost, conf["match_threshold_px"],
+                                                            conf["link_threshold_px"])]
+        groups_by_frame[f] = groups
+        for g in groups:
+            members = sorted((cam, owner[(cam, f, d)]) for cam, d in g)
+            for ta, tb in itertools.combinations(members, 2):
+                votes[(ta, tb)] = votes.get((ta, tb), 0) + 1
+
+    # 2. tracklets -> people; each frame's groups take their tracklets' person ids
+    person_of = _cluster_tracklets(votes, per_track, conf["min_link_votes"])
+    next_id = max(person_of.values(), default=-1) + 1
+    ids = {(cam, f): np.full(len(pf), -1, dtype=int) for cam, frames in poses.items()
+           for f, pf in frames.items()}
+    num_groups = num_fresh = 0
+    for f in all_frames:
+        groups = groups_by_frame[f]
+        if not groups:
+            continue
+        num_groups += len(groups)
+        people = sorted({person_of[(cam, owner[(cam, f, d)])] for g in groups for cam, d in g})
+        support = np.zeros((len(groups), len(people)))
+        for gi, g in enumerate(groups):
+            for cam, d in g:
+                support[gi, people.index(person_of[(cam, owner[(cam, f, d)])])] += 1
+        rows, cols = linear_sum_assignment(-support)
+        gid = {r: people[c] for r, c in zip(rows, cols) if support[r, c] > 0}
+        for gi, g in enumerate(groups):
+            if gi not in gid:
+                gid[gi], next_id, num_fresh = next_id, next_id + 1, num_fresh + 1
+            for cam, d in g:
+                ids[(cam, f)][d] = gid[gi]
+    # renumber 0..K-1 by first appearance so ids do not depend on tracklet numbering
+    order = {}
+    for key in sorted(ids, key=lambda k: (k[1], k[0])):
+        for v in ids[key]:
+            if v >= 0 and v not in order:
+                order[v] = len(order)
+    ids = {k: np.array([order.get(v, -1) for v in arr], dtype=int) for k, arr in ids.items()}
+    info = {
+        "num_camera_pairs": len(list(itertools.combinations(poses, 2))),
+        "num_camera_pairs_with_geometry": len(geometries),
+        "num_tracks": sum(len(t) for t in tracks.values()),
+        "num_groups": num_groups,
+        "num_groups_without_track_person": num_fresh,
+        "num_people": len(order),
+        "num_matched_detections": int(sum((v >= 0).sum() for v in ids.values())),
+        "num_detections": int(sum(len(v) for v in ids.values())),
+    }
+    logger.info("geometric matching: %s", info)
+    return GeometricMatching(ids=ids, geometries=geometries, tracks=tracks, info=info)

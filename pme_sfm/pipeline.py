@@ -1,0 +1,176 @@
+"""The whole pipeline: `pme-sfm run SCENE -o OUT` and `pme-sfm demo`.
+
+``run`` chains every stage that applies, each a ``main(...)`` of its own module:
+detection (only when the scene has media but no poses/), cross-view matching, COLMAP
+reconstruction and exports. A stage whose output exists is skipped unless ``overwrite``.
+"""
+from __future__ import annotations
+
+import argparse
+import json
+import logging
+import time
+from pathlib import Path
+
+from pme_sfm.errors import InputError
+
+logger = logging.getLogger(__name__)
+
+default_conf = {
+    "overwrite": False,      # re-run stages whose outputs exist
+    "detect": {},            # options of pme_sfm.detect_people (used only when poses/ is missing)
+    "match": {},             # options of pme_sfm.matching.match_people
+    "reconstruct": {},       # options of pme_sfm.reconstruction.reconstruct
+    "overlays": True,        # draw matched people on the first frame of each view when media exist
+}
+
+
+def _needs_detection(scene_dir: Path) -> bool:
+    from pme_sfm.scene import find_media, read_cameras
+
+    if (scene_dir / "poses").is_dir():
+        return False
+    cameras = read_cameras(scene_dir / "cameras.json")
+    if not any(find_media(scene_dir, cam) for cam in cameras):
+        raise InputError(f"{scene_dir}: no poses/ and no videos/ or images/ to detect people in")
+    return True
+
+
+def main(scene_dir: str | Path, out_dir: str | Path, config: dict | None = None) -> Path:
+    """Run every applicable stage on ``scene_dir``; outputs go to ``out_dir``. Returns ``out_dir``."""
+    conf = {**default_conf, **(config or {})}
+    unknown = set(conf) - set(default_conf)
+    if unknown:
+        raise InputError(f"unknown pipeline option(s) {sorted(unknown)}; known: {sorted(default_conf)}")
+    scene_dir, out_dir = Path(scene_dir), Path(out_dir)
+    if not (scene_dir / "cameras.json").is_file():
+        raise InputError(f"{scene_dir / 'cameras.json'}: missing; a scene needs cameras.json")
+    overwrite = conf["overwrite"]
+    out_dir.mkdir(parents=True, exist_ok=True)
+    timings = {}
+
+    if _needs_detection(scene_dir):
+        from pme_sfm import detect_people
+
+        t0 = time.perf_counter()
+        detect_people.main(scene_dir, conf["detect"])
+        timings["detect_s"] = time.perf_counter() - t0
+
+    from pme_sfm.matching import match_people
+
+    identities = out_dir / "identities.jsonl"
+    if overwrite or not identities.is_file():
+        t0 = time.perf_counter()
+        identities = match_people.main(scene_dir, out_dir, {**conf["match"], "overwrite": True})
+        timings["match_s"] = time.perf_counter() - t0
+    else:
+        logger.info("matching: %s exists, skipped (use --overwrite to redo)", identities)
+
+    from pme_sfm.reconstruction import reconstruct
+
+    if overwrite or not (out_dir / "report.json").is_file():
+        t0 = time.perf_counter()
+        reconstruct.main(scene_dir, identities, out_dir, {**conf["reconstruct"], "overwrite": True})
+        timings["reconstruct_s"] = time.perf_counter() - t0
+    else:
+        logger.info("reconstruction: %s exists, skipped (use --overwrite to redo)",
+                    out_dir / "report.json")
+
+    if conf["overlays"] and (overwrite or not (out_dir / "overlays").is_dir()):
+        _draw_overlays(scene_dir, identities, out_dir / "overlays")
+    logger.info("pipeline timings: %s", {k: round(v, 2) for k, v in timings.items()})
+    return out_dir
+
+
+def _draw_overlays(scene_dir: Path, identities_path: Path, overlays_dir: Path) -> None:
+    from pme_sfm.scene import find_media, read_cameras, read_identities
+
+    cameras = read_cameras(scene_dir / "cameras.json")
+    if not any(find_media(scene_dir, cam) for cam in cameras):
+        return
+    from pme_sfm import overlays
+
+    overlays.draw_overlays(scene_dir, read_identities(identities_path), overlays_dir)
+    logger.info("overlays of the matched people: %s", overlays_dir)
+
+
+def summarize(out_dir: Path) -> str:
+    """A few lines for the terminal from OUT/report.json."""
+    report_path = out_dir / "report.json"
+    if not report_path.is_file():
+        return f"no report in {out_dir}"
+    report = json.loads(report_path.read_text())
+    keys = ("num_cameras_registered", "num_cameras", "num_points3D", "mean_reprojection_error_px",
+            "scale_factor")
+    lines = [f"  {k}: {report[k]}" for k in keys if k in report]
+    return "\n".join(lines)
+
+
+# ----------------------------------------------------------------------------- CLI
+
+def add_run_arguments(parser: argparse.ArgumentParser) -> None:
+    parser.add_argument("scene", type=Path, help="scene folder (cameras.json + poses/ or media)")
+    parser.add_argument("-o", "--output", type=Path, required=True, help="output folder")
+    parser.add_argument("--num-people", type=int, default=None,
+                        help="number of people (default: estimated from the data)")
+    parser.add_argument("--models-dir", type=Path, default=None,
+                        help="folder with the ONNX models for detection (or $PME_SFM_MODELS)")
+    parser.add_argument("--mapper", choices=("incremental", "global"), default=None,
+                        help="COLMAP mapper (default: the reconstruction stage's default)")
+    parser.add_argument("--overwrite", action="store_true", help="re-run stages whose outputs exist")
+
+
+def _run_config(args: argparse.Namespace) -> dict:
+    conf: dict = {"overwrite": args.overwrite, "detect": {}, "match": {}, "reconstruct": {}}
+    if args.num_people is not None:
+        conf["match"]["num_people"] = args.num_people
+    if args.models_dir is not None:
+        conf["detect"]["models_dir"] = str(args.models_dir)
+    if args.mapper is not None:
+        conf["reconstruct"]["mapper"] = args.mapper
+    return conf
+
+
+def run_cli(args: argparse.Namespace) -> int:
+    out = main(args.scene, args.output, _run_config(args))
+    print(f"outputs in {out}\n{summarize(out)}")
+    return 0 if _num_registered(out) > 0 else 1
+
+
+def _num_registered(out_dir: Path) -> int:
+    report_path = out_dir / "report.json"
+    if not report_path.is_file():
+        return 0
+    return int(json.loads(report_path.read_text()).get("num_cameras_registered", 0))
+
+
+def add_demo_arguments(parser: argparse.ArgumentParser) -> None:
+    parser.add_argument("-o", "--output", type=Path, default=Path("outputs/demo"),
+                        help="folder for the synthetic scene (OUT/scene) and the results (OUT/result)")
+    parser.add_argument("--preset", default="default", help="synthetic scene preset (scenes/*.json)")
+    parser.add_argument("--seed", type=int, default=0, help="random seed of the synthetic scene")
+
+
+def demo(out_dir: Path, preset: str = "default", seed: int = 0) -> dict:
+    """Synthesise a scene, run the pipeline on it, evaluate against its ground truth."""
+    from pme_sfm.evaluation import evaluate
+    from pme_sfm.synth.synthesize import main as synthesize
+
+    scene_dir = synthesize(out_dir / "scene", preset=preset, overrides={"seed": seed})
+    result_dir = main(scene_dir, out_dir / "result", {"overwrite": True})
+    return evaluate(scene_dir, result_dir)
+
+
+def demo_cli(args: argparse.Namespace) -> int:
+    from pme_sfm.evaluation import format_table
+
+    figures = demo(args.output, args.preset, args.seed)
+    print(f"synthetic scene: {args.output / 'scene'}\nresults: {args.output / 'result'}")
+    print(summarize(args.output / "result"))
+    print(format_table({"demo": figures}))
+    return 0
+
+
+# cli.py looks for add_arguments/cli when a module serves one command; this one serves two.
+add_arguments = add_run_arguments
+cli = run_cli
