@@ -65,10 +65,12 @@ def test_all_cameras_registered_and_accurate(out, gt):
 
 
 def test_metric_scale_from_lower_legs(out):
+    from pme_sfm.reconstruction.reconstruct import default_conf
     from pme_sfm.reconstruction.scale import lower_leg_lengths
 
     lengths = lower_leg_lengths(read_skeletons(out / "skeletons.jsonl"))
-    assert np.median(lengths) == pytest.approx(0.5, rel=0.02)  # before interpolation the median is exact
+    # before interpolation the median is exact
+    assert np.median(lengths) == pytest.approx(default_conf["lower_leg_m"], rel=0.02)
 
 
 def test_metric_scale_from_camera_distance(scene, gt, tmp_path):
