@@ -33,13 +33,18 @@ def atomic_dir(path: str | Path, overwrite: bool = True) -> Iterator[Path]:
     except BaseException:
         shutil.rmtree(tmp, ignore_errors=True)
         raise
-    if path.exists():
-        old = path.with_name(f".old-{path.name}-{os.getpid()}")
-        os.replace(path, old)
-        os.replace(tmp, path)
+    _replace(tmp, path)
+
+
+def _replace(src: Path, target: Path) -> None:
+    """Move ``src`` to ``target``, replacing a file or a whole folder there."""
+    if target.is_dir() and not target.is_symlink():
+        old = target.with_name(f".old-{target.name}-{os.getpid()}")
+        os.replace(target, old)
+        os.replace(src, target)
         shutil.rmtree(old, ignore_errors=True)
     else:
-        os.replace(tmp, path)
+        os.replace(src, target)
 
 
 @contextlib.contextmanager
@@ -61,14 +66,7 @@ def staged_outputs(out_dir: str | Path, overwrite: bool = True,
         if clashes and not overwrite:
             raise FileExistsError(f"{out_dir} already holds {clashes} (use --overwrite to replace)")
         for entry in entries:
-            target = out_dir / entry.name
-            if target.is_dir() and not target.is_symlink():
-                old = target.with_name(f".old-{target.name}-{os.getpid()}")
-                os.replace(target, old)
-                os.replace(entry, target)
-                shutil.rmtree(old, ignore_errors=True)
-            else:
-                os.replace(entry, target)
+            _replace(entry, out_dir / entry.name)
     shutil.rmtree(out_dir.parent / f".stage-{out_dir.name}-{os.getpid()}", ignore_errors=True)
 
 

@@ -10,7 +10,7 @@ import logging
 import sys
 
 from pme_sfm import __version__
-from pme_sfm.errors import InputError
+from pme_sfm.errors import InputError, StageError
 
 logger = logging.getLogger("pme_sfm")
 
@@ -27,6 +27,17 @@ COMMANDS = {
 }
 
 
+class _HelpFormatter(argparse.HelpFormatter):
+    """Shows an option's default unless its help already tells it (or there is none to tell)."""
+
+    def _get_help_string(self, action):
+        text = action.help or ""
+        if ("default" in text or action.default in (None, False, argparse.SUPPRESS)
+                or not action.option_strings):
+            return text
+        return text + " (default: %(default)s)"
+
+
 def build_parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(
         prog="pme-sfm",
@@ -40,7 +51,7 @@ def build_parser() -> argparse.ArgumentParser:
     for name, (module_name, help_text) in COMMANDS.items():
         module = importlib.import_module(module_name)
         p = sub.add_parser(name, help=help_text, description=help_text,
-                           formatter_class=argparse.ArgumentDefaultsHelpFormatter)
+                           formatter_class=_HelpFormatter)
         getattr(module, f"add_{name}_arguments", module.add_arguments)(p)
         p.set_defaults(_run=getattr(module, f"{name}_cli", getattr(module, "cli", None)))
     return parser
@@ -69,6 +80,9 @@ def main(argv: list[str] | None = None) -> int:
     except FileExistsError as e:
         logger.error("%s", e)
         return 2
+    except StageError as e:
+        logger.error("%s", e)
+        return 1
     except KeyboardInterrupt:
         logger.error("interrupted; no partial outputs were kept")
         return 130

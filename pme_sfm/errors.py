@@ -3,3 +3,8 @@
 
 class InputError(ValueError):
     """A user-supplied file or option is missing or malformed. The message names the file."""
+
+
+class StageError(RuntimeError):
+    """A stage could not produce its output from valid input (e.g. no camera registered).
+    The message says what failed and why; the CLI exits with 1 and no traceback."""

@@ -95,14 +95,25 @@ def _draw_overlays(scene_dir: Path, identities_path: Path, overlays_dir: Path) -
 
 
 def summarize(out_dir: Path) -> str:
-    """A few lines for the terminal from OUT/report.json."""
+    """A few lines for the terminal from OUT/report.json and OUT/matching.json."""
     report_path = out_dir / "report.json"
     if not report_path.is_file():
         return f"no report in {out_dir}"
     report = json.loads(report_path.read_text())
-    keys = ("num_cameras_registered", "num_cameras", "num_points3D", "mean_reprojection_error_px",
-            "scale_factor")
-    lines = [f"  {k}: {report[k]}" for k in keys if k in report]
+    registered = report.get("cameras_registered", [])
+    failed = report.get("cameras_not_registered", {})
+    lines = [f"  cameras registered: {len(registered)}/{len(registered) + len(failed)} "
+             f"({', '.join(registered)})"]
+    lines += [f"  not registered: {cam}: {why}" for cam, why in failed.items()]
+    lines.append(f"  3D points: {report.get('num_points3D')}, mean reprojection error "
+                 f"{report.get('mean_reprojection_error_px', float('nan')):.2f} px, "
+                 f"metric scale factor {report.get('scale_factor', float('nan')):.4g}")
+    matching_path = out_dir / "matching.json"
+    if matching_path.is_file():
+        matching = json.loads(matching_path.read_text())
+        counts = matching.get("counts", {})
+        lines.append(f"  matching ({'+'.join(matching.get('cues', []))}): {counts.get('identities')} people, "
+                     f"{counts.get('matched')} of {counts.get('detections')} detections matched")
     return "\n".join(lines)
 
 
@@ -141,7 +152,7 @@ def _num_registered(out_dir: Path) -> int:
     report_path = out_dir / "report.json"
     if not report_path.is_file():
         return 0
-    return int(json.loads(report_path.read_text()).get("num_cameras_registered", 0))
+    return len(json.loads(report_path.read_text()).get("cameras_registered", []))
 
 
 def add_demo_arguments(parser: argparse.ArgumentParser) -> None:
@@ -149,14 +160,17 @@ def add_demo_arguments(parser: argparse.ArgumentParser) -> None:
                         help="folder for the synthetic scene (OUT/scene) and the results (OUT/result)")
     parser.add_argument("--preset", default="default", help="synthetic scene preset (scenes/*.json)")
     parser.add_argument("--seed", type=int, default=0, help="random seed of the synthetic scene")
+    parser.add_argument("--frames", type=int, default=None,
+                        help="frames of the synthetic scene (default: the preset's)")
 
 
-def demo(out_dir: Path, preset: str = "default", seed: int = 0) -> dict:
+def demo(out_dir: Path, preset: str = "default", seed: int = 0, frames: int | None = None) -> dict:
     """Synthesise a scene, run the pipeline on it, evaluate against its ground truth."""
     from pme_sfm.evaluation import evaluate
     from pme_sfm.synth.synthesize import main as synthesize
 
-    scene_dir = synthesize(out_dir / "scene", preset=preset, overrides={"seed": seed})
+    overrides = {"seed": seed} if frames is None else {"seed": seed, "num_frames": frames}
+    scene_dir = synthesize(out_dir / "scene", preset=preset, overrides=overrides)
     result_dir = main(scene_dir, out_dir / "result", {"overwrite": True})
     return evaluate(scene_dir, result_dir)
 
@@ -164,7 +178,7 @@ def demo(out_dir: Path, preset: str = "default", seed: int = 0) -> dict:
 def demo_cli(args: argparse.Namespace) -> int:
     from pme_sfm.evaluation import format_table
 
-    figures = demo(args.output, args.preset, args.seed)
+    figures = demo(args.output, args.preset, args.seed, args.frames)
     print(f"synthetic scene: {args.output / 'scene'}\nresults: {args.output / 'result'}")
     print(summarize(args.output / "result"))
     print(format_table({"demo": figures}))

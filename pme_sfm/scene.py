@@ -178,15 +178,18 @@ class Scene:
 
 # ----------------------------------------------------------------------------- cameras.json
 
-def _load_json(path: Path):
+def load_json(path: Path, what: str | None = None):
+    """Parsed JSON of ``path``; InputError naming the file (and ``what`` it should be) when it
+    is missing or malformed."""
+    expected = f" (expected {what})" if what else ""
     if not path.is_file():
-        raise InputError(f"{path}: file not found")
+        raise InputError(f"{path}: file not found{expected}")
     try:
         return json.loads(path.read_text())
     except json.JSONDecodeError as e:
-        raise InputError(f"{path}: malformed JSON ({e})") from None
+        raise InputError(f"{path}: malformed JSON ({e}){expected}") from None
     except UnicodeDecodeError as e:
-        raise InputError(f"{path}: not a text file ({e})") from None
+        raise InputError(f"{path}: not a text file ({e}){expected}") from None
 
 
 def parse_camera(name: str, entry, source: Path) -> Camera:
@@ -218,7 +221,7 @@ def parse_camera(name: str, entry, source: Path) -> Camera:
 
 def read_cameras(path: str | Path) -> dict[str, Camera]:
     path = Path(path)
-    data = _load_json(path)
+    data = load_json(path)
     if not isinstance(data, dict) or not isinstance(data.get("cameras"), dict):
         raise InputError(f'{path}: expected {{"cameras": {{"<name>": {{...}}}}}}')
     if not data["cameras"]:
@@ -245,7 +248,7 @@ def frame_index_from_name(path: Path) -> int:
 def read_openpose_json(path: str | Path) -> PoseFrame:
     """One OpenPose JSON file -> PoseFrame in COCO-17 (layout told by keypoint count)."""
     path = Path(path)
-    data = _load_json(path)
+    data = load_json(path)
     if not isinstance(data, dict) or not isinstance(data.get("people"), list):
         raise InputError(f'{path}: expected an OpenPose object with a "people" list')
     keypoints, features = [], []
@@ -458,11 +461,11 @@ def read_gt(scene_root: str | Path) -> GroundTruth | None:
         return None
     gt = GroundTruth()
     if (gt_dir / "info.json").is_file():
-        gt.info = _load_json(gt_dir / "info.json")
+        gt.info = load_json(gt_dir / "info.json")
         gt.joint_layout = gt.info.pop("joint_layout", "COCO17")
         gt.info.pop("units", None)
     if (gt_dir / "cameras.json").is_file():
-        data = _load_json(gt_dir / "cameras.json")
+        data = load_json(gt_dir / "cameras.json")
         try:
             gt.cam_from_world = {name: (np.array(c["R"], float).reshape(3, 3),
                                         np.array(c["t"], float).reshape(3))

@@ -12,7 +12,6 @@ verbatim pose files next to what ``pme_sfm.scene.write_scene`` writes.
 """
 from __future__ import annotations
 
-import json
 import logging
 import os
 import shutil
@@ -53,17 +52,6 @@ def check_file(path: Path, what: str) -> Path:
     if not path.is_file():
         raise InputError(f"{path}: file not found (expected {what})")
     return path
-
-
-def load_json(path: Path, what: str):
-    """Parsed JSON of ``path``; InputError naming the file when it is missing or malformed."""
-    check_file(path, what)
-    try:
-        return json.loads(path.read_text())
-    except json.JSONDecodeError as e:
-        raise InputError(f"{path}: malformed JSON ({e}); expected {what}") from None
-    except UnicodeDecodeError as e:
-        raise InputError(f"{path}: not a text file ({e}); expected {what}") from None
 
 
 def check_conf(conf: dict | None, default_conf: dict, dataset: str) -> dict:

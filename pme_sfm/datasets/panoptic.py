@@ -22,9 +22,9 @@ from pathlib import Path
 import numpy as np
 
 from pme_sfm import skeleton
-from pme_sfm.datasets import camera_centre, check_conf, load_json, project_world, write_scene_folder
+from pme_sfm.datasets import camera_centre, check_conf, project_world, write_scene_folder
 from pme_sfm.errors import InputError
-from pme_sfm.scene import Camera, GroundTruth, PoseFrame, frame_index_from_name
+from pme_sfm.scene import Camera, GroundTruth, PoseFrame, frame_index_from_name, load_json
 
 logger = logging.getLogger(__name__)
 

@@ -20,9 +20,9 @@ from pathlib import Path
 
 import numpy as np
 
-from pme_sfm.datasets import check_conf, check_file, load_json, write_scene_folder
+from pme_sfm.datasets import check_conf, check_file, write_scene_folder
 from pme_sfm.errors import InputError
-from pme_sfm.scene import Camera, GroundTruth
+from pme_sfm.scene import Camera, GroundTruth, load_json
 
 logger = logging.getLogger(__name__)
 

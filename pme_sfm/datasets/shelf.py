@@ -24,9 +24,9 @@ import numpy as np
 from tqdm import tqdm
 
 from pme_sfm import skeleton
-from pme_sfm.datasets import check_conf, check_file, load_json, project_world, write_scene_folder
+from pme_sfm.datasets import check_conf, check_file, project_world, write_scene_folder
 from pme_sfm.errors import InputError
-from pme_sfm.scene import Camera, GroundTruth, frame_index_from_name
+from pme_sfm.scene import Camera, GroundTruth, frame_index_from_name, load_json
 
 logger = logging.getLogger(__name__)
 

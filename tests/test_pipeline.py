@@ -1,0 +1,45 @@
+"""`pme-sfm run` and `pme-sfm demo` end to end on small synthetic scenes."""
+from __future__ import annotations
+
+import json
+
+import pycolmap
+import pytest
+
+from pme_sfm.cli import main
+
+
+@pytest.fixture(scope="module")
+def run_out(synth_scene, tmp_path_factory):
+    scene = synth_scene("default", num_frames=40)
+    out = tmp_path_factory.mktemp("run") / "out"
+    assert main(["-q", "run", str(scene), "-o", str(out)]) == 0
+    return scene, out
+
+
+def test_run_writes_every_output(run_out):
+    _, out = run_out
+    for name in ("identities.jsonl", "matching.json", "database.db", "keypoints_index.npz",
+                 "skeletons.jsonl", "joints.ply", "cameras.ply", "rig.json", "cameras.toml", "report.json"):
+        assert (out / name).is_file(), name
+    report = json.loads((out / "report.json").read_text())
+    assert len(report["cameras_registered"]) == 5
+    rec = pycolmap.Reconstruction(str(out / "sparse" / "0"))
+    assert {img.name for img in rec.images.values()} == {f"cam{i}" for i in range(5)}
+    assert json.loads((out / "matching.json").read_text())["cues"] == ["appearance", "geometry"]
+
+
+def test_run_skips_finished_stages(run_out, caplog):
+    scene, out = run_out
+    before = (out / "report.json").stat().st_mtime_ns
+    with caplog.at_level("INFO"):
+        assert main(["run", str(scene), "-o", str(out)]) == 0
+    assert (out / "report.json").stat().st_mtime_ns == before
+    assert "exists, skipped" in caplog.text
+
+
+def test_demo_prints_the_figures(tmp_path, capsys):
+    assert main(["-q", "demo", "-o", str(tmp_path / "demo"), "--frames", "30"]) == 0
+    out = capsys.readouterr().out
+    assert "| demo | 5/5 |" in out
+    assert (tmp_path / "demo" / "result" / "skeletons.jsonl").is_file()
