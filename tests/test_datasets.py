@@ -54,6 +54,15 @@ def test_shelf_scene_loads_with_5_cameras_and_301_frames(shelf_scene):
     assert (root / "poses" / "cam2" / a.name).read_bytes() == a.read_bytes()
 
 
+def test_shelf_scene_gt_scores_pcp_100_against_itself(shelf_scene):
+    from pme_sfm.metrics import pcp
+
+    gt = read_gt(shelf_scene[1])
+    scores = pcp(gt.joints3d, gt.joints3d, actors=tuple(gt.info["evaluated_actors"]),
+                 pred_layout="SHELF15")
+    assert scores["average"] == 100.0 and scores["num_frames"] > 250
+
+
 def test_shelf_gt_joints_are_shelf15_with_the_source_values(shelf_scene):
     src, root = shelf_scene
     gt = read_gt(root)

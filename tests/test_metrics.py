@@ -307,37 +307,15 @@ def test_camera_errors_bad_arguments_raise():
 # ----------------------------------------------------------------------------- real data (Shelf)
 
 def _shelf_dir():
-    import os
-    from pathlib import Path
+    from conftest import shared_path
 
-    root = Path(os.environ.get("PME_SFM_SHARED", Path(__file__).resolve().parents[2] / "shared"))
-    path = root / "data" / "shelf"
-    if not (path / "gt_4da.txt").is_file():
-        pytest.skip(f"real data not available: {path / 'gt_4da.txt'} is missing (set PME_SFM_SHARED)")
-    return path
-
-
-def _read_gt_4da(path):
-    """gt_4da.txt -> {frame: {actor: [15 x 3]}} (metres, NaN where not valid)."""
-    tokens = path.read_text().split()
-    num_joints, num_frames = int(tokens[0]), int(tokens[1])
-    pos, gt = 2, {}
-    for frame in range(num_frames):
-        count = int(tokens[pos])
-        pos += 1
-        gt[frame] = {}
-        for _ in range(count):
-            actor = int(tokens[pos])
-            block = np.array(tokens[pos + 1:pos + 1 + 4 * num_joints], float).reshape(4, num_joints)
-            pos += 1 + 4 * num_joints
-            joints = block[:3].T.copy()
-            joints[block[3] == 0] = np.nan
-            gt[frame][actor] = joints
-    return gt
+    return shared_path("data", "shelf")
 
 
 def test_shelf_gt_scores_itself_and_perturbations():
-    gt = _read_gt_4da(_shelf_dir() / "gt_4da.txt")
+    from pme_sfm.datasets.shelf import read_gt
+
+    gt = read_gt(_shelf_dir() / "gt_4da.txt")
     s = pcp(gt, gt, pred_layout="SHELF15")
     assert s["average"] == 100.0 and s["num_frames"] > 250
     # Moving every predicted joint 0.15 m sideways makes both endpoint errors 0.15 m, so exactly
@@ -357,13 +335,9 @@ def test_shelf_gt_scores_itself_and_perturbations():
 
 
 def test_shelf_cameras_through_a_similarity():
-    import json
+    from pme_sfm.datasets.shelf import read_calibration
 
-    calib = json.loads((_shelf_dir() / "calibration_4da.json").read_text())
-    gt = {}
-    for name, cam in calib.items():
-        RT = np.array(cam["RT"], float).reshape(3, 4)
-        gt[name] = (RT[:, :3], RT[:, 3])
+    gt = read_calibration(_shelf_dir() / "calibration_4da.json").cam_from_world
     to_est = Similarity(0.37, Rotation.random(random_state=4).as_matrix(), [10.0, 0.0, -3.0])
     est = {name: to_est.apply_to_camera(*pose) for name, pose in gt.items()}
     e = camera_errors(est, gt)
