@@ -128,6 +128,9 @@ def add_run_arguments(parser: argparse.ArgumentParser) -> None:
                         help="folder with the ONNX models for detection (or $PME_SFM_MODELS)")
     parser.add_argument("--mapper", choices=("incremental", "global"), default=None,
                         help="COLMAP mapper (default: the reconstruction stage's default)")
+    parser.add_argument("--scene-features", action=argparse.BooleanOptionalAction, default=None,
+                        help="background SIFT in the same images as the joints "
+                             "(default: on when the scene has videos/ or images/)")
     parser.add_argument("--overwrite", action="store_true", help="re-run stages whose outputs exist")
 
 
@@ -139,6 +142,8 @@ def _run_config(args: argparse.Namespace) -> dict:
         conf["detect"]["models_dir"] = str(args.models_dir)
     if args.mapper is not None:
         conf["reconstruct"]["mapper"] = args.mapper
+    if args.scene_features is not None:
+        conf["reconstruct"]["scene_features"] = args.scene_features
     return conf
 
 

@@ -143,3 +143,87 @@ def write_frustums(out_ply: str | Path, cameras: dict[str, tuple[Camera, np.ndar
     with atomic_file(out_ply, "wb") as f:
         f.write(data)
     return Path(out_ply)
+
+
+# ----------------------------------------------------------------------------- reconstruction outputs
+
+def model_scene_points(model, offsets: dict[str, int], images: dict[str, np.ndarray] | None = None
+                       ) -> tuple[np.ndarray, np.ndarray]:
+    """The background (SIFT) points of a pycolmap Reconstruction whose images hold SIFT rows first.
+
+    offsets: {image name: first joint row}; a point is a scene point when its first track element
+    is a SIFT row. Colours (RGB uint8) come from ``images`` {name: BGR image} at that observation
+    (the model's own colours otherwise). Returns (points [N x 3], colours [N x 3]).
+    """
+    pts, cols = [], []
+    for p in model.points3D.values():
+        el = p.track.elements[0]
+        image = model.image(el.image_id)
+        if el.point2D_idx >= offsets.get(image.name, 0):
+            continue
+        pts.append(p.xyz)
+        img = (images or {}).get(image.name)
+        if img is None:
+            cols.append(np.asarray(p.color, np.uint8))
+            continue
+        x, y = image.points2D[el.point2D_idx].xy - 0.5   # COLMAP -> OpenCV pixels
+        xi, yi = int(np.clip(round(x), 0, img.shape[1] - 1)), int(np.clip(round(y), 0, img.shape[0] - 1))
+        cols.append(img[yi, xi, ::-1].astype(np.uint8))
+    if not pts:
+        return np.zeros((0, 3)), np.zeros((0, 3), np.uint8)
+    return np.asarray(pts, float), np.asarray(cols, np.uint8)
+
+
+def joints_by_person(skeletons: dict[int, dict[int, np.ndarray]]) -> dict[int, np.ndarray]:
+    """{frame: {person id: [17 x 3]}} -> {person id: [K x 3]} all finite joints of that person."""
+    out: dict[int, list] = {}
+    for people in skeletons.values():
+        for pid, j in people.items():
+            j = np.asarray(j, float).reshape(-1, 3)
+            out.setdefault(int(pid), []).append(j[np.isfinite(j).all(axis=1)])
+    return {p: np.vstack(v) for p, v in out.items()}
+
+
+def sample_skeletons(skeletons: dict[int, dict[int, np.ndarray]], num_frames: int = 4) -> dict[int, np.ndarray]:
+    """{person id: [F x 17 x 3]} of ``num_frames`` evenly spaced frames (NaN where a person is absent)."""
+    frames = sorted(skeletons)
+    if not frames:
+        return {}
+    pick = [frames[i] for i in np.unique(np.linspace(0, len(frames) - 1, num_frames).round().astype(int))]
+    ids = sorted({p for f in pick for p in skeletons[f]})
+    out = {}
+    for pid in ids:
+        stack = [np.asarray(skeletons[f].get(pid, np.full((17, 3), np.nan)), float) for f in pick]
+        out[pid] = np.stack(stack)
+    return out
+
+
+def write_reconstruction_views(out_dir: str | Path, model, skeletons: dict[int, dict[int, np.ndarray]],
+                               cameras: dict[str, Camera], cam_from_world: dict[str, tuple[np.ndarray, np.ndarray]],
+                               scene_rows=None, frustum_size_m: float | None = None,
+                               voxel_size: float | None = None, outlier_std: float | None = 2.0) -> list[Path]:
+    """OUT/scene_points.ply (only with background SIFT: scene points + joints by person) and
+    OUT/preview.png (always: scene points or joints, cameras, a few frames of skeletons).
+
+    scene_rows: ``pme_sfm.reconstruction.database.SceneRows`` or None. Returns the paths written.
+    """
+    from pme_sfm.preview import render_preview
+
+    out_dir = Path(out_dir)
+    written = []
+    joints = joints_by_person(skeletons)
+    cams = {n: (cameras[n], *cam_from_world[n]) for n in cameras if n in cam_from_world}
+    if scene_rows is not None:
+        from pme_sfm.reconstruction.database import joint_row_offsets
+
+        pts, cols = model_scene_points(model, joint_row_offsets(cameras, scene_rows), scene_rows.images)
+        written.append(write_point_cloud(out_dir / "scene_points.ply", pts, cols, joints,
+                                         voxel_size=voxel_size, outlier_std=outlier_std))
+        pts, cols = clean_points(pts, cols, voxel_size, outlier_std)
+    else:
+        pts = np.vstack([j for j in joints.values()]) if joints else np.zeros((0, 3))
+        cols = np.vstack([np.tile(person_color(p), (len(j), 1)) for p, j in joints.items()]) if joints \
+            else np.zeros((0, 3), np.uint8)
+    written.append(render_preview(out_dir / "preview.png", pts, cols, cams, sample_skeletons(skeletons),
+                                  frustum_size_m=frustum_size_m))
+    return written

@@ -89,3 +89,52 @@ def test_preview_png(tmp_path):
     # empty input still gives a picture (just the background)
     empty = render_preview(tmp_path / "empty.png", np.zeros((0, 3)), None, {}, size=(320, 200))
     assert cv2.imread(str(empty)).shape == (200, 320, 3)
+
+
+def test_reconstruction_views_split_scene_points_from_joints(tmp_path):
+    """A model whose images hold SIFT rows first: scene points go to scene_points.ply in the image
+    colour, joints in their person's colour, and a preview is written; joints only: preview only."""
+    pycolmap = pytest.importorskip("pycolmap")
+    from pme_sfm.pointcloud import model_scene_points, person_color, write_reconstruction_views
+    from pme_sfm.reconstruction.database import SceneRows
+    from pme_sfm.scene_features import SceneFeatures
+
+    cams = _cameras()
+    rng = np.random.default_rng(0)
+    rec = pycolmap.Reconstruction()
+    n_sift, n_joint = 30, 5
+    floor = np.c_[rng.uniform(-2, 2, (n_sift, 2)), np.zeros(n_sift)]
+    joints = np.c_[rng.uniform(-0.3, 0.3, (n_joint, 2)), rng.uniform(0.2, 1.6, n_joint)]
+    images, feats = {}, {}
+    for i, (name, (cam, R, t)) in enumerate(cams.items(), start=1):
+        rec.add_camera_with_trivial_rig(cam.to_pycolmap(camera_id=i))
+        im = pycolmap.Image(name=name, camera_id=i, image_id=i)
+        proj = (np.vstack([floor, joints]) @ R.T + t)
+        uv = proj[:, :2] / proj[:, 2:] * 450 + [320, 180]   # COLMAP pixels
+        im.points2D = pycolmap.Point2DList([pycolmap.Point2D(p) for p in uv])
+        rec.add_image_with_trivial_frame(im, pycolmap.Rigid3d(pycolmap.Rotation3d(R), t))
+        images[name] = np.full((360, 640, 3), (10, 20, 200), np.uint8)   # BGR: red in RGB
+        feats[name] = SceneFeatures(np.zeros((n_sift, 2)), np.tile([1.0, 0, 0, 1], (n_sift, 1)),
+                                    np.zeros((n_sift, 128), np.uint8))
+    for k, X in enumerate(np.vstack([floor, joints])):
+        track = pycolmap.Track()
+        for i in (1, 2):
+            track.add_element(i, k)
+        rec.add_point3D(X, track, np.zeros(3, np.uint8))
+    rows = SceneRows(features=feats, matches={}, images=images)
+    pts, cols = model_scene_points(rec, {n: n_sift for n in cams}, images)
+    assert len(pts) == n_sift and np.allclose(np.sort(pts[:, 0]), np.sort(floor[:, 0]))
+    assert (cols == [200, 20, 10]).all()
+
+    skeletons = {0: {7: np.vstack([joints, np.full((12, 3), np.nan)])}}
+    poses = {n: (R, t) for n, (_, R, t) in cams.items()}
+    cameras = {n: c for n, (c, _, _) in cams.items()}
+    written = write_reconstruction_views(tmp_path / "a", rec, skeletons, cameras, poses, rows, outlier_std=None)
+    assert [p.name for p in written] == ["scene_points.ply", "preview.png"]
+    cloud = o3d.io.read_point_cloud(str(tmp_path / "a" / "scene_points.ply"))
+    c = np.round(np.asarray(cloud.colors) * 255).astype(int)
+    assert len(c) == n_sift + n_joint
+    assert (c[:n_sift] == [200, 20, 10]).all() and (c[n_sift:] == person_color(7)).all()
+    assert cv2.imread(str(tmp_path / "a" / "preview.png")).shape == (720, 1280, 3)
+    written = write_reconstruction_views(tmp_path / "b", rec, skeletons, cameras, poses, None)
+    assert [p.name for p in written] == ["preview.png"]

@@ -1,16 +1,26 @@
 #!/usr/bin/env python
-"""SIFT-only reconstruction of scenes with media, scored against SCENE/gt/cameras.json (markdown table).
+"""Background SIFT only vs joints only vs both in one reconstruction, scored against SCENE/gt (markdown).
 
-    python tools/eval_scene_features.py SCENE [SCENE ...] [--work DIR] [--frames median|N] [--num-frames N]
+    python tools/eval_scene_features.py SCENE [SCENE ...] [--work DIR] [--modes sift,joints,both]
+        [--gt-identities] [--frames median|N] [--num-frames N]
 
-For each scene: background SIFT (``pme_sfm.scene_features.sift_only_reconstruction``, people
-masked when poses/ exist), then camera errors after a similarity alignment on the camera centres
-(``pme_sfm.metrics.camera_errors``). Also lists the verified SIFT matches per camera pair, which
-tells why cameras are missing when the baselines are wide.
+For each scene:
+(a) ``sift``: background SIFT only, as plain COLMAP (``pme_sfm.scene_features.sift_only_reconstruction``,
+    people masked when poses/ exist);
+(b) ``joints``: ``pme-sfm match`` then ``pme-sfm reconstruct --no-scene-features``;
+(c) ``both``: the same identities, ``pme-sfm reconstruct --scene-features`` (SIFT and joints in
+    the same COLMAP images, one mapping and bundle adjustment).
+Camera errors after a similarity alignment on the camera centres (``pme_sfm.metrics.camera_errors``),
+MPJPE for (b, c) when the GT has COCO-17 joints, and for synthetic textured scenes (gt/info.json
+"background") the median distance of the scene points to the rendered surfaces.
+``--gt-identities`` uses SCENE/gt/identities.jsonl instead of the match stage.
+Also lists the verified SIFT matches per camera pair (SIFT only), which tells why cameras are
+missing when the baselines are wide.
 """
 from __future__ import annotations
 
 import argparse
+import json
 import logging
 import sys
 import tempfile
@@ -37,6 +47,7 @@ def pair_inliers(database_path: Path) -> dict[str, int]:
 
 
 def evaluate(scene_dir: Path, work_dir: Path, config: dict) -> dict:
+    """(a) SIFT only."""
     import pycolmap
 
     from pme_sfm.errors import InputError
@@ -46,7 +57,7 @@ def evaluate(scene_dir: Path, work_dir: Path, config: dict) -> dict:
 
     cameras = read_cameras(scene_dir / "cameras.json")
     gt = read_gt(scene_dir)
-    row = {"scene": scene_dir.name, "cameras": len(cameras), "registered": 0, "points": 0}
+    row = {"scene": scene_dir.name, "mode": "SIFT only", "cameras": len(cameras), "registered": 0, "points": 0}
     t0 = time.perf_counter()
     try:
         model = sift_only_reconstruction(scene_dir, work_dir, config)
@@ -81,22 +92,92 @@ def evaluate(scene_dir: Path, work_dir: Path, config: dict) -> dict:
     return row
 
 
+def scene_point_distances(scene_dir: Path, out: Path, similarity) -> dict:
+    """Median / 90th-percentile distance (m) of the model's scene points to the rendered planes."""
+    import pycolmap
+
+    from pme_sfm.pointcloud import model_scene_points
+    from pme_sfm.scene import read_gt
+    from pme_sfm.synth.render import Plane, distance_to_planes
+
+    gt = read_gt(scene_dir)
+    background = (gt.info or {}).get("background") if gt is not None else None
+    report = json.loads((out / "report.json").read_text())
+    offsets = report.get("scene_features", {}).get("joint_row_offset")
+    if not background or not offsets:
+        return {}
+    planes = [Plane(**{k: tuple(v) if isinstance(v, list) else v for k, v in p.items()})
+              for p in background["planes"]]
+    pts, _ = model_scene_points(pycolmap.Reconstruction(str(out / "sparse" / "0")), offsets)
+    if not len(pts):
+        return {}
+    d = distance_to_planes(similarity.apply(pts), planes)
+    return {"plane_dist_m_median": float(np.median(d)), "plane_dist_m_p90": float(np.percentile(d, 90))}
+
+
+def evaluate_joints(scene_dir: Path, work_dir: Path, identities: Path, scene_features: bool,
+                    sift_config: dict) -> dict:
+    """(b) joints only / (c) both: ``pme_sfm.reconstruction.reconstruct.main`` scored by ``pme_sfm.evaluation``."""
+    from pme_sfm.errors import InputError
+    from pme_sfm.evaluation import read_poses
+    from pme_sfm.metrics import camera_errors
+    from pme_sfm.reconstruction import reconstruct
+    from pme_sfm.scene import read_cameras, read_gt
+
+    cameras = read_cameras(scene_dir / "cameras.json")
+    row = {"scene": scene_dir.name, "mode": "joints + SIFT" if scene_features else "joints only",
+           "cameras": len(cameras), "registered": 0, "points": 0}
+    out = work_dir / ("both" if scene_features else "joints")
+    t0 = time.perf_counter()
+    try:
+        reconstruct.main(scene_dir, identities, out, {"scene_features": scene_features,
+                                                      "scene_feature_options": sift_config})
+    except reconstruct.ReconstructionError as e:
+        row.update(error=str(e), seconds=time.perf_counter() - t0)
+        return row
+    row["seconds"] = time.perf_counter() - t0
+    report = json.loads((out / "report.json").read_text())
+    row.update(registered=len(report["cameras_registered"]), points=report["num_points3D"])
+    sf = report.get("scene_features", {})
+    if sf.get("enabled"):
+        row["points"] = f"{sf['num_scene_points3D']} SIFT + {sf['num_joint_points3D']} joints"
+    gt = read_gt(scene_dir)
+    est = read_poses(out)
+    if gt is None or len(set(est) & set(gt.cam_from_world)) < 3:
+        return row
+    err = camera_errors(est, gt.cam_from_world)
+    row.update({k: err[k] for k in ("rotation_deg_median", "rotation_deg_max", "position_m_median",
+                                    "position_m_max", "position_rel_max", "scale_error_rel")})
+    try:
+        from pme_sfm.evaluation import evaluate as evaluate_output
+
+        figures = evaluate_output(scene_dir, out)
+        if "mpjpe_mm" in figures:
+            row["mpjpe_mm"] = figures["mpjpe_mm"]
+    except (ValueError, KeyError, InputError) as e:
+        logger.warning("%s: no joint errors (%s)", scene_dir, e)
+    row.update(scene_point_distances(scene_dir, out, err["similarity"]))
+    return row
+
+
 def markdown(rows: list[dict]) -> str:
     def f(v, fmt):
         return "–" if v is None or (isinstance(v, float) and not np.isfinite(v)) else format(v, fmt)
 
-    lines = ["| scene | registered | 3D points | rot. err. median / max (deg) | position err. median / max (m) "
-             "| pos. err. max / scene size | time (s) |",
-             "|---|---|---|---|---|---|---|"]
+    lines = ["| scene | method | registered | 3D points | rot. err. median / max (deg) "
+             "| position err. median / max (m) | pos. err. max / scene size | MPJPE (mm) "
+             "| scene points to surfaces, median (m) | time (s) |",
+             "|---|---|---|---|---|---|---|---|---|---|"]
     for r in rows:
         lines.append(
-            f"| {r['scene']} | {r['registered']} / {r['cameras']} | {r['points']} "
-            f"| {f(r.get('rotation_deg_median'), '.2f')} / {f(r.get('rotation_deg_max'), '.2f')} "
-            f"| {f(r.get('position_m_median'), '.3f')} / {f(r.get('position_m_max'), '.3f')} "
-            f"| {f(r.get('position_rel_max'), '.1%')} | {r['seconds']:.1f} |")
+            f"| {r['scene']} | {r.get('mode', 'SIFT only')} | {r['registered']} / {r['cameras']} | {r['points']} "
+            f"| {f(r.get('rotation_deg_median'), '.3f')} / {f(r.get('rotation_deg_max'), '.3f')} "
+            f"| {f(r.get('position_m_median'), '.4f')} / {f(r.get('position_m_max'), '.4f')} "
+            f"| {f(r.get('position_rel_max'), '.2%')} | {f(r.get('mpjpe_mm'), '.1f')} "
+            f"| {f(r.get('plane_dist_m_median'), '.4f')} | {r['seconds']:.1f} |")
     for r in rows:
         if "error" in r:
-            lines.append(f"\n{r['scene']}: {r['error']}")
+            lines.append(f"\n{r['scene']} ({r.get('mode', 'SIFT only')}): {r['error']}")
         if r.get("relative"):
             rr = r["relative"]
             lines.append(f"\n{r['scene']}: only {rr['pair']} registered; relative rotation error "
@@ -114,7 +195,14 @@ def main(argv=None) -> int:
     parser.add_argument("--frames", default="median", help="'median' or a frame index")
     parser.add_argument("--num-frames", type=int, default=9)
     parser.add_argument("--max-image-size", type=int, default=2000)
+    parser.add_argument("--modes", default="sift,joints,both",
+                        help="comma-separated subset of sift (SIFT only), joints (joints only), both")
+    parser.add_argument("--gt-identities", action="store_true",
+                        help="use SCENE/gt/identities.jsonl instead of running the match stage")
     args = parser.parse_args(argv)
+    modes = [m.strip() for m in args.modes.split(",") if m.strip()]
+    if set(modes) - {"sift", "joints", "both"}:
+        parser.error(f"--modes: unknown {sorted(set(modes) - {'sift', 'joints', 'both'})}")
     logging.basicConfig(level=logging.INFO, format="%(levelname).1s %(name)s: %(message)s")
     import pycolmap
 
@@ -125,7 +213,17 @@ def main(argv=None) -> int:
     with tempfile.TemporaryDirectory() as tmp:
         work = args.work or Path(tmp)
         for scene in args.scenes:
-            rows.append(evaluate(scene, work / scene.name, config))
+            if "sift" in modes:
+                rows.append(evaluate(scene, work / scene.name / "sift", config))
+            if {"joints", "both"} & set(modes):
+                identities = scene / "gt" / "identities.jsonl"
+                if not args.gt_identities:
+                    from pme_sfm.matching import match_people
+
+                    identities = match_people.main(scene, work / scene.name / "match", {"overwrite": True})
+                for mode in ("joints", "both"):
+                    if mode in modes:
+                        rows.append(evaluate_joints(scene, work / scene.name, identities, mode == "both", config))
     print(markdown(rows))
     return 0
 

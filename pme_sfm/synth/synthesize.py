@@ -79,6 +79,8 @@ DEFAULT_CONFIG = {
     "sign_flip_prob": 0.4,
     "flip_quantile": 0.5,               # elements below this quantile of |x| may flip sign
     "occlusion_mixing": 0.8,
+    # --- media: a rendered textured background (floor + walls, pme_sfm.synth.render), no people drawn
+    "background_images": False,         # write SCENE/images/<camera>/000000.png; planes in gt/info.json
 }
 
 
@@ -180,8 +182,9 @@ def validate_config(cfg: dict) -> dict:
     models = cfg["camera_models"]
     if not isinstance(models, list) or not models or set(models) - {"PINHOLE", "OPENCV", "SIMPLE_RADIAL"}:
         bad("camera_models", "expected a list drawn from PINHOLE, OPENCV, SIMPLE_RADIAL")
-    if not isinstance(cfg["features"], bool):
-        bad("features", "expected true or false")
+    for key in ("features", "background_images"):
+        if not isinstance(cfg[key], bool):
+            bad(key, "expected true or false")
     fw = cfg["feature_weights"]
     if not isinstance(fw, dict) or set(fw) - set(appearance.DEFAULT_WEIGHTS):
         bad("feature_weights", f"expected an object with keys among {sorted(appearance.DEFAULT_WEIGHTS)}")
@@ -310,7 +313,32 @@ def generate_scene(config: dict):
               "area_size_m": list(cfg["area_size_m"]),
               "stats": stats,
               "config": {k: v for k, v in cfg.items() if k != "preset"}})
+    if cfg["background_images"]:
+        from dataclasses import asdict
+
+        from pme_sfm.synth.render import default_planes
+
+        gt.info["background"] = {"seed": cfg["seed"], "images": "images/<camera>/000000.png",
+                                 "planes": [asdict(p) for p in default_planes()]}
     return cameras, poses, gt
+
+
+def write_background_images(scene_dir: Path, cameras, gt: GroundTruth) -> Path:
+    """Render the textured planes of ``gt.info["background"]`` for every camera into SCENE/images/."""
+    import cv2
+
+    from pme_sfm.atomic import atomic_dir
+    from pme_sfm.synth.render import Plane, render_background
+
+    bg = gt.info["background"]
+    planes = [Plane(**{k: tuple(v) if isinstance(v, list) else v for k, v in p.items()}) for p in bg["planes"]]
+    with atomic_dir(Path(scene_dir) / "images") as tmp:
+        for name, cam in cameras.items():
+            img = render_background(cam, *gt.cam_from_world[name], planes=planes, seed=int(bg["seed"]))
+            (tmp / name).mkdir()
+            if not cv2.imwrite(str(tmp / name / "000000.png"), img):
+                raise OSError(f"{tmp / name / '000000.png'}: cannot write the image")
+    return Path(scene_dir) / "images"
 
 
 def main(out_dir: str | Path, preset: str = "default", overrides: dict | None = None,
@@ -321,6 +349,8 @@ def main(out_dir: str | Path, preset: str = "default", overrides: dict | None = 
     cameras, poses, gt = generate_scene(cfg)
     t1 = time.perf_counter()
     out = write_scene(out_dir, cameras, poses, gt, overwrite=overwrite)
+    if cfg["background_images"]:
+        write_background_images(out, cameras, gt)
     s = gt.info["stats"]
     logger.info("synth %s: %d cameras, %d people, %d frames, %d person views (%.0f%%), %d spurious, "
                 "occluded joints %.1f%%; generated in %.1f s, written in %.1f s -> %s",
