@@ -11,9 +11,9 @@ from pathlib import Path
 import numpy as np
 
 from pme_sfm.errors import InputError
-from pme_sfm.metrics import camera_errors, mpjpe, pcp
+from pme_sfm.metrics import PCP_LIMB_NAMES, camera_errors, mpjpe, pcp
 from pme_sfm.scene import read_gt, read_skeletons
-from pme_sfm.skeleton import BODY_JOINTS
+from pme_sfm.skeleton import BODY_JOINTS, COCO17_JOINTS, LAYOUTS
 
 
 def read_poses(out: Path) -> dict:
@@ -76,6 +76,11 @@ def evaluate(scene: Path, out: Path) -> dict:
            "scale_error_rel": cam["scale_error_rel"],
            "reprojection_px": report["mean_reprojection_error_px"], "points3D": report["num_points3D"],
            "mapper": report["mapper"], "reconstruct_s": round(sum(report["timings_s"].values()), 2)}
+    matching = out / "matching.json"
+    if matching.is_file():
+        timing = json.loads(matching.read_text()).get("timing", {})
+        if "total_s" in timing:
+            res["match_s"] = round(float(timing["total_s"]), 2)
     if gt.joint_layout == "COCO17" and gt.joints3d:
         ids = map_ids(aligned, gt.joints3d, lambda j: j)
         pred, truth = [], []
@@ -89,19 +94,49 @@ def evaluate(scene: Path, out: Path) -> dict:
             res["mpjpe_mm"] = 1000 * mpjpe(np.stack(pred), np.stack(truth))
             body = list(BODY_JOINTS)
             res["mpjpe_body_mm"] = 1000 * mpjpe(np.stack(pred)[:, body], np.stack(truth)[:, body])
-        res["pcp"] = pcp(aligned, gt.joints3d, actors=sorted(ids.values()))["average"]
+        r = pcp(aligned, gt.joints3d, actors=sorted(ids.values()))
+        res["pcp"] = r["average"]
+        res["pcp_per_limb"] = {k: round(float(v), 1) for k, v in r["per_limb"].items()}
     elif gt.joint_layout == "SHELF15" and gt.joints3d:
         actors = tuple(gt.info.get("evaluated_actors", (0, 1, 2)))
         r = pcp(aligned, gt.joints3d, actors=actors)
         res["pcp"] = r["average"]
         res["pcp_per_actor"] = {int(k): round(float(v), 1) for k, v in r["per_actor"].items()}
+        res["pcp_per_limb"] = {k: round(float(v), 1) for k, v in r["per_limb"].items()}
     return res
+
+
+def gt_lower_leg_m(scene: Path) -> float:
+    """Median knee-ankle length of the GT people (COCO17 or SHELF15 GT), metres: the scale prior
+    that knows the people, for separating the prior's error from the reconstruction's."""
+    gt = read_gt(Path(scene))
+    names = COCO17_JOINTS if gt.joint_layout == "COCO17" else LAYOUTS[gt.joint_layout]
+    legs = [(names.index(f"{s}_knee"), names.index(f"{s}_ankle")) for s in ("l", "r")]
+    lengths = [np.linalg.norm(np.asarray(j)[k] - np.asarray(j)[a])
+               for people in gt.joints3d.values() for j in people.values() for k, a in legs]
+    lengths = np.asarray(lengths, float)
+    lengths = lengths[np.isfinite(lengths)]
+    if not len(lengths):
+        raise InputError(f"{scene}/gt/joints3d.jsonl: no GT knee-ankle pairs")
+    return float(np.median(lengths))
+
+
+def format_limb_table(rows: dict[str, dict]) -> str:
+    """Markdown table of the PCP per limb (and per actor on Shelf), one row per run."""
+    actors = sorted({a for r in rows.values() for a in r.get("pcp_per_actor", {})})
+    cols = [f"actor {a}" for a in actors] + list(PCP_LIMB_NAMES)
+    lines = ["| run | " + " | ".join(cols) + " |", "|---" * (len(cols) + 1) + "|"]
+    for name, r in rows.items():
+        vals = [r.get("pcp_per_actor", {}).get(a) for a in actors] + \
+               [r.get("pcp_per_limb", {}).get(n) for n in PCP_LIMB_NAMES]
+        lines.append(f"| {name} | " + " | ".join("-" if v is None else f"{v:.1f}" for v in vals) + " |")
+    return "\n".join(lines)
 
 
 def format_table(rows: dict[str, dict]) -> str:
     """Markdown table, one row per evaluated run."""
     cols = ["registered", "rotation_deg_max", "position_m_max", "position_rel_max", "scale_error_rel",
-            "mpjpe_mm", "pcp", "reprojection_px", "points3D", "reconstruct_s"]
+            "mpjpe_mm", "pcp", "reprojection_px", "points3D", "match_s", "reconstruct_s"]
     fmt = {"rotation_deg_max": "{:.3f}", "position_m_max": "{:.4f}", "position_rel_max": "{:.2%}",
            "scale_error_rel": "{:.2%}", "mpjpe_mm": "{:.1f}", "pcp": "{:.1f}", "reprojection_px": "{:.2f}"}
     lines = ["| run | " + " | ".join(cols) + " |", "|---" * (len(cols) + 1) + "|"]

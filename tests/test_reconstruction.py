@@ -235,6 +235,7 @@ def test_interrupted_export_leaves_no_output(scene, tmp_path, monkeypatch):
     ({"origin_camera": "camX"}, "origin camera 'camX'"),
     ({"camera_distance": ["cam0", "camX", 1.0]}, "camera distance"),
     ({"joint_noise_px": 0}, "joint_noise_px"),
+    ({"skeleton_source": "colmap"}, "skeleton_source"),
 ])
 def test_bad_options_raise_input_error(scene, tmp_path, config, message):
     with pytest.raises(InputError, match=message):
@@ -271,3 +272,18 @@ def test_cli_help(capsys):
         cli.main(["reconstruct", "--help"])
     assert e.value.code == 0
     assert "--camera-distance" in capsys.readouterr().out
+
+
+def test_evaluation_reports_limbs_and_the_gt_leg_prior(out, scene):
+    from pme_sfm.evaluation import evaluate, format_limb_table, gt_lower_leg_m
+
+    info = json.loads((scene / "gt" / "info.json").read_text())
+    legs = sorted(info["lower_leg_m"].values())
+    assert legs[0] <= gt_lower_leg_m(scene) <= legs[-1]
+    figures = evaluate(scene, out)
+    assert set(figures["pcp_per_limb"]) >= {"head", "torso", "l_lower_arm"}
+    assert min(figures["pcp_per_limb"].values()) >= 95.0
+    table = format_limb_table({"run": figures})
+    assert table.splitlines()[0].startswith("| run | r_lower_leg") and "| run | 1" in table.splitlines()[2]
+    report = json.loads((out / "report.json").read_text())
+    assert set(report["skeletons"]["left_right_relabelled"]) <= set(report["cameras"])

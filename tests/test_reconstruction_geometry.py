@@ -73,3 +73,92 @@ def test_scale_and_origin_frame():
     np.testing.assert_allclose(t_new, 0, atol=1e-12)
     with pytest.raises(ValueError, match="lower legs"):
         scale.scale_from_lower_legs({0: {0: np.full((17, 3), np.nan)}})
+
+
+def _ring_cameras(num: int, radius: float = 4.0):
+    """num cameras on a circle at 1.5 m height looking at the origin: (names, {name: Camera}, poses)."""
+    cams, poses = {}, {}
+    for k in range(num):
+        a = 2 * np.pi * k / num
+        C = np.array([radius * np.cos(a), radius * np.sin(a), 1.5])
+        z = -C / np.linalg.norm(C)
+        x = np.cross(z, [0, 0, 1.0]); x /= np.linalg.norm(x)
+        R = np.stack([x, np.cross(z, x), z])
+        name = f"c{k}"
+        cams[name] = Camera(name, "PINHOLE", 1000, 800, [1000.0, 1000.0, 500.0, 400.0])
+        poses[name] = (R, -R @ C)
+    return list(cams), cams, poses
+
+
+def test_robust_dlt_prefers_the_confident_pair_when_an_outlier_explains_itself():
+    # three views, one a low-score outlier (30 px): the outlier drags a three-view DLT so that a good
+    # view looks worst (dropping the worst view kept the outlier and gave a point 13 cm off); every
+    # pair explains only itself, so the confident pair must win
+    names, cams, poses = _ring_cameras(5)
+    P = np.stack([np.c_[poses[c]] for c in names])
+    X = np.array([[0.2, -0.1, 1.0]])
+    Xc = np.einsum("cij,nj->nci", P[:, :, :3], X) + P[None, :, :, 3]
+    uv = Xc[..., :2] / Xc[..., 2:3]
+    uv[0, 1] += [0.03, 0.0]
+    valid = np.array([[True, True, True, False, False]])
+    scores = np.array([[0.9, 0.3, 0.8, 0.0, 0.0]])
+    est, used, err = mapping.triangulate_dlt(P, uv, valid, np.full(5, 1000.0), max_error_px=4.0,
+                                             weights=scores)
+    np.testing.assert_allclose(est, X, atol=1e-9)
+    assert used.tolist() == [[True, False, True, False, False]]
+    # equal scores: a tie between pairs; still one of the self-consistent pairs, never a blend
+    est_eq, used_eq, _ = mapping.triangulate_dlt(P, uv, valid, np.full(5, 1000.0), max_error_px=4.0)
+    assert used_eq.sum() == 2 and err[0] < 1e-6
+
+
+def _person_scene(names, cams, poses, swap_view: str | None, swap_pair=("l_wrist", "r_wrist")):
+    """One person (17 joints, 3 frames) seen by every camera; in ``swap_view`` the labels of
+    ``swap_pair`` are exchanged like a detector's left/right confusion."""
+    rng = np.random.default_rng(0)
+    J = rng.uniform(-0.4, 0.4, (17, 3)) + [0, 0, 1.0]
+    # the two sides well apart so a swap is visible from every camera
+    J[[skeleton.JOINT_INDEX[n] for n in skeleton.COCO17_JOINTS if n.startswith("l_")], 0] += 0.3
+    J[[skeleton.JOINT_INDEX[n] for n in skeleton.COCO17_JOINTS if n.startswith("r_")], 0] -= 0.3
+    poses_2d = {}
+    for c in names:
+        R, t = poses[c]
+        px = cams[c].project(J @ R.T + t)
+        kp = np.c_[px, np.full(17, 0.9)]
+        if c == swap_view:
+            a, b = (skeleton.JOINT_INDEX[n] for n in swap_pair)
+            kp[[a, b]] = kp[[b, a]]
+        poses_2d[c] = {f: PoseFrame(kp[None].copy()) for f in range(3)}
+    scene = Scene(root=None, cameras=cams, poses=poses_2d)
+    ids = {(c, f): np.array([5]) for c in names for f in range(3)}
+    return J, correspondences.build_observations(scene, ids)
+
+
+def test_left_right_swap_in_one_view_is_relabelled():
+    names, cams, poses = _ring_cameras(4)
+    J, obs = _person_scene(names, cams, poses, swap_view="c2")
+    allk, X, used, _ = mapping.triangulate_keys(obs, cams, poses, 4.0, 1.0)
+    lw, rw = skeleton.JOINT_INDEX["l_wrist"], skeleton.JOINT_INDEX["r_wrist"]
+    keys = correspondences.unpack_keys(allk)
+    assert not used[keys[:, 2] == lw, names.index("c2")].any()  # the swapped view is an outlier
+    ok = np.isfinite(X).all(1)
+    fixed, counts = mapping.fix_left_right_swaps(obs, cams, poses, dict(zip(allk[ok], X[ok])), 4.0)
+    assert counts == {"c0": 0, "c1": 0, "c2": 6, "c3": 0}  # both wrists in 3 frames
+    row = np.flatnonzero((fixed.keys["c2"][:, 0] == 1) & (fixed.keys["c2"][:, 2] == lw))[0]
+    R, t = poses["c2"]
+    np.testing.assert_allclose(fixed.xy["c2"][row], cams["c2"].project((J[lw] @ R.T + t)[None])[0], atol=1e-6)
+    assert (np.diff(correspondences.pack_keys(fixed.keys["c2"])) > 0).all()  # still sorted, unique
+    # after relabelling, every view agrees
+    _, X2, used2, _ = mapping.triangulate_keys(fixed, cams, poses, 4.0, 1.0)
+    assert used2.all()
+    np.testing.assert_allclose(X2.reshape(3, 17, 3), np.broadcast_to(J, (3, 17, 3)), atol=1e-6)
+
+
+def test_no_swap_no_relabelling():
+    names, cams, poses = _ring_cameras(4)
+    _, obs = _person_scene(names, cams, poses, swap_view=None)
+    allk, X, _, _ = mapping.triangulate_keys(obs, cams, poses, 4.0, 1.0)
+    fixed, counts = mapping.fix_left_right_swaps(obs, cams, poses, dict(zip(allk, X)), 4.0)
+    assert sum(counts.values()) == 0
+    for c in names:
+        np.testing.assert_array_equal(fixed.keys[c], obs.keys[c])
+        np.testing.assert_array_equal(fixed.xy[c], obs.xy[c])

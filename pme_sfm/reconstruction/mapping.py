@@ -161,53 +161,87 @@ def clean_model(rec, image_keys: dict[int, np.ndarray], max_reproj_error_px: flo
 
 # ----------------------------------------------------------------------------- triangulation
 
+def _dlt(P: np.ndarray, uv: np.ndarray, w: np.ndarray) -> np.ndarray:
+    """Linear triangulation of N points: P [C x 3 x 4], uv [N x C x 2], w [N x C] row weights (0 = unused)."""
+    rows_u = (uv[..., 0:1] * P[None, :, 2] - P[None, :, 0]) * w[..., None]
+    rows_v = (uv[..., 1:2] * P[None, :, 2] - P[None, :, 1]) * w[..., None]
+    _, _, vt = np.linalg.svd(np.concatenate([rows_u, rows_v], axis=1))
+    Xh = vt[:, -1]
+    with np.errstate(divide="ignore", invalid="ignore"):
+        return Xh[:, :3] / Xh[:, 3:4]
+
+
+def _reprojection_px(P: np.ndarray, X: np.ndarray, uv: np.ndarray, focal_px: np.ndarray) -> np.ndarray:
+    """[N x C] reprojection errors in pixels; points behind a camera (or not finite) get 1e9."""
+    Xc = np.einsum("cij,nj->nci", P[:, :, :3], X) + P[None, :, :, 3]
+    with np.errstate(divide="ignore", invalid="ignore"):
+        e = np.linalg.norm(Xc[..., :2] / Xc[..., 2:3] - uv, axis=-1) * focal_px[None]
+    return np.where((Xc[..., 2] > 0) & np.isfinite(e), e, 1e9)
+
+
 def triangulate_dlt(cam_from_world: np.ndarray, uv: np.ndarray, valid: np.ndarray, focal_px: np.ndarray,
-                    max_error_px: float, min_angle_deg: float = 1.0):
-    """Robust multi-view DLT for many points at once.
+                    max_error_px: float, min_angle_deg: float = 1.0, weights: np.ndarray | None = None,
+                    num_refinements: int = 3):
+    """Robust multi-view triangulation of many points at once (exhaustive two-view RANSAC + DLT).
 
     cam_from_world: [C x 3 x 4]; uv: [N x C x 2] normalised image coordinates; valid: [N x C] bool;
-    focal_px: [C] to express errors in pixels. The view with the largest reprojection error is
-    dropped while it exceeds ``max_error_px`` and more than two views remain.
+    focal_px: [C] to express errors in pixels; weights: [N x C] confidence of each observation
+    (detector scores; None = all 1). Every pair of views proposes a point; its support is the summed
+    weight of the views that reproject within ``max_error_px`` (the pair itself must). The best
+    supported hypothesis is refined by DLT on its inliers (re-selecting them ``num_refinements``
+    times). Why not "drop the worst view": one gross outlier among three views drags the first DLT
+    so far that the worst-looking view is often a good one; with the score as support, a confident
+    pair beats a pair that includes a low-score outlier when both explain only themselves.
     Returns (points [N x 3] with NaN where rejected, views used [N x C] bool, errors [N] mean px).
     """
     P = np.asarray(cam_from_world, float)
-    valid = np.asarray(valid, bool).copy()
+    valid = np.asarray(valid, bool)
     n, c = valid.shape
+    focal_px = np.asarray(focal_px, float)
+    w = np.ones((n, c)) if weights is None else np.nan_to_num(np.asarray(weights, float))
+    w = np.where(valid, np.maximum(w, 1e-3), 0.0)
+    best = np.full(n, -np.inf)
+    inl = np.zeros((n, c), bool)
+    for a in range(c):
+        for b in range(a + 1, c):
+            idx = np.flatnonzero(valid[:, a] & valid[:, b])
+            if len(idx) == 0:
+                continue
+            Xp = _dlt(P[[a, b]], uv[idx][:, [a, b]], np.ones((len(idx), 2)))
+            ok = valid[idx] & (_reprojection_px(P, Xp, uv[idx], focal_px) <= max_error_px)
+            ok &= ok[:, [a]] & ok[:, [b]]  # the pair must explain itself
+            # tiny tie-break towards more views, then towards the lower pair index (deterministic)
+            support = np.where(ok.any(1), (w[idx] * ok).sum(1) + 1e-6 * ok.sum(1), -np.inf)
+            better = support > best[idx]
+            best[idx[better]] = support[better]
+            inl[idx[better]] = ok[better]
     X = np.full((n, 3), np.nan)
-    err = np.zeros((n, c))
-    active = np.flatnonzero(valid.sum(1) >= 2)
-    while len(active):
-        v = valid[active]
-        # A X = 0 with rows u P3 - P1 and v P3 - P2 per view; views not used are zero rows
-        w = v[..., None].astype(float)
-        rows_u = (uv[active, :, 0:1] * P[None, :, 2] - P[None, :, 0]) * w
-        rows_v = (uv[active, :, 1:2] * P[None, :, 2] - P[None, :, 1]) * w
-        _, _, vt = np.linalg.svd(np.concatenate([rows_u, rows_v], axis=1))
-        Xh = vt[:, -1]
-        Xt = Xh[:, :3] / Xh[:, 3:4]
-        Xc = np.einsum("cij,nj->nci", P[:, :, :3], Xt) + P[None, :, :, 3]
-        with np.errstate(divide="ignore", invalid="ignore"):
-            e = np.linalg.norm(Xc[..., :2] / Xc[..., 2:3] - uv[active], axis=-1) * focal_px[None]
-        e = np.where(Xc[..., 2] > 0, e, 1e9)  # behind a camera: always the worst view
-        e = np.where(v, e, -np.inf)
-        X[active], err[active] = Xt, np.where(v, e, 0.0)
-        worst = np.argmax(e, axis=1)
-        bad = (e[np.arange(len(e)), worst] > max_error_px) & (v.sum(1) > 2)
-        valid[active[bad], worst[bad]] = False
-        active = active[bad]
-    nv = valid.sum(1)
-    ok = (nv >= 2) & np.all(np.where(valid, err <= max_error_px, True), axis=1)
+    err = np.full((n, c), 1e9)
+    active = np.flatnonzero(inl.sum(1) >= 2)
+    for _ in range(max(1, int(num_refinements))):
+        if len(active) == 0:
+            break
+        X[active] = _dlt(P, uv[active], inl[active].astype(float))
+        err[active] = _reprojection_px(P, X[active], uv[active], focal_px)
+        new = valid[active] & (err[active] <= max_error_px)
+        keep = new.sum(1) >= 2  # a refinement that loses its support keeps the previous inliers
+        changed = keep & (new != inl[active]).any(1)
+        inl[active[keep]] = new[keep]
+        active = active[changed]
+    used = inl & (err <= max_error_px)
+    nv = used.sum(1)
+    ok = (nv >= 2) & np.isfinite(X).all(1)
     # triangulation angle: the widest pair of rays must open by min_angle_deg
     centres = np.stack([-Pc[:, :3].T @ Pc[:, 3] for Pc in P])
     rays = np.nan_to_num(X)[:, None, :] - centres[None]
     rays /= np.linalg.norm(rays, axis=-1, keepdims=True) + 1e-12
     cos = np.einsum("nad,nbd->nab", rays, rays)
-    pair = valid[:, :, None] & valid[:, None, :]
+    pair = used[:, :, None] & used[:, None, :]
     ok &= np.where(pair, cos, 1.0).min(axis=(1, 2)) <= np.cos(np.radians(min_angle_deg))
     X[~ok] = np.nan
-    valid[~ok] = False
-    mean_err = np.where(ok, np.where(valid, err, 0).sum(1) / np.maximum(nv, 1), np.nan)
-    return X, valid, mean_err
+    used[~ok] = False
+    mean_err = np.where(ok, np.where(used, err, 0).sum(1) / np.maximum(nv, 1), np.nan)
+    return X, used, mean_err
 
 
 def registered_poses(rec, image_ids: dict[str, int]) -> dict[str, tuple[np.ndarray, np.ndarray]]:
@@ -220,17 +254,20 @@ def registered_poses(rec, image_ids: dict[str, int]) -> dict[str, tuple[np.ndarr
     return out
 
 
-def gather_views(obs: Observations, cameras: dict[str, Camera], names: list[str]):
-    """All keys seen by at least one of ``names``: (packed keys [N], uv normalised [N x C x 2], valid [N x C])."""
+def gather_views(obs: Observations, cameras: dict[str, Camera], names: list[str], with_scores: bool = False):
+    """All keys seen by at least one of ``names``: (packed keys [N], uv normalised [N x C x 2], valid [N x C])
+    and, with ``with_scores``, the detector scores [N x C] (0 where not seen)."""
     packed = {c: obs.packed(c) for c in names}
     allk = np.unique(np.concatenate([packed[c] for c in names])) if names else np.zeros(0, np.int64)
     uv = np.zeros((len(allk), len(names), 2))
     valid = np.zeros((len(allk), len(names)), bool)
+    score = np.zeros((len(allk), len(names)))
     for ci, c in enumerate(names):
         idx = np.searchsorted(allk, packed[c])
         uv[idx, ci] = cameras[c].undistort_to_normalized(obs.xy[c])
         valid[idx, ci] = True
-    return allk, uv, valid
+        score[idx, ci] = obs.score[c]
+    return (allk, uv, valid, score) if with_scores else (allk, uv, valid)
 
 
 def triangulate_keys(obs: Observations, cameras: dict[str, Camera],
@@ -241,7 +278,7 @@ def triangulate_keys(obs: Observations, cameras: dict[str, Camera],
     Returns (packed keys [N], points [N x 3] NaN when rejected, views [N x C] bool, camera names).
     """
     names = [c for c in obs.cameras if c in poses]
-    allk, uv, valid = gather_views(obs, cameras, names)
+    allk, uv, valid, score = gather_views(obs, cameras, names, with_scores=True)
     if len(names) < 2 or len(allk) == 0:
         return allk, np.full((len(allk), 3), np.nan), valid, names
     P = np.stack([np.c_[poses[c][0], poses[c][1]] for c in names])
@@ -251,7 +288,8 @@ def triangulate_keys(obs: Observations, cameras: dict[str, Camera],
     chunk = 20000  # bounds the memory of the batched SVD
     for s in range(0, len(allk), chunk):
         X[s:s + chunk], used[s:s + chunk], _ = triangulate_dlt(P, uv[s:s + chunk], valid[s:s + chunk],
-                                                               focal, max_error_px, min_angle_deg)
+                                                               focal, max_error_px, min_angle_deg,
+                                                               weights=score[s:s + chunk])
     return allk, X, used, names
 
 
@@ -287,3 +325,90 @@ def model_from_fixed_poses(cameras: dict[str, Camera], obs: Observations, image_
             track.add_element(image_ids[names[ci]], int(rows[names[ci]][i]))
         rec.add_point3D(X[i], track, color)
     return rec
+
+
+# ----------------------------------------------------------------------------- left/right swaps
+
+def mirror_joints() -> np.ndarray:
+    """[17] COCO-17 index of each joint's left/right counterpart (itself for the nose)."""
+    from pme_sfm import skeleton
+
+    names = skeleton.COCO17_JOINTS
+    swap = {"l_": "r_", "r_": "l_"}
+    return np.array([skeleton.JOINT_INDEX.get(swap.get(n[:2], "") + n[2:], i) if n[:2] in swap else i
+                     for i, n in enumerate(names)])
+
+
+def fix_left_right_swaps(obs: Observations, cameras: dict[str, Camera],
+                         poses: dict[str, tuple[np.ndarray, np.ndarray]], points: dict[int, np.ndarray],
+                         max_error_px: float) -> tuple[Observations, dict[str, int]]:
+    """Relabel joints whose left/right label is swapped in one view (2D detectors do this often).
+
+    points: {packed key: 3D point} triangulated without trusting any single view (the robust DLT).
+    A detection labelled j is relabelled as its mirror joint j' when it reprojects beyond
+    ``max_error_px`` from the point of j but within it from the point of j' (and, when j' is
+    detected too, the exchanged pair fits better than the given one: both move together).
+    Returns (new observations, rows relabelled per camera); the rows stay sorted by key.
+    """
+    mirror = mirror_joints()
+    keys_all = np.fromiter(points, np.int64, len(points))
+    order = np.argsort(keys_all)
+    keys_sorted = keys_all[order]
+    pts = np.stack([points[k] for k in keys_all[order]]) if len(keys_all) else np.zeros((0, 3))
+
+    def lookup(packed):
+        idx = np.clip(np.searchsorted(keys_sorted, packed), 0, max(len(keys_sorted) - 1, 0))
+        found = (len(keys_sorted) > 0) & (keys_sorted[idx] == packed) if len(keys_sorted) else \
+            np.zeros(len(packed), bool)
+        X = np.full((len(packed), 3), np.nan)
+        X[found] = pts[idx[found]]
+        return X
+
+    out = Observations(duplicate_ids=dict(obs.duplicate_ids))
+    counts = {}
+    for cam in obs.cameras:
+        keys, xy, score = obs.keys[cam].copy(), obs.xy[cam], obs.score[cam]
+        if cam not in poses or len(keys) == 0:
+            out.keys[cam], out.xy[cam], out.score[cam] = keys, xy, score
+            continue
+        R, t = poses[cam]
+        mkeys = keys.copy()
+        mkeys[:, 2] = mirror[keys[:, 2]]
+
+        def err(X):
+            e = np.full(len(X), np.inf)
+            ok = np.isfinite(X).all(1)
+            Xc = X[ok] @ np.asarray(R).T + np.asarray(t).reshape(3)
+            front = Xc[:, 2] > 0
+            px = cameras[cam].project(Xc[front]) if front.any() else np.zeros((0, 2))
+            e_ok = np.full(ok.sum(), np.inf)
+            e_ok[front] = np.linalg.norm(px - xy[ok][front], axis=1)
+            e[ok] = e_ok
+            return e
+
+        e_same = err(lookup(pack_keys(keys)))
+        e_mirror = err(lookup(pack_keys(mkeys)))
+        cand = (mkeys[:, 2] != keys[:, 2]) & (e_same > max_error_px) & (e_mirror <= max_error_px)
+        # where the mirror joint is detected in this view too, the pair moves together
+        packed = pack_keys(keys)
+        pos = np.searchsorted(packed, pack_keys(mkeys))
+        pos_c = np.minimum(pos, len(packed) - 1)
+        has_mirror = (pos < len(packed)) & (packed[pos_c] == pack_keys(mkeys)) & (mkeys[:, 2] != keys[:, 2])
+        partner_ok = np.ones(len(keys), bool)
+        partner_ok[has_mirror] = (e_mirror[pos_c[has_mirror]] <= max_error_px) & \
+            (e_mirror[has_mirror] + e_mirror[pos_c[has_mirror]] < e_same[has_mirror] + e_same[pos_c[has_mirror]])
+        flip = cand & partner_ok
+        # a detected partner of a flipped joint flips with it (it may itself have fit, e.g. near the body axis)
+        flip[pos_c[flip & has_mirror]] = True
+        flip &= ~has_mirror | flip[pos_c]
+        keys[flip, 2] = mirror[keys[flip, 2]]
+        order = np.lexsort((keys[:, 2], keys[:, 1], keys[:, 0]))
+        # a relabelled joint that collides with an unflipped one of the same name: keep neither
+        pk = pack_keys(keys[order])
+        dup = np.zeros(len(pk), bool)
+        dup[1:] |= pk[1:] == pk[:-1]
+        dup[:-1] |= pk[1:] == pk[:-1]
+        order = order[~dup]
+        out.keys[cam], out.xy[cam], out.score[cam] = keys[order], xy[order], score[order]
+        counts[cam] = int(flip.sum())
+    return out, counts

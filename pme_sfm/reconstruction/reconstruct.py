@@ -12,6 +12,8 @@ OUT/joints.ply           all triangulated joints, coloured by person id
 OUT/cameras.ply          camera frustums (mesh)
 OUT/rig.json             the cameras as one COLMAP rig (pycolmap.read_rig_config)
 OUT/cameras.toml         aniposelib / Pose2Sim calibration
+OUT/scene_points.ply     with scene features: background SIFT points (image colours) + joints by person
+OUT/preview.png          a rendered picture of the points, cameras and people
 OUT/report.json          registration, reasons for failures, errors, scale, timings
 ```
 
@@ -19,6 +21,7 @@ OUT/report.json          registration, reasons for failures, errors, scale, timi
 """
 from __future__ import annotations
 
+import argparse
 import copy
 import json
 import logging
@@ -31,8 +34,8 @@ import numpy as np
 
 from pme_sfm import skeleton
 from pme_sfm.atomic import staged_outputs, write_json
-from pme_sfm.errors import InputError
-from pme_sfm.reconstruction import export, mapping, scale
+from pme_sfm.errors import InputError, StageError
+from pme_sfm.reconstruction import database, export, mapping, scale
 from pme_sfm.reconstruction.correspondences import (Observations, all_matches, build_observations,
                                                     min_score_per_joint)
 from pme_sfm.reconstruction.database import estimate_pair_geometry, write_database
@@ -55,6 +58,9 @@ default_conf = {
     "min_tri_angle_deg": 2.0,         # skeleton DLT: widest ray pair must open this much
     "skeleton_min_score": 0.1,        # skeleton DLT uses joints down to this score (the SfM keeps min_score)
     "max_gap_frames": 10,             # skeletons: joints missing for <= this many frames are interpolated
+    "skeleton_source": "model",       # "model": COLMAP's points where it has them, robust DLT for the rest;
+                                      # "dlt": robust DLT (two-view RANSAC, score-weighted) for every joint
+    "fix_left_right": True,           # skeletons: relabel joints whose left/right label is swapped in a view
     "lower_leg_m": 0.43,              # metric scale: median knee-ankle length; 0.246 x 1.75 m stature
                                       # (Drillis & Contini). The paper assumes 0.5 m, which over-scales
                                       # real people: the Shelf GT lower legs have a median of 0.39 m
@@ -68,10 +74,12 @@ default_conf = {
     "incremental_options": {},        # overrides for pycolmap.IncrementalPipelineOptions (nested dict)
     "global_options": {},             # overrides for pycolmap.GlobalPipelineOptions (nested dict)
     "overwrite": True,                # replace an existing output folder
+    "scene_features": "auto",         # background SIFT in the same images: True, False, "auto" (= when media exist)
+    "scene_feature_options": {},      # options of pme_sfm.scene_features (frames, num_frames, max_error_px, ...)
 }
 
 
-class ReconstructionError(RuntimeError):
+class ReconstructionError(StageError):
     """No camera pair could be reconstructed; the message says which cameras failed and why."""
 
 
@@ -85,6 +93,7 @@ class Reconstruction:
     image_ids: dict[str, int]
     observations: Observations                      # the keypoints in the database
     report: dict = field(default_factory=dict)
+    scene_rows: object = None                       # database.SceneRows when background SIFT was used
 
 
 def merge_conf(config: dict | None) -> dict:
@@ -95,8 +104,12 @@ def merge_conf(config: dict | None) -> dict:
     conf.update(copy.deepcopy(config or {}))
     if conf["mapper"] not in ("incremental", "global"):
         raise InputError(f"reconstruct: mapper must be 'incremental' or 'global', got {conf['mapper']!r}")
+    if conf["skeleton_source"] not in ("model", "dlt"):
+        raise InputError(f"reconstruct: skeleton_source must be 'model' or 'dlt', got {conf['skeleton_source']!r}")
     if conf["world_frame"] not in ("camera", "floor"):
         raise InputError(f"reconstruct: world_frame must be 'camera' or 'floor', got {conf['world_frame']!r}")
+    if conf["scene_features"] not in (True, False, "auto"):
+        raise InputError(f"reconstruct: scene_features must be true, false or 'auto', got {conf['scene_features']!r}")
     if not conf["joint_noise_px"] > 0:
         raise InputError(f"reconstruct: joint_noise_px must be > 0, got {conf['joint_noise_px']}")
     try:
@@ -155,13 +168,22 @@ def _failure_reason(cam: str, d: dict, all_counts: dict, conf: dict, other_model
 
 
 def _skeletons_from(model, image_keys, obs_all: Observations, cameras, poses, conf):
-    """{frame: {id: [17 x 3]}} in the model frame: model points first, DLT for the rest."""
+    """{frame: {id: [17 x 3]}} in the model frame: robust DLT of every joint from the adjusted poses
+    (after relabelling left/right swaps); with skeleton_source "model", model points replace it."""
     noise = conf["joint_noise_px"]
-    allk, X, used, _ = mapping.triangulate_keys(obs_all, cameras, poses, conf["triangulation_max_error"] * noise,
-                                                conf["min_tri_angle_deg"])
+    max_err = conf["triangulation_max_error"] * noise
+    allk, X, used, _ = mapping.triangulate_keys(obs_all, cameras, poses, max_err, conf["min_tri_angle_deg"])
+    swaps: dict[str, int] = {}
+    if conf["fix_left_right"]:
+        ok = np.isfinite(X).all(1)
+        obs_all, swaps = mapping.fix_left_right_swaps(obs_all, cameras, poses, dict(zip(allk[ok], X[ok])),
+                                                      max_err)
+        if sum(swaps.values()):
+            allk, X, used, _ = mapping.triangulate_keys(obs_all, cameras, poses, max_err,
+                                                        conf["min_tri_angle_deg"])
     source = np.where(np.isfinite(X).all(1), 2, 0)  # 2 = DLT
     key_to_point = {}
-    for pid, key in mapping.point_keys(model, image_keys).items():
+    for pid, key in (mapping.point_keys(model, image_keys).items() if conf["skeleton_source"] == "model" else ()):
         if model.point3D(pid).track.length() >= conf["min_track_length"]:
             key_to_point[key] = model.point3D(pid).xyz
     if key_to_point:
@@ -181,7 +203,8 @@ def _skeletons_from(model, image_keys, obs_all: Observations, cameras, poses, co
         out.setdefault(int(f), {}).setdefault(int(p), np.full((skeleton.NUM_JOINTS, 3), np.nan))[j] = x
     return out, {"joints_from_model_points": int((source == 1).sum()),
                  "joints_from_dlt": int((source == 2).sum()),
-                 "joints_not_triangulated": int((source == 0).sum())}
+                 "joints_not_triangulated": int((source == 0).sum()),
+                 "left_right_relabelled": swaps}
 
 
 def interpolate_gaps(skeletons: dict[int, dict[int, np.ndarray]], max_gap_frames: int) -> int:
@@ -247,8 +270,20 @@ def run_reconstruction(scene: Scene, identities: dict[tuple[str, int], np.ndarra
     diag = _camera_diagnostics(obs, matches, geometries, conf)
 
     db_path = work_dir / "database.db"
-    image_ids = write_database(db_path, scene.cameras, obs, matches, geometries)
-    image_keys = {image_ids[c]: obs.packed(c) for c in obs.cameras}
+    # background SIFT first in each image, joints after (database.py documents the row offsets)
+    sift = database.scene_feature_rows(scene, False if conf["fixed_cam_from_world"] else conf["scene_features"],
+                                       conf["scene_feature_options"])  # fixed poses: joints only
+    db_matches, db_geometries = matches, geometries
+    if sift is not None:
+        db_matches, db_geometries = database.combined_geometries(
+            scene.cameras, obs, matches, sift, conf["two_view_max_error"] * noise,
+            conf["scene_feature_options"].get("max_error_px", 4.0), conf["min_num_inliers"],
+            conf["two_view_confidence"], conf["seed"])
+        # background points are mostly seen by two cameras: COLMAP ignores such tracks by default
+        conf["incremental_options"] = {**conf["incremental_options"], "triangulation": {
+            "ignore_two_view_tracks": False, **conf["incremental_options"].get("triangulation", {})}}
+    image_ids = write_database(db_path, scene.cameras, obs, db_matches, db_geometries, scene_rows=sift)
+    image_keys = database.image_row_keys(image_ids, obs, sift)
     lap("database_s")
 
     other_models: dict[str, list[str]] = {}
@@ -268,7 +303,7 @@ def run_reconstruction(scene: Scene, identities: dict[tuple[str, int], np.ndarra
         import pycolmap
 
         pycolmap.set_random_seed(int(conf["seed"]))
-        models = mapping.run_mapper(db_path, work_dir / ".work", conf["mapper"], options) if geometries else []
+        models = mapping.run_mapper(db_path, work_dir / ".work", conf["mapper"], options) if db_geometries else []
         if not models or models[0].num_reg_images() < 2:
             reasons = {c: _failure_reason(c, diag[c], shared, conf, {}) for c in scene.camera_names}
             raise ReconstructionError("no camera pair could be reconstructed: " +
@@ -348,9 +383,10 @@ def run_reconstruction(scene: Scene, identities: dict[tuple[str, int], np.ndarra
         "model_cleanup": stats,
         "skeletons": {"num_frames": len(skeletons), **skel_stats},
         "timings_s": timings,
+        "scene_features": database.scene_feature_report(model, image_ids, sift, db_matches, db_geometries),
     }
     return Reconstruction(model=model, cam_from_world=poses, skeletons=skeletons, image_ids=image_ids,
-                          observations=obs, report=report)
+                          observations=obs, report=report, scene_rows=sift)
 
 
 # ----------------------------------------------------------------------------- the stage
@@ -370,11 +406,16 @@ def write_outputs(res: Reconstruction, cameras, out: Path, text: bool = False) -
         text_dir = out / "sparse" / "0_text"
         text_dir.mkdir(parents=True)
         res.model.write_text(str(text_dir))
-    export.write_keypoints_index(out / "keypoints_index.npz", res.observations.keys)
+    export.write_keypoints_index(out / "keypoints_index.npz", database.index_keys(res.observations.keys,
+                                                                                   res.scene_rows))
     write_skeletons(out / "skeletons.jsonl", res.skeletons)
     export.write_joints_ply(out / "joints.ply", res.skeletons)
     depth = max(0.05, 0.1 * scene_extent_m(res.cam_from_world))
     export.write_cameras_ply(out / "cameras.ply", cameras, res.cam_from_world, depth_m=depth)
+    from pme_sfm import pointcloud
+
+    pointcloud.write_reconstruction_views(out, res.model, res.skeletons, cameras, res.cam_from_world,
+                                          res.scene_rows, frustum_size_m=depth)
     ref = res.report.get("frame", {}).get("origin_camera") or next(iter(res.cam_from_world))
     write_json(out / "rig.json", export.rig_config(res.cam_from_world, ref), indent=2)
     meta = {"adjusted": False, "error": res.report["mean_reprojection_error_px"], "units": "metres",
@@ -443,6 +484,9 @@ def add_arguments(parser) -> None:
     parser.add_argument("--seed", type=int, default=default_conf["seed"])
     parser.add_argument("--text", action="store_true", help="also write the model as COLMAP text (sparse/0_text)")
     parser.add_argument("--overwrite", action="store_true", help="replace an existing output folder")
+    parser.add_argument("--scene-features", action=argparse.BooleanOptionalAction, default=None,
+                        help="background SIFT of the media in the same images as the joints "
+                             "(default: on when the scene has videos/ or images/)")
 
 
 def cli(args) -> int:
@@ -451,6 +495,8 @@ def cli(args) -> int:
               "lower_leg_m": args.lower_leg_m, "world_frame": args.world_frame,
               "origin_camera": args.origin_camera, "seed": args.seed, "text": args.text,
               "overwrite": args.overwrite}
+    if args.scene_features is not None:
+        config["scene_features"] = args.scene_features
     if args.face_joints:
         config["joints"] = list(range(skeleton.NUM_JOINTS))
     if args.camera_distance:
