@@ -137,31 +137,49 @@ SHELF14_JOINTS = LAYOUTS["SHELF15"][:14]
 _SHELF_FROM_COCO = np.array([JOINT_INDEX[name] for name in SHELF14_JOINTS[:12]])
 _NOSE, _L_SHO, _R_SHO = JOINT_INDEX["nose"], JOINT_INDEX["l_shoulder"], JOINT_INDEX["r_shoulder"]
 _S = {name: i for i, name in enumerate(SHELF14_JOINTS)}
+_L_EAR, _R_EAR = JOINT_INDEX["l_ear"], JOINT_INDEX["r_ear"]
+HEAD_RULES = ("mvpose", "voxelpose")  # published COCO-17 -> Shelf head rules (see coco17_to_shelf14)
 
 
-def coco17_to_shelf14(joints: np.ndarray, up_axis: int = 2) -> np.ndarray:
+def coco17_to_shelf14(joints: np.ndarray, up_axis: int = 2, head_rule: str = "mvpose") -> np.ndarray:
     """COCO-17 3D joints [... x 17 x 3] -> Shelf/Campus 14 joints [... x 14 x 3] (SHELF15 order, first 14).
 
-    The rule of the MVPose / VoxelPose Shelf and Campus evaluations: the 12 limb joints (ankles,
-    knees, hips, wrists, elbows, shoulders) are copied; with m = shoulder midpoint and
-    d = nose - m, bottom_head (neck) = m + d / 2 and top_head = m + d * f with f = 0.75 on the two
-    horizontal axes and 1.5 on the vertical one (``up_axis``; 2 = z-up as the Shelf/Campus worlds),
+    The 12 limb joints (ankles, knees, hips, wrists, elbows, shoulders) are copied. The two head
+    joints follow one of two published evaluations:
+
+    - "mvpose" (MVPose, Dong et al. CVPR 2019, zju3dv/mvpose src/m_utils/transformation.py
+      ``coco2shelf3D``): with m = shoulder midpoint and d = nose - m, bottom_head (neck) = m + d / 2
+      and top_head = m + d * f with f = 0.75 on the two horizontal axes and 1.5 on the vertical one.
+    - "voxelpose" (VoxelPose, Tu et al. ECCV 2020, microsoft/voxelpose-pytorch
+      lib/dataset/shelf.py ``coco2shelf3D``): 0.75 x the MVPose joints + 0.25 x an ear-based
+      estimate, with c = ear midpoint: bottom_head = (m + c) / 2, top_head = 2 c - bottom_head.
+
+    ``up_axis`` (2 = z-up as the Shelf/Campus worlds) is the vertical axis of the MVPose factors,
     so poses must be in a frame whose ``up_axis`` is vertical (e.g. after alignment to the GT).
-    A missing (NaN) nose or shoulder makes the derived head joints NaN.
+    A missing (NaN) nose or shoulder (or ear, with "voxelpose") makes the derived head joints NaN.
     """
     joints = np.asarray(joints, dtype=float)
     if joints.ndim < 2 or joints.shape[-2:] != (17, 3):
         raise ValueError(f"{joints.shape=} but expected (..., 17, 3) COCO-17 joints.")
     if up_axis not in (0, 1, 2):
         raise ValueError(f"up_axis must be 0, 1 or 2, got {up_axis!r}.")
+    if head_rule not in HEAD_RULES:
+        raise ValueError(f"head_rule must be one of {HEAD_RULES}, got {head_rule!r}.")
     out = np.empty(joints.shape[:-2] + (14, 3))
     out[..., :12, :] = joints[..., _SHELF_FROM_COCO, :]
     mid_shoulder = 0.5 * (joints[..., _L_SHO, :] + joints[..., _R_SHO, :])
     to_nose = joints[..., _NOSE, :] - mid_shoulder
     factor = np.full(3, 0.75)
     factor[up_axis] = 1.5
-    out[..., _S["bottom_head"], :] = mid_shoulder + 0.5 * to_nose
-    out[..., _S["top_head"], :] = mid_shoulder + factor * to_nose
+    bottom = mid_shoulder + 0.5 * to_nose
+    top = mid_shoulder + factor * to_nose
+    if head_rule == "voxelpose":
+        mid_ear = 0.5 * (joints[..., _L_EAR, :] + joints[..., _R_EAR, :])
+        ear_bottom = 0.5 * (mid_shoulder + mid_ear)
+        bottom = 0.75 * bottom + 0.25 * ear_bottom
+        top = 0.75 * top + 0.25 * (2.0 * mid_ear - ear_bottom)
+    out[..., _S["bottom_head"], :] = bottom
+    out[..., _S["top_head"], :] = top
     return out
 
 
@@ -186,7 +204,7 @@ PCP_LIMB_GROUPS = {
 }
 
 
-def _to_shelf14(joints: np.ndarray, layout: str, what: str) -> np.ndarray:
+def _to_shelf14(joints: np.ndarray, layout: str, what: str, head_rule: str = "mvpose") -> np.ndarray:
     joints = np.asarray(joints, dtype=float)
     expected = {"COCO17": 17, "SHELF14": 14, "SHELF15": 15}
     if layout not in expected:
@@ -194,7 +212,7 @@ def _to_shelf14(joints: np.ndarray, layout: str, what: str) -> np.ndarray:
     if joints.shape[-2:] != (expected[layout], 3):
         raise ValueError(f"{what} {joints.shape=} but layout {layout} expects (..., {expected[layout]}, 3).")
     if layout == "COCO17":
-        return coco17_to_shelf14(joints)
+        return coco17_to_shelf14(joints, head_rule=head_rule)
     return joints[..., :14, :]
 
 
@@ -217,13 +235,13 @@ def _mean_joint_error(pred: np.ndarray, gt: np.ndarray) -> np.ndarray:
 
 def pcp(pred: dict, gt: dict, actors: Iterable[int] = (0, 1, 2), alpha: float = 0.5,
         pred_layout: str = "COCO17", gt_layout: str | None = None,
-        recall_threshold: float = 0.5) -> dict:
+        recall_threshold: float = 0.5, head_rule: str = "mvpose") -> dict:
     """Percentage of Correct Parts, the standard Campus/Shelf protocol (as MVPose / VoxelPose).
 
     pred: {frame: {person id: [17 x 3]}} predicted people (COCO-17, or ``pred_layout`` "SHELF14"
     / "SHELF15"), in the GT world frame and units. gt: {frame: {actor: [J x 3]}} with J = 15
     (SHELF15) or 14 (SHELF14), or 17 (COCO17, converted with ``coco17_to_shelf14``); ``gt_layout``
-    None = by J. NaN = missing.
+    None = by J. NaN = missing. ``head_rule``: the head of COCO-17 poses (``coco17_to_shelf14``).
 
     The GT defines the frames. For each actor in ``actors`` present in a frame (a GT entry with a
     finite joint), the predicted person with the smallest mean joint error over the 14 joints
@@ -249,7 +267,7 @@ def pcp(pred: dict, gt: dict, actors: Iterable[int] = (0, 1, 2), alpha: float = 
     frames_scored = 0
     for frame, people in gt.items():
         preds = [np.asarray(p, dtype=float) for p in (pred.get(frame) or {}).values()]
-        pred14 = (_to_shelf14(np.stack(preds), pred_layout, "pred") if preds
+        pred14 = (_to_shelf14(np.stack(preds), pred_layout, "pred", head_rule) if preds
                   else np.zeros((0, 14, 3)))
         any_scored = False
         for actor in actors:
@@ -260,7 +278,7 @@ def pcp(pred: dict, gt: dict, actors: Iterable[int] = (0, 1, 2), alpha: float = 
             if layout is None:
                 raise ValueError(f"gt frame {frame} actor {actor}: {joints.shape=} but expected 14 "
                                  "(SHELF14), 15 (SHELF15) or 17 (COCO17) joints; or pass gt_layout.")
-            g = _to_shelf14(joints, layout, "gt")
+            g = _to_shelf14(joints, layout, "gt", head_rule)
             if not np.isfinite(g).any():
                 continue
             gt_ends = _limb_endpoints(g)                        # [10 x 2 x 3]

@@ -162,3 +162,84 @@ def test_no_swap_no_relabelling():
     for c in names:
         np.testing.assert_array_equal(fixed.keys[c], obs.keys[c])
         np.testing.assert_array_equal(fixed.xy[c], obs.xy[c])
+
+
+# ----------------------------------------------------------------------------- skeleton clean-up
+
+def _walking_person(num_frames: int = 40, noise_m: float = 0.005, seed: int = 0) -> np.ndarray:
+    """[F x 17 x 3] a COCO-17 person (metres, z up) walking along x with small joint noise."""
+    J = skeleton.JOINT_INDEX
+    pose = np.zeros((17, 3))
+    for name, xyz in {"nose": (0.1, 0, 1.62), "l_eye": (0.08, 0.03, 1.66), "r_eye": (0.08, -0.03, 1.66),
+                      "l_ear": (0, 0.07, 1.64), "r_ear": (0, -0.07, 1.64),
+                      "l_shoulder": (0, 0.2, 1.45), "r_shoulder": (0, -0.2, 1.45),
+                      "l_elbow": (0, 0.25, 1.17), "r_elbow": (0, -0.25, 1.17),
+                      "l_wrist": (0.1, 0.27, 0.93), "r_wrist": (0.1, -0.27, 0.93),
+                      "l_hip": (0, 0.1, 0.95), "r_hip": (0, -0.1, 0.95),
+                      "l_knee": (0.02, 0.1, 0.52), "r_knee": (0.02, -0.1, 0.52),
+                      "l_ankle": (0, 0.1, 0.09), "r_ankle": (0, -0.1, 0.09)}.items():
+        pose[J[name]] = xyz
+    rng = np.random.default_rng(seed)
+    walk = np.zeros((num_frames, 1, 3))
+    walk[:, 0, 0] = 0.04 * np.arange(num_frames)
+    return pose[None] + walk + rng.normal(0, noise_m, (num_frames, 17, 3))
+
+
+def test_bone_outliers_blame_the_joint_that_moved_and_are_refilled():
+    from pme_sfm.reconstruction import reconstruct, smoothing
+
+    J = skeleton.JOINT_INDEX
+    truth = _walking_person()
+    bad = truth.copy()
+    bad[20, J["r_wrist"]] += [0.0, 0.0, -0.15]   # a wrong wrist: only the lower arm changes length (x1.5)
+    bad[25, J["l_elbow"]] += [0.4, 0.0, 0.0]     # a wrong elbow: both arm bones change (x1.7, x1.5)
+    mask = smoothing.bone_outlier_mask(bad)
+    expected = np.zeros_like(mask)
+    expected[20, J["r_wrist"]] = expected[25, J["l_elbow"]] = True
+    np.testing.assert_array_equal(mask, expected)  # 5 mm noise alone blames nothing
+
+    skel = {f: {3: bad[f].copy()} for f in range(len(bad))}
+    assert smoothing.reject_bone_outliers(skel, max_rel_dev=0.3) == 2
+    assert np.isnan(skel[20][3][J["r_wrist"]]).all()
+    assert reconstruct.interpolate_gaps(skel, max_gap_frames=10) == 2
+    assert np.linalg.norm(skel[20][3][J["r_wrist"]] - truth[20, J["r_wrist"]]) < 0.03
+    assert np.linalg.norm(skel[25][3][J["l_elbow"]] - truth[25, J["l_elbow"]]) < 0.03
+    assert smoothing.reject_bone_outliers(skel, max_rel_dev=0) == 0  # 0 = off
+
+
+def test_median_filter_keeps_motion_and_removes_a_jump():
+    from pme_sfm.reconstruction import smoothing
+
+    J = skeleton.JOINT_INDEX
+    ramp = _walking_person(noise_m=0.0)
+    frames = [f for f in range(40) if f not in (30, 31)]  # a gap in the frame numbers
+    skel = {f: {0: ramp[f].copy()} for f in frames}
+    skel[10][0][J["l_knee"]] += [0.0, 0.0, 0.3]        # a one-frame jump
+    skel[12][0][J["nose"]] = np.nan                    # missing stays missing
+    assert smoothing.median_filter(skel, window_frames=1) == 0  # off
+    smoothing.median_filter(skel, window_frames=5)
+    out = np.stack([skel[f][0] for f in frames])
+    ok = np.isfinite(out).all(-1)
+    assert not ok[frames.index(12), J["nose"]] and ok.sum() == out.shape[0] * 17 - 1
+    # a constant-velocity walk passes through a running median unchanged, the jump does not
+    np.testing.assert_allclose(out[ok], ramp[frames][ok], atol=1e-12)
+
+
+def test_shelf_head_rules_mvpose_and_voxelpose():
+    from pme_sfm import metrics
+
+    pose = _walking_person(num_frames=1, noise_m=0.0)[0]
+    J = skeleton.JOINT_INDEX
+    mid_sho = 0.5 * (pose[J["l_shoulder"]] + pose[J["r_shoulder"]])
+    d = pose[J["nose"]] - mid_sho
+    mv = metrics.coco17_to_shelf14(pose)
+    np.testing.assert_allclose(mv[12], mid_sho + d / 2)
+    np.testing.assert_allclose(mv[13], mid_sho + d * [0.75, 0.75, 1.5])
+    vp = metrics.coco17_to_shelf14(pose, head_rule="voxelpose")
+    mid_ear = 0.5 * (pose[J["l_ear"]] + pose[J["r_ear"]])
+    ear_bottom = 0.5 * (mid_sho + mid_ear)
+    np.testing.assert_allclose(vp[12], 0.75 * mv[12] + 0.25 * ear_bottom)
+    np.testing.assert_allclose(vp[13], 0.75 * mv[13] + 0.25 * (2 * mid_ear - ear_bottom))
+    np.testing.assert_array_equal(vp[:12], mv[:12])
+    with pytest.raises(ValueError, match="head_rule"):
+        metrics.coco17_to_shelf14(pose, head_rule="ears")

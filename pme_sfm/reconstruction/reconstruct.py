@@ -35,7 +35,7 @@ import numpy as np
 from pme_sfm import skeleton
 from pme_sfm.atomic import staged_outputs, write_json
 from pme_sfm.errors import InputError, StageError
-from pme_sfm.reconstruction import database, export, mapping, scale
+from pme_sfm.reconstruction import database, export, mapping, scale, smoothing
 from pme_sfm.reconstruction.correspondences import (Observations, all_matches, build_observations,
                                                     min_score_per_joint)
 from pme_sfm.reconstruction.database import estimate_pair_geometry, write_database
@@ -58,6 +58,10 @@ default_conf = {
     "min_tri_angle_deg": 2.0,         # skeleton DLT: widest ray pair must open this much
     "skeleton_min_score": 0.1,        # skeleton DLT uses joints down to this score (the SfM keeps min_score)
     "max_gap_frames": 10,             # skeletons: joints missing for <= this many frames are interpolated
+    "bone_outlier_rel": 0.3,          # skeletons: drop (then interpolate) joints whose bones deviate > this
+                                      # fraction (and > 3 robust sigma) from the person's median; 0 = off
+    "median_filter_frames": 5,        # skeletons: centred running median over this many frames (exact on
+                                      # monotone motion, removes <= 2-frame jumps); 0/1 = off
     "skeleton_source": "model",       # "model": COLMAP's points where it has them, robust DLT for the rest;
                                       # "dlt": robust DLT (two-view RANSAC, score-weighted) for every joint
     "fix_left_right": True,           # skeletons: relabel joints whose left/right label is swapped in a view
@@ -326,7 +330,9 @@ def run_reconstruction(scene: Scene, identities: dict[tuple[str, int], np.ndarra
                                   min_score=np.minimum(min_score_per_joint(conf["min_score"]),
                                                        conf["skeleton_min_score"]))
     skeletons, skel_stats = _skeletons_from(model, image_keys, obs_skel, scene.cameras, poses, conf)
+    skel_stats["joints_bone_outliers"] = smoothing.reject_bone_outliers(skeletons, conf["bone_outlier_rel"])
     skel_stats["joints_interpolated"] = interpolate_gaps(skeletons, conf["max_gap_frames"])
+    skel_stats["joints_median_filtered"] = smoothing.median_filter(skeletons, conf["median_filter_frames"])
     lap("triangulation_s")
 
     # metric scale and world frame (the fixed poses are already metric, in their own world)
