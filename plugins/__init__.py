@@ -241,6 +241,40 @@ def boxes_from_joints(joints: np.ndarray, min_score: float = 0.05, margin: float
     return boxes
 
 
+def duplicate_poses(joints: np.ndarray, max_dist_frac: float = 0.05, min_common: int = 3,
+                    min_score: float = 0.2) -> np.ndarray:
+    """[N] True for poses [N x 17 x 3] that repeat a better one (pose non-maximum suppression).
+
+    Two poses are one person when the median distance of their joints that both score >=
+    ``min_score`` (at least ``min_common`` of them) is below ``max_dist_frac`` x the diagonal of
+    the larger pose's joints. A detector that boxes a head and a body, or an occluded person
+    whose crop the pose model fills with the person in front, gives such repeats: on the pizza
+    views repeats lie within 0.03 of the size, neighbours standing close 0.1 or more apart.
+    Of a group the pose with the highest sum of joint scores is kept.
+    """
+    joints = np.asarray(joints, np.float64).reshape(-1, 17, 3)
+    ok = joints[..., 2] >= min_score
+    strength = np.where(ok, joints[..., 2], 0).sum(1)
+    size = np.zeros(len(joints))
+    for i, (kp, m) in enumerate(zip(joints, ok)):
+        if m.sum() >= 2:
+            size[i] = np.linalg.norm(kp[m, :2].max(0) - kp[m, :2].min(0))
+    dup = np.zeros(len(joints), bool)
+    for i in np.argsort(-strength, kind="stable"):
+        if dup[i]:
+            continue
+        for j in range(len(joints)):
+            if j == i or dup[j] or strength[j] > strength[i]:
+                continue
+            common = ok[i] & ok[j]
+            if common.sum() < min_common:
+                continue
+            d = np.median(np.linalg.norm(joints[i, common, :2] - joints[j, common, :2], axis=1))
+            if d < max_dist_frac * max(size[i], size[j]):
+                dup[j] = True
+    return dup
+
+
 def crop_affine(box: np.ndarray, out_wh: tuple[int, int], scale: float = 1.25) -> np.ndarray:
     """2x3 affine image->crop for a crop of ``out_wh`` centred on ``box`` with its aspect ratio fixed.
 

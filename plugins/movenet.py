@@ -24,11 +24,26 @@ def crop_to_image(xy_crop: np.ndarray, mats: np.ndarray) -> np.ndarray:
         if len(mats) else np.zeros((0,) + xy_crop.shape[1:])
 
 
+def joints_outside_boxes(joints: np.ndarray, boxes: np.ndarray, margin_frac: float) -> np.ndarray:
+    """[N x J] True for joints [N x J x 3] more than ``margin_frac`` x the longer box side outside
+    their box [N x 5] (x1, y1, x2, y2, score)."""
+    boxes = np.asarray(boxes, np.float64).reshape(-1, 5)
+    margin = margin_frac * np.maximum(boxes[:, 2] - boxes[:, 0], boxes[:, 3] - boxes[:, 1])[:, None]
+    x, y = joints[..., 0], joints[..., 1]
+    return ((x < boxes[:, 0:1] - margin) | (x > boxes[:, 2:3] + margin)
+            | (y < boxes[:, 1:2] - margin) | (y > boxes[:, 3:4] + margin))
+
+
 @register("pose", "movenet")
 class MoveNet(PoseEstimator):
     default_conf = {
         "model": "movenet_lightning_int8w_floatact.onnx",  # file name in --models-dir, or a path
         "crop_scale": 1.25,  # square crop side = crop_scale x max(box w, h), centred on the box
+        # A single-person model on a crop holding several people puts joints on the neighbours:
+        # joints farther outside the person's box than this fraction of the box's longer side
+        # get score 0 (coordinates kept). None keeps every joint. Off by default: on the pizza
+        # views 0.1 removes the wrong joints but changes which fragment the matcher picks.
+        "max_outside_box_frac": None,
     }
     model_source = ("MoveNet SinglePose Lightning (TF Hub google/movenet/singlepose/lightning, Apache-2.0) "
                     "converted to ONNX with tf2onnx; input uint8 [1,192,192,3] RGB, output [1,1,17,3]")
@@ -51,4 +66,7 @@ class MoveNet(PoseEstimator):
         # Normalised crop coordinates -> crop pixel centres (OpenCV convention).
         xy_crop = np.stack([out[..., 1] * w - 0.5, out[..., 0] * h - 0.5], -1)
         joints = np.concatenate([crop_to_image(xy_crop, mats), out[..., 2:3]], -1)
+        if self.conf["max_outside_box_frac"] is not None:
+            outside = joints_outside_boxes(joints, boxes, float(self.conf["max_outside_box_frac"]))
+            joints[..., 2][outside] = 0.0
         return joints.astype(np.float32)

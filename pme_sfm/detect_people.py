@@ -32,6 +32,8 @@ default_conf = {
     "every": 1,             # process every N-th frame (frame indices are kept)
     "max_frames": None,     # at most this many processed frames per camera (None = all)
     "max_people": 20,       # keep at most this many detections per frame (highest scores)
+    "pose_nms_frac": None,  # drop a pose whose joints repeat a stronger one's within this fraction of
+                            # its size (head + body boxes of one person), e.g. 0.05; None = keep all
     "cameras": None,        # names of the cameras to process (None = every camera with media)
     "workers": 1,           # cameras processed in parallel processes
     "threads": 0,           # onnxruntime threads per process (0 = CPU cores / workers)
@@ -51,6 +53,9 @@ def _merge_conf(config: dict | None) -> dict:
             raise InputError(f"detect: {key} must be a positive integer, got {conf[key]!r}")
     if conf["max_frames"] is not None and (not isinstance(conf["max_frames"], int) or conf["max_frames"] < 1):
         raise InputError(f"detect: max_frames must be a positive integer or None, got {conf['max_frames']!r}")
+    frac = conf["pose_nms_frac"]
+    if frac is not None and (isinstance(frac, bool) or not isinstance(frac, (int, float)) or not 0 < frac < 1):
+        raise InputError(f"detect: pose_nms_frac must be a number in (0, 1) or None, got {frac!r}")
     return conf
 
 
@@ -82,6 +87,7 @@ class Models:
             plugins.create("detector", conf["detector"], conf["detector_conf"], **kw)
         self.reid = plugins.create("reid", conf["reid"], conf["reid_conf"], **kw)
         self.max_people = int(conf["max_people"])
+        self.pose_nms_frac = conf["pose_nms_frac"]
 
     def people(self, camera: str, frame: int, image: np.ndarray, timings: dict | None = None) -> PoseFrame:
         """Detect + pose + re-ID on one image -> PoseFrame (keypoints [P x 17 x 3], features [P x D])."""
@@ -99,6 +105,9 @@ class Models:
             boxes = boxes[np.argsort(-boxes[:, 4], kind="stable")][: self.max_people]
             t1 = time.perf_counter()
             joints = self.pose(image, boxes)
+            if self.pose_nms_frac is not None and len(joints) > 1:
+                keep = ~plugins.duplicate_poses(joints, float(self.pose_nms_frac))
+                boxes, joints = boxes[keep], joints[keep]
             t2 = time.perf_counter()
         feats = self.reid(image, boxes, joints)
         t3 = time.perf_counter()
@@ -244,6 +253,9 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--every", type=int, default=1, help="process every N-th frame")
     parser.add_argument("--max-frames", type=int, default=None, help="at most N processed frames per camera")
     parser.add_argument("--cameras", nargs="+", default=None, help="only these cameras")
+    parser.add_argument("--pose-nms-frac", type=float, default=default_conf["pose_nms_frac"],
+                        help="drop poses repeating a stronger one within this fraction of its size, e.g. 0.05 "
+                             "(default: off)")
     parser.add_argument("--overwrite", action="store_true", help="replace an existing SCENE/poses")
     parser.add_argument("--no-progress", action="store_true", help="no progress bars")
 
@@ -256,6 +268,7 @@ def cli(args: argparse.Namespace) -> int:
         "reid_conf": _key_values(args.reid_conf, "--reid-conf"),
         "workers": args.workers, "every": args.every, "max_frames": args.max_frames,
         "cameras": args.cameras, "overwrite": args.overwrite, "progress": not args.no_progress,
+        "pose_nms_frac": args.pose_nms_frac or None,
     }
     out = main(args.scene, config)
     logger.info("poses written to %s", out)

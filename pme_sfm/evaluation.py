@@ -101,6 +101,8 @@ def evaluate(scene: Path, out: Path) -> dict:
         actors = tuple(gt.info.get("evaluated_actors", (0, 1, 2)))
         r = pcp(aligned, gt.joints3d, actors=actors)
         res["pcp"] = r["average"]
+        # Published Shelf evaluations build the head two ways from COCO-17 joints; report both.
+        res["pcp_voxelpose_head"] = pcp(aligned, gt.joints3d, actors=actors, head_rule="voxelpose")["average"]
         res["pcp_per_actor"] = {int(k): round(float(v), 1) for k, v in r["per_actor"].items()}
         res["pcp_per_limb"] = {k: round(float(v), 1) for k, v in r["per_limb"].items()}
     return res
@@ -136,9 +138,10 @@ def format_limb_table(rows: dict[str, dict]) -> str:
 def format_table(rows: dict[str, dict]) -> str:
     """Markdown table, one row per evaluated run."""
     cols = ["registered", "rotation_deg_max", "position_m_max", "position_rel_max", "scale_error_rel",
-            "mpjpe_mm", "pcp", "reprojection_px", "points3D", "match_s", "reconstruct_s"]
+            "mpjpe_mm", "pcp", "pcp_voxelpose_head", "reprojection_px", "points3D", "match_s",
+            "reconstruct_s"]
     fmt = {"rotation_deg_max": "{:.3f}", "position_m_max": "{:.4f}", "position_rel_max": "{:.2%}",
-           "scale_error_rel": "{:.2%}", "mpjpe_mm": "{:.1f}", "pcp": "{:.1f}", "reprojection_px": "{:.2f}"}
+           "scale_error_rel": "{:.2%}", "mpjpe_mm": "{:.1f}", "pcp": "{:.1f}", "pcp_voxelpose_head": "{:.1f}", "reprojection_px": "{:.2f}"}
     lines = ["| run | " + " | ".join(cols) + " |", "|---" * (len(cols) + 1) + "|"]
     for name, r in rows.items():
         cells = []

@@ -172,6 +172,12 @@ def test_unknown_option(pizza_scene):
         detect_people.main(pizza_scene, {"max_frame": 3})
 
 
+@pytest.mark.parametrize("frac", [0, 1.5, "x", True])
+def test_pose_nms_frac_is_checked(pizza_scene, frac):
+    with pytest.raises(InputError, match="pose_nms_frac"):
+        detect_people.main(pizza_scene, {"pose_nms_frac": frac})
+
+
 def test_different_frame_counts_warn_and_align_by_index(pizza_scene, models_dir, caplog):
     views = shared_path("data", "panoptic_pizza")
     os.symlink(views / "view_1.jpg", pizza_scene / "images" / "view_0" / "000001.jpg")
@@ -244,3 +250,54 @@ def test_stage_arguments_become_a_config(pizza_scene, models_dir):
     args = parser.parse_args([str(pizza_scene), "--detector-conf", "oops", "--overwrite"])
     with pytest.raises(InputError, match="--detector-conf.*KEY=VALUE"):
         detect_people.cli(args)
+
+
+# ----------------------------------------------------------------------------- the real chain
+
+# A single instant of 4 people: at most ~4 x 12 joints per camera pair (the defaults need 30).
+SINGLE_INSTANT_RECONSTRUCT = {
+    "min_num_matches": 12, "min_num_inliers": 12,
+    "incremental_options": {"mapper": {"init_min_num_inliers": 12, "abs_pose_min_num_inliers": 12}},
+}
+
+
+@pytest.mark.slow
+def test_real_pizza_images_to_cameras_and_overlays(models_dir, tmp_path):
+    """convert pizza -> `run` (detect with the real re-ID, match, reconstruct, overlays) -> the
+    cameras agree with the Panoptic calibration and every view has its overlay."""
+    import cv2
+
+    from pme_sfm import pipeline
+    from pme_sfm.datasets.convert import main as convert
+    from pme_sfm.evaluation import evaluate
+    from pme_sfm.scene import read_gt, read_identities
+
+    scene = convert("pizza", shared_path("data", "panoptic_pizza"), tmp_path / "scene")
+    gt = read_gt(scene).cam_from_world
+    centre = {c: -R.T @ t for c, (R, t) in gt.items()}
+    # The lower-leg scale needs >= 10 lower legs (4 people have 8); the errors below are after a
+    # similarity alignment, so this scale does not enter them.
+    metres = float(np.linalg.norm(centre["view_0"] - centre["view_1"]))
+    out = pipeline.main(scene, tmp_path / "out", {
+        "detect": {"models_dir": str(models_dir), "progress": False},
+        "reconstruct": {**SINGLE_INSTANT_RECONSTRUCT, "camera_distance": ["view_0", "view_1", metres]}})
+
+    features = json.loads((scene / "poses" / "view_0" / "000000.json").read_text())["people"][0]["feature"]
+    assert len(features) == 256  # the real re-ID model, not the colour-histogram fallback
+    matching = json.loads((out / "matching.json").read_text())
+    assert matching["num_people"] == 4  # K from the per-camera counts of the one frame
+    ids = read_identities(out / "identities.jsonl")
+    assert all(len(np.unique(v[v >= 0])) == (v >= 0).sum() for v in ids.values())  # one id per view
+    assert len({int(i) for v in ids.values() for i in v if i >= 0}) == 4
+
+    figures = evaluate(scene, out)
+    assert figures["registered"] == "5/5", figures
+    assert figures["rotation_deg_max"] < 12 and figures["position_rel_max"] < 0.12, figures
+
+    for cam in gt:
+        image = cv2.imread(str(out / "overlays" / f"{cam}_000000.jpg"))
+        assert image is not None and image.shape == (512, 960, 3)
+        # drawn people: saturated colour pixels the photo of a grey dome hardly has
+        hsv = cv2.cvtColor(image, cv2.COLOR_BGR2HSV)
+        photo = cv2.cvtColor(cv2.imread(str(scene / "images" / cam / "000000.jpg")), cv2.COLOR_BGR2HSV)
+        assert (hsv[..., 1] > 200).sum() > (photo[..., 1] > 200).sum() + 500

@@ -301,3 +301,34 @@ def test_precomputed_reads_openpose_and_coco(tmp_path):
         pose.people("cam_c", 0)
     with pytest.raises(InputError, match="needs the keypoint folder"):
         plugins.create("pose", "precomputed")
+
+
+def test_movenet_joints_outside_their_box_are_flagged():
+    from plugins.movenet import joints_outside_boxes
+
+    boxes = np.array([[100, 100, 200, 300, 0.9]])  # longer side 200 -> margin 20 px at 0.1
+    joints = np.array([[[150, 200, 1], [215, 200, 1], [225, 200, 1], [150, 79, 1], [150, 321, 1]]], float)
+    assert joints_outside_boxes(joints, boxes, 0.1).tolist() == [[False, False, True, True, True]]
+
+
+def test_movenet_box_gating_zeroes_scores_of_joints_on_a_neighbour(models_dir, pizza):
+    # view_4: a single-person model puts some joints of the man in front on his neighbours
+    image, boxes = pizza[4], labelled_boxes(4)
+    plain = plugins.create("pose", "movenet", models_dir=models_dir)(image, boxes)
+    gated = plugins.create("pose", "movenet", {"max_outside_box_frac": 0.1}, models_dir=models_dir)(image, boxes)
+    np.testing.assert_array_equal(plain[..., :2], gated[..., :2])
+    changed = plain[..., 2] != gated[..., 2]
+    assert changed.any() and (gated[..., 2][changed] == 0).all()
+
+
+def test_duplicate_poses_drop_repeats_keep_close_neighbours():
+    rng = np.random.default_rng(0)
+    body = np.concatenate([rng.uniform(0, 300, (17, 2)), np.full((17, 1), 0.9)], 1)
+    head_only = body.copy()
+    head_only[5:, 2] = 0.05  # a head box: the same face joints, nothing else confident
+    head_only[:5, :2] += 2.0
+    neighbour = body.copy()
+    neighbour[:, :2] += 40.0  # someone standing close: 0.1 of the size away
+    dup = plugins.duplicate_poses(np.stack([head_only, body, neighbour]))
+    assert dup.tolist() == [True, False, False]
+    assert plugins.duplicate_poses(np.zeros((0, 17, 3))).tolist() == []

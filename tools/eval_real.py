@@ -1,0 +1,223 @@
+#!/usr/bin/env python
+"""The real end-to-end runs: images/videos -> detect -> match -> reconstruct, checked against
+the calibrations of the real datasets in ../shared/data.
+
+    .venv/bin/python tools/eval_real.py -o outputs/real                    # both scenes
+    .venv/bin/python tools/eval_real.py -o outputs/real --scenes pizza     # one
+    .venv/bin/python tools/eval_real.py -o outputs/real --max-frames 30    # quicker pose2sim
+
+Scenes:
+- pose2sim: Pose2Sim's Demo_SinglePerson, 4 real videos of one person (bystanders in two
+  views), Qualisys calibration. Intrinsics from it; extrinsics estimated and compared.
+- pizza: CMU Panoptic "pizza", 5 real views of 4 people at ONE instant. A single instant gives
+  at most ~4 people x 12 joints per camera pair, so the reconstruction's pair thresholds are
+  lowered (``PIZZA_RECONSTRUCT``), and the metric scale comes from the GT distance between two
+  cameras (the lower-leg scale needs >= 10 lower legs; 4 people have at most 8). The camera
+  errors are after a similarity alignment and do not depend on that scale.
+
+Per scene the tool converts the dataset into OUT/<scene>/scene, runs the detection (timed), then
+``pme-sfm run``'s pipeline into OUT/<scene>/result (matching, reconstruction, overlays in
+OUT/<scene>/result/overlays/), and prints markdown tables: cameras registered, rotation and
+position errors after a similarity alignment (tools/eval_reconstruction.py's figures), how well
+the matched people agree with the GT calibration (triangulated with the GT cameras, each matched
+person view reprojects within ``--match-tolerance-px``), and the stage timings.
+"""
+from __future__ import annotations
+
+import argparse
+import json
+import logging
+import os
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+
+sys.path.insert(0, str(Path(__file__).resolve().parents[1]))  # run from a checkout without installing
+
+logger = logging.getLogger("eval_real")
+
+REPO = Path(__file__).resolve().parents[1]
+SHARED_ENV = "PME_SFM_SHARED"
+
+# Single-instant scene: <= ~4 people x 12 body joints per camera pair (defaults need 30).
+PIZZA_MIN_PAIR_JOINTS = 12
+PIZZA_RECONSTRUCT = {
+    "min_num_matches": PIZZA_MIN_PAIR_JOINTS,
+    "min_num_inliers": PIZZA_MIN_PAIR_JOINTS,
+    "incremental_options": {"mapper": {"init_min_num_inliers": PIZZA_MIN_PAIR_JOINTS,
+                                       "abs_pose_min_num_inliers": PIZZA_MIN_PAIR_JOINTS}},
+}
+SCENES = ("pose2sim", "pizza")
+
+
+def shared_dir() -> Path:
+    return Path(os.environ.get(SHARED_ENV) or REPO.parent / "shared")
+
+
+# ----------------------------------------------------------------------------- checks
+
+def _dlt(P: np.ndarray, xy: np.ndarray) -> np.ndarray:
+    """Point [3] from projection matrices [V x 3 x 4] and normalised image points [V x 2]."""
+    A = np.concatenate([xy[:, :1] * P[:, 2] - P[:, 0], xy[:, 1:2] * P[:, 2] - P[:, 1]])
+    X = np.linalg.svd(A)[2][-1]
+    return X[:3] / X[3]
+
+
+def match_consistency(scene, identities: dict, cam_from_world: dict, min_score: float = 0.3
+                      ) -> list[dict]:
+    """Each matched person view checked against the GT calibration.
+
+    Per (frame, id) the joints scoring >= ``min_score`` in >= 2 of its views are triangulated
+    (DLT) with the GT cameras; a view's error is the median reprojection error of its joints.
+    A view matched to the wrong person reprojects far off (tens to hundreds of pixels).
+    Returns [{frame, id, camera, person, error_px, views}] (error NaN without a shared joint).
+    """
+    rows = []
+    for f in scene.frames:
+        members: dict[int, list[tuple[str, int]]] = {}
+        for cam in scene.camera_names:
+            ids = identities.get((cam, f))
+            if ids is None:
+                continue
+            for d, i in enumerate(ids):
+                if i >= 0:
+                    members.setdefault(int(i), []).append((cam, d))
+        for pid, mem in members.items():
+            errs: dict[tuple[str, int], list[float]] = {m: [] for m in mem}
+            for j in range(17):
+                obs = [(c, d, scene.poses[c][f].keypoints[d, j]) for c, d in mem
+                       if scene.poses[c][f].keypoints[d, j, 2] >= min_score and c in cam_from_world]
+                if len(obs) < 2:
+                    continue
+                P = np.stack([np.hstack([cam_from_world[c][0], cam_from_world[c][1][:, None]])
+                              for c, _, _ in obs])
+                xy = np.stack([scene.cameras[c].undistort_to_normalized(k[None, :2])[0] for c, _, k in obs])
+                X = _dlt(P, xy)
+                for c, d, k in obs:
+                    R, t = cam_from_world[c]
+                    errs[(c, d)].append(float(np.linalg.norm(scene.cameras[c].project((R @ X + t)[None])[0]
+                                                             - k[:2])))
+            for (c, d), e in errs.items():
+                rows.append({"frame": f, "id": pid, "camera": c, "person": d, "views": len(mem),
+                             "error_px": float(np.median(e)) if e else float("nan")})
+    return rows
+
+
+def summarize_consistency(rows: list[dict], tolerance_px: float) -> dict:
+    err = np.array([r["error_px"] for r in rows if np.isfinite(r["error_px"])])
+    return {"matched_views": len(rows),
+            "consistent_frac": float((err <= tolerance_px).mean()) if len(err) else float("nan"),
+            "median_px": float(np.median(err)) if len(err) else float("nan")}
+
+
+# ----------------------------------------------------------------------------- runs
+
+def run_scene(name: str, out: Path, models_dir: Path, data_dir: Path, every: int = 1,
+              max_frames: int | None = None, workers: int = 1, overwrite: bool = False,
+              tolerance_px: float = 25.0) -> dict:
+    """Convert, detect, run the pipeline and evaluate one real scene -> figures."""
+    from pme_sfm import detect_people, pipeline
+    from pme_sfm.datasets.convert import main as convert
+    from pme_sfm.evaluation import evaluate
+    from pme_sfm.scene import load_scene, read_gt, read_identities
+
+    scene_dir, result_dir = out / name / "scene", out / name / "result"
+    if overwrite or not (scene_dir / "cameras.json").is_file():
+        if name == "pose2sim":
+            convert("pose2sim", data_dir / "pose2sim_single", scene_dir, {"media": "symlink"}, overwrite=True)
+        else:
+            convert("pizza", data_dir / "panoptic_pizza", scene_dir, {}, overwrite=True)
+    timings = {}
+    if overwrite or not (scene_dir / "poses").is_dir():
+        t0 = time.perf_counter()
+        detect_people.main(scene_dir, {"models_dir": str(models_dir), "every": every,
+                                       "max_frames": max_frames, "workers": workers,
+                                       "overwrite": True, "progress": False})
+        timings["detect_s"] = time.perf_counter() - t0
+    reconstruct_conf: dict = {}
+    if name == "pizza":
+        gt = read_gt(scene_dir)
+        centre = {c: -R.T @ t for c, (R, t) in gt.cam_from_world.items()}
+        reconstruct_conf = {**PIZZA_RECONSTRUCT, "camera_distance": [
+            "view_0", "view_1", float(np.linalg.norm(centre["view_0"] - centre["view_1"]))]}
+    t0 = time.perf_counter()
+    pipeline.main(scene_dir, result_dir, {"overwrite": True, "reconstruct": reconstruct_conf})
+    timings["match_reconstruct_overlays_s"] = time.perf_counter() - t0
+    match_report = json.loads((result_dir / "matching.json").read_text())
+    recon_report = json.loads((result_dir / "report.json").read_text())
+    timings["match_s"] = match_report["timing"]["total_s"]
+    timings["reconstruct_s"] = sum(recon_report["timings_s"].values())
+
+    figures = evaluate(scene_dir, result_dir)
+    if name == "pizza":
+        figures["scale_error_rel"] = None  # the scale was given (GT camera distance)
+    scene = load_scene(scene_dir)
+    gt = read_gt(scene_dir)
+    cons = summarize_consistency(match_consistency(scene, read_identities(result_dir / "identities.jsonl"),
+                                                   gt.cam_from_world), tolerance_px)
+    n_frames = len(scene.frames)
+    return {"figures": figures, "consistency": cons, "timings": timings,
+            "num_people": match_report["num_people"], "identities": match_report["counts"]["identities"],
+            "frames": n_frames, "overlays": sorted(str(p) for p in (result_dir / "overlays").glob("*")),
+            "not_registered": recon_report["cameras_not_registered"]}
+
+
+def format_tables(results: dict[str, dict], tolerance_px: float) -> str:
+    from pme_sfm.evaluation import format_table
+
+    lines = ["Cameras (errors after a similarity alignment to the calibration):", "",
+             format_table({n: r["figures"] for n, r in results.items()}), "",
+             f"Matching against the GT calibration (view consistent = reprojects within {tolerance_px:g} px):", "",
+             "| scene | frames | K | identities | matched views | consistent | median px |",
+             "|---|---|---|---|---|---|---|"]
+    for n, r in results.items():
+        c = r["consistency"]
+        lines.append(f"| {n} | {r['frames']} | {r['num_people']} | {r['identities']} | {c['matched_views']} | "
+                     f"{c['consistent_frac']:.1%} | {c['median_px']:.1f} |")
+    lines += ["", "Timings (s):", "", "| scene | detect | match | reconstruct | match+reconstruct+overlays |",
+              "|---|---|---|---|---|"]
+    for n, r in results.items():
+        t = r["timings"]
+        cells = [t.get(k) for k in ("detect_s", "match_s", "reconstruct_s", "match_reconstruct_overlays_s")]
+        lines.append(f"| {n} | " + " | ".join("-" if v is None else f"{v:.1f}" for v in cells) + " |")
+    return "\n".join(lines)
+
+
+def main(argv=None) -> int:
+    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap.add_argument("-o", "--output", type=Path, required=True, help="work folder (scenes and results)")
+    ap.add_argument("--scenes", nargs="+", choices=SCENES, default=list(SCENES))
+    ap.add_argument("--data", type=Path, default=None, help=f"real data (default ${SHARED_ENV}/data or ../shared/data)")
+    ap.add_argument("--models-dir", type=Path, default=None, help="ONNX models (default ../shared/models)")
+    ap.add_argument("--every", type=int, default=1, help="pose2sim: process every N-th frame")
+    ap.add_argument("--max-frames", type=int, default=None, help="pose2sim: at most N frames per camera")
+    ap.add_argument("--workers", type=int, default=1, help="detection processes")
+    ap.add_argument("--match-tolerance-px", type=float, default=25.0)
+    ap.add_argument("--overwrite", action="store_true", help="redo conversion and detection")
+    ap.add_argument("--json", action="store_true", help="print the figures as JSON too")
+    args = ap.parse_args(argv)
+    logging.basicConfig(level=logging.INFO, format="%(levelname).1s %(name)s: %(message)s")
+    import pycolmap
+
+    pycolmap.logging.minloglevel = 2
+    data = args.data or shared_dir() / "data"
+    models = args.models_dir or shared_dir() / "models"
+    results = {}
+    for name in args.scenes:
+        every, max_frames = (args.every, args.max_frames) if name == "pose2sim" else (1, None)
+        results[name] = run_scene(name, args.output, models, data, every, max_frames, args.workers,
+                                  args.overwrite, args.match_tolerance_px)
+    print(format_tables(results, args.match_tolerance_px))
+    for n, r in results.items():
+        print(f"\n{n}: overlays {', '.join(r['overlays'])}")
+        for cam, why in r["not_registered"].items():
+            print(f"{n}: {cam} not registered: {why}")
+    if args.json:
+        print(json.dumps(results, indent=1, default=lambda o: o.tolist() if hasattr(o, "tolist") else str(o)))
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
