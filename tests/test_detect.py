@@ -254,13 +254,6 @@ def test_stage_arguments_become_a_config(pizza_scene, models_dir):
 
 # ----------------------------------------------------------------------------- the real chain
 
-# A single instant of 4 people: at most ~4 x 12 joints per camera pair (the defaults need 30).
-SINGLE_INSTANT_RECONSTRUCT = {
-    "min_num_matches": 12, "min_num_inliers": 12,
-    "incremental_options": {"mapper": {"init_min_num_inliers": 12, "abs_pose_min_num_inliers": 12}},
-}
-
-
 @pytest.mark.slow
 def test_real_pizza_images_to_cameras_and_overlays(models_dir, tmp_path):
     """convert pizza -> `run` (detect with the real re-ID, match, reconstruct, overlays) -> the
@@ -274,13 +267,8 @@ def test_real_pizza_images_to_cameras_and_overlays(models_dir, tmp_path):
 
     scene = convert("pizza", shared_path("data", "panoptic_pizza"), tmp_path / "scene")
     gt = read_gt(scene).cam_from_world
-    centre = {c: -R.T @ t for c, (R, t) in gt.items()}
-    # The lower-leg scale needs >= 10 lower legs (4 people have 8); the errors below are after a
-    # similarity alignment, so this scale does not enter them.
-    metres = float(np.linalg.norm(centre["view_0"] - centre["view_1"]))
-    out = pipeline.main(scene, tmp_path / "out", {
-        "detect": {"models_dir": str(models_dir), "progress": False},
-        "reconstruct": {**SINGLE_INSTANT_RECONSTRUCT, "camera_distance": ["view_0", "view_1", metres]}})
+    # the defaults, as `pme-sfm run` uses them: the pair thresholds adapt to one instant's few joints
+    out = pipeline.main(scene, tmp_path / "out", {"detect": {"models_dir": str(models_dir), "progress": False}})
 
     features = json.loads((scene / "poses" / "view_0" / "000000.json").read_text())["people"][0]["feature"]
     assert len(features) == 256  # the real re-ID model, not the colour-histogram fallback

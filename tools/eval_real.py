@@ -10,10 +10,9 @@ Scenes:
 - pose2sim: Pose2Sim's Demo_SinglePerson, 4 real videos of one person (bystanders in two
   views), Qualisys calibration. Intrinsics from it; extrinsics estimated and compared.
 - pizza: CMU Panoptic "pizza", 5 real views of 4 people at ONE instant. A single instant gives
-  at most ~4 people x 12 joints per camera pair, so the reconstruction's pair thresholds are
-  lowered (``PIZZA_RECONSTRUCT``), and the metric scale comes from the GT distance between two
-  cameras (the lower-leg scale needs >= 10 lower legs; 4 people have at most 8). The camera
-  errors are after a similarity alignment and do not depend on that scale.
+  at most ~4 people x 12 joints per camera pair; the reconstruction's pair thresholds adapt to
+  that by themselves (``min_num_matches`` / ``min_num_inliers`` "auto"). Both scenes run with the
+  defaults of ``pme-sfm run``.
 
 Per scene the tool converts the dataset into OUT/<scene>/scene, runs the detection (timed), then
 ``pme-sfm run``'s pipeline into OUT/<scene>/result (matching, reconstruction, overlays in
@@ -41,14 +40,6 @@ logger = logging.getLogger("eval_real")
 REPO = Path(__file__).resolve().parents[1]
 SHARED_ENV = "PME_SFM_SHARED"
 
-# Single-instant scene: <= ~4 people x 12 body joints per camera pair (defaults need 30).
-PIZZA_MIN_PAIR_JOINTS = 12
-PIZZA_RECONSTRUCT = {
-    "min_num_matches": PIZZA_MIN_PAIR_JOINTS,
-    "min_num_inliers": PIZZA_MIN_PAIR_JOINTS,
-    "incremental_options": {"mapper": {"init_min_num_inliers": PIZZA_MIN_PAIR_JOINTS,
-                                       "abs_pose_min_num_inliers": PIZZA_MIN_PAIR_JOINTS}},
-}
 SCENES = ("pose2sim", "pizza")
 
 
@@ -136,14 +127,8 @@ def run_scene(name: str, out: Path, models_dir: Path, data_dir: Path, every: int
                                        "max_frames": max_frames, "workers": workers,
                                        "overwrite": True, "progress": False})
         timings["detect_s"] = time.perf_counter() - t0
-    reconstruct_conf: dict = {}
-    if name == "pizza":
-        gt = read_gt(scene_dir)
-        centre = {c: -R.T @ t for c, (R, t) in gt.cam_from_world.items()}
-        reconstruct_conf = {**PIZZA_RECONSTRUCT, "camera_distance": [
-            "view_0", "view_1", float(np.linalg.norm(centre["view_0"] - centre["view_1"]))]}
     t0 = time.perf_counter()
-    pipeline.main(scene_dir, result_dir, {"overwrite": True, "reconstruct": reconstruct_conf})
+    pipeline.main(scene_dir, result_dir, {"overwrite": True})
     timings["match_reconstruct_overlays_s"] = time.perf_counter() - t0
     match_report = json.loads((result_dir / "matching.json").read_text())
     recon_report = json.loads((result_dir / "report.json").read_text())

@@ -34,8 +34,10 @@ def incremental_options(joint_noise_px: float, min_num_inliers: int, seed: int, 
     o.mapper.init_max_error = 2.0 * joint_noise_px
     o.mapper.abs_pose_max_error = 4.0 * joint_noise_px
     o.mapper.filter_max_reproj_error = 4.0 * joint_noise_px
-    # few people in few frames give fewer than SIFT's 100 initial inliers
-    o.mapper.init_min_num_inliers = min(100, max(int(min_num_inliers), 30))
+    # few people in few frames give fewer than SIFT's 100 initial inliers (and a single instant
+    # fewer than COLMAP's 30 for registering a further camera)
+    o.mapper.init_min_num_inliers = min(100, int(min_num_inliers))
+    o.mapper.abs_pose_min_num_inliers = min(30, int(min_num_inliers))
     o.triangulation.merge_max_reproj_error = 4.0 * joint_noise_px
     o.triangulation.complete_max_reproj_error = 4.0 * joint_noise_px
     o.triangulation.random_seed = int(seed)

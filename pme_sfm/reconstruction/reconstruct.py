@@ -49,8 +49,10 @@ default_conf = {
     "joint_noise_px": 3.0,            # expected 2D joint error; every pixel threshold is a multiple of it
     "two_view_max_error": 3.0,        # essential-matrix RANSAC threshold, x joint_noise_px
     "two_view_confidence": 0.9999,    # RANSAC confidence
-    "min_num_matches": 30,            # matched joints for a camera pair to be used
-    "min_num_inliers": 30,            # two-view inliers for a pair to be used (also the mapper's min_num_matches)
+    "min_num_matches": "auto",        # matched joints for a camera pair to be used; auto = half the median
+                                      # pair's matches, clipped to 12..30 (30 on video, lower on one instant)
+    "min_num_inliers": "auto",        # two-view inliers for a pair to be used (also the mapper's
+                                      # min_num_matches and initial / absolute-pose inliers); auto as above
     "mapper": "incremental",          # "incremental" (COLMAP) or "global" (GLOMAP)
     "max_reproj_error": 4.0,          # model points: drop observations beyond this, x joint_noise_px
     "min_track_length": 3,            # model points seen by fewer cameras are dropped (two-view outliers)
@@ -121,6 +123,25 @@ def merge_conf(config: dict | None) -> dict:
     except ValueError:
         raise InputError(f"reconstruct: min_score must be a number or {skeleton.NUM_JOINTS} numbers") from None
     return conf
+
+
+def pair_thresholds(conf: dict, raw_matches: dict) -> dict:
+    """min_num_matches / min_num_inliers with "auto" resolved from the pairs' match counts.
+
+    Video gives thousands of joint matches per pair (auto = 30, COLMAP-like); a single instant
+    of 4 people gives 15-27, which a fixed 30 would reject outright.
+    """
+    counts = [len(m) for m in raw_matches.values() if len(m)]
+    auto = int(np.clip(round(0.5 * np.median(counts)), 12, 30)) if counts else 30
+    out = {}
+    for key in ("min_num_matches", "min_num_inliers"):
+        value = conf[key]
+        if value == "auto":
+            value = auto
+        elif not (isinstance(value, (int, float)) and value >= 5):
+            raise InputError(f"reconstruct: {key} must be 'auto' or a number >= 5, got {value!r}")
+        out[key] = int(value)
+    return out
 
 
 def check_camera_names(conf: dict, scene: Scene) -> None:
@@ -258,6 +279,7 @@ def run_reconstruction(scene: Scene, identities: dict[tuple[str, int], np.ndarra
     obs = obs_all.subset(conf["joints"])
     raw_counts = all_matches(obs, min_num_matches=1)
     shared = {c: max([len(m) for p, m in raw_counts.items() if c in p], default=0) for c in obs.cameras}
+    conf = {**conf, **pair_thresholds(conf, raw_counts)}
     matches = {p: m for p, m in raw_counts.items() if len(m) >= conf["min_num_matches"]}
     lap("correspondences_s")
 

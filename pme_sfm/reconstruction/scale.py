@@ -68,12 +68,15 @@ def lower_leg_lengths(skeletons: dict[int, dict[int, np.ndarray]]) -> np.ndarray
     return lengths[np.isfinite(lengths)]
 
 
-def scale_from_lower_legs(skeletons, lower_leg_m: float = 0.43, min_count: int = 10) -> tuple[float, dict]:
+def scale_from_lower_legs(skeletons, lower_leg_m: float = 0.43, min_count: int = 3) -> tuple[float, dict]:
     """Factor that makes the median lower leg ``lower_leg_m`` long."""
     lengths = lower_leg_lengths(skeletons)
     if len(lengths) < min_count:
         raise ValueError(f"only {len(lengths)} lower legs (knee and ankle) were triangulated; "
                          f"at least {min_count} are needed for the metric scale (or give a camera distance)")
+    if len(lengths) < 10:
+        logger.warning("metric scale from only %d lower legs: expect an error of 10%% or more "
+                       "(a known camera distance, --camera-distance, is better here)", len(lengths))
     med = float(np.median(lengths))
     return lower_leg_m / med, {"method": "lower_leg", "lower_leg_m": lower_leg_m,
                                "median_lower_leg_model_units": med, "num_lower_legs": int(len(lengths))}
