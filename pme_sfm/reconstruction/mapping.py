@@ -25,6 +25,9 @@ def incremental_options(joint_noise_px: float, min_num_inliers: int, seed: int, 
     o = pycolmap.IncrementalPipelineOptions()
     o.extract_colors = False  # there are no images, only keypoints
     o.random_seed = int(seed)
+    # One thread: with several, COLMAP's results vary from run to run (seen: 2.0 to 8.2 deg on a
+    # single-instant scene); joint problems are small, so this costs little.
+    o.num_threads = 1
     o.min_num_matches = int(min_num_inliers)
     o.multiple_models = True
     o.min_model_size = 2
@@ -52,6 +55,7 @@ def global_options(joint_noise_px: float, min_num_inliers: int, seed: int, overr
 
     o = pycolmap.GlobalPipelineOptions()
     o.random_seed = int(seed)
+    o.num_threads = 1  # reproducible runs, as for the incremental mapper
     o.min_num_matches = int(min_num_inliers)
     o.min_model_size = 2
     ba = o.mapper.bundle_adjustment
@@ -121,6 +125,7 @@ def bundle_adjust(rec, constant_poses: bool = False, max_num_iterations: int = 1
     opts.refine_rig_from_world = not constant_poses
     opts.ceres.solver_options.max_num_iterations = int(max_num_iterations)
     opts.print_summary = False
+    opts.ceres.solver_options.num_threads = 1  # reproducible, as the mapper
     if rec.num_points3D() == 0:
         return
     # The low-level adjuster, not pycolmap.bundle_adjustment(): that one resets COLMAP's log
