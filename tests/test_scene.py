@@ -202,3 +202,14 @@ def test_staged_outputs_keep_other_stages_files(tmp_path):
         with staged_outputs(out, overwrite=False) as tmp:
             write_json(tmp / "report.json", {})
     assert sorted(p.name for p in tmp_path.iterdir()) == ["out"], "no temporary folders left"
+
+
+def test_compressed_writes_survive_pycolmap():
+    """pycolmap 4.2.1 aborts Python's zlib when loaded first; importing pme_sfm prevents it."""
+    import subprocess
+    import sys
+
+    code = ("import pme_sfm, pycolmap, io, numpy as np; "
+            "np.savez_compressed(io.BytesIO(), a=np.zeros(10000)); print('ok')")
+    proc = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True)
+    assert proc.returncode == 0 and proc.stdout.strip() == "ok", proc.stderr[-500:]
