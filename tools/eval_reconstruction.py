@@ -62,7 +62,7 @@ def main(argv=None) -> int:
     ap.add_argument("--json", action="store_true", help="print the figures as JSON too")
     args = ap.parse_args(argv)
     logging.basicConfig(level=logging.INFO, format="%(levelname).1s %(name)s: %(message)s")
-    import pycolmap  # after pme_sfm.evaluation: importing pycolmap first crashed (double free) here
+    import pycolmap
 
     pycolmap.logging.minloglevel = 2
     from pme_sfm.reconstruction import reconstruct

@@ -137,7 +137,6 @@ def write_keypoints_index(path: Path, keys: dict[str, np.ndarray]) -> Path:
     """``keypoints_index.npz``: per camera name an int64 [N x 3] (frame, person id, joint); row i =
     keypoint / point2D_idx i of the image of that name; ``cameras`` = names in image-id order."""
     arrays = {f"keys_{name}": np.asarray(k, np.int64) for name, k in keys.items()}
-    # uncompressed: zlib's deflate crashed (double free) in a process that had loaded pycolmap 4.2.1
     with open(path, "wb") as f:
         np.savez(f, cameras=np.array(list(keys)), **arrays)
     return Path(path)
