@@ -44,6 +44,9 @@ def incremental_options(joint_noise_px: float, min_num_inliers: int, seed: int, 
     o.triangulation.merge_max_reproj_error = 4.0 * joint_noise_px
     o.triangulation.complete_max_reproj_error = 4.0 * joint_noise_px
     o.triangulation.random_seed = int(seed)
+    # COLMAP ignores tracks seen by two images only (by default): with a few cameras most joint and
+    # background tracks are such (keeping them: pose2sim 2.5 -> 2.0 deg, pizza 5.1 -> 2.0 deg)
+    o.triangulation.ignore_two_view_tracks = False
     if overrides:
         o.mergedict(dict(overrides))
     return o
@@ -141,14 +144,26 @@ def bundle_adjust(rec, constant_poses: bool = False, max_num_iterations: int = 1
     pycolmap.create_default_bundle_adjuster(opts, cfg, rec).solve()
 
 
-def filter_points(rec, max_reproj_error_px: float, min_track_length: int) -> dict:
-    """Drop observations with large reprojection error, then points with short tracks."""
+def filter_points(rec, max_reproj_error_px: float, min_track_length: int,
+                  image_keys: dict[int, np.ndarray] | None = None) -> dict:
+    """Drop observations with large reprojection error, then joint points with tracks shorter than
+    ``min_track_length`` and background (SIFT, key < 0) points seen by fewer than two images.
+
+    Joints seen twice keep gross detector outliers (the pycolmap notes: 98 mm vs 7.7 mm mean error),
+    while a static background point seen by two cameras is as good as SIFT gets on wide baselines.
+    """
     import pycolmap
 
     om = pycolmap.ObservationManager(rec)
     n_reproj = om.filter_points3D_with_large_reprojection_error(float(max_reproj_error_px),
                                                                set(rec.point3D_ids()))
-    n_short = om.filter_points3D_with_short_tracks(int(min_track_length))
+    keys = point_keys(rec, image_keys) if image_keys is not None else {}
+    n_short = 0
+    for pid, point in list(rec.points3D.items()):
+        length = point.track.length()
+        if length < (2 if keys.get(pid, 0) < 0 else int(min_track_length)):
+            rec.delete_point3D(pid)
+            n_short += length
     rec.update_point_3d_errors()
     return {"filtered_reprojection_observations": int(n_reproj),
             "filtered_short_track_observations": int(n_short)}
@@ -159,7 +174,7 @@ def clean_model(rec, image_keys: dict[int, np.ndarray], max_reproj_error_px: flo
     """Merge split tracks, bundle-adjust with fixed intrinsics, prune bad points (in place)."""
     stats = {"merged_points": merge_split_tracks(rec, image_keys)}
     bundle_adjust(rec, constant_poses=constant_poses)
-    stats.update(filter_points(rec, max_reproj_error_px, min_track_length))
+    stats.update(filter_points(rec, max_reproj_error_px, min_track_length, image_keys))
     if rec.num_points3D():
         bundle_adjust(rec, constant_poses=constant_poses)
         rec.update_point_3d_errors()

@@ -305,9 +305,6 @@ def run_reconstruction(scene: Scene, identities: dict[tuple[str, int], np.ndarra
             scene.cameras, obs, matches, sift, conf["two_view_max_error"] * noise,
             conf["scene_feature_options"].get("max_error_px", 4.0), conf["min_num_inliers"],
             conf["two_view_confidence"], conf["seed"])
-        # background points are mostly seen by two cameras: COLMAP ignores such tracks by default
-        conf["incremental_options"] = {**conf["incremental_options"], "triangulation": {
-            "ignore_two_view_tracks": False, **conf["incremental_options"].get("triangulation", {})}}
     image_ids = write_database(db_path, scene.cameras, obs, db_matches, db_geometries, scene_rows=sift)
     image_keys = database.image_row_keys(image_ids, obs, sift)
     lap("database_s")
