@@ -137,7 +137,7 @@ def test_left_right_swap_in_one_view_is_relabelled():
     names, cams, poses = _ring_cameras(4)
     J, obs = _person_scene(names, cams, poses, swap_view="c2")
     allk, X, used, _ = mapping.triangulate_keys(obs, cams, poses, 4.0, 1.0)
-    lw, rw = skeleton.JOINT_INDEX["l_wrist"], skeleton.JOINT_INDEX["r_wrist"]
+    lw = skeleton.JOINT_INDEX["l_wrist"]
     keys = correspondences.unpack_keys(allk)
     assert not used[keys[:, 2] == lw, names.index("c2")].any()  # the swapped view is an outlier
     ok = np.isfinite(X).all(1)

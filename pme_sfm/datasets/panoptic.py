@@ -109,8 +109,7 @@ def read_bodies(path: str | Path, min_confidence: float = 0.1) -> dict[int, np.n
     return out
 
 
-def spread_cameras(centres: dict[str, np.ndarray], n: int, up: np.ndarray = np.array([0, -1.0, 0])
-                   ) -> list[str]:
+def spread_cameras(centres: dict[str, np.ndarray], n: int, up=(0.0, -1.0, 0.0)) -> list[str]:
     """``n`` camera names spread evenly in azimuth around the rig's vertical axis.
 
     centres: {name: camera centre [3]}; Panoptic's world has y pointing down, hence ``up``.
@@ -121,7 +120,7 @@ def spread_cameras(centres: dict[str, np.ndarray], n: int, up: np.ndarray = np.a
         raise InputError(f"asked for {n} cameras but the calibration has {len(names)}")
     C = np.array([centres[k] for k in names])
     C = C - C.mean(axis=0)
-    up = up / np.linalg.norm(up)
+    up = np.asarray(up, float) / np.linalg.norm(up)
     a = np.cross(up, [1.0, 0, 0]) if abs(up[0]) < 0.9 else np.cross(up, [0, 0, 1.0])
     a /= np.linalg.norm(a)
     b = np.cross(up, a)

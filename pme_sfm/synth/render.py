@@ -165,8 +165,6 @@ def render_background(camera: Camera, R: np.ndarray, t: np.ndarray, planes: list
     Returns the BGR uint8 image [H' x W' x 3]; with ``return_depth`` also the z-depth [H' x W']
     in metres (inf where no plane is hit).
     """
-    import cv2
-
     planes = default_planes() if planes is None else planes
     if scale <= 0:
         raise ValueError(f"{scale=} but expected > 0.")
