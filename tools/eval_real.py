@@ -136,8 +136,6 @@ def run_scene(name: str, out: Path, models_dir: Path, data_dir: Path, every: int
     timings["reconstruct_s"] = sum(recon_report["timings_s"].values())
 
     figures = evaluate(scene_dir, result_dir)
-    if name == "pizza":
-        figures["scale_error_rel"] = None  # the scale was given (GT camera distance)
     scene = load_scene(scene_dir)
     gt = read_gt(scene_dir)
     cons = summarize_consistency(match_consistency(scene, read_identities(result_dir / "identities.jsonl"),
