@@ -131,11 +131,33 @@ def add_run_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--scene-features", action=argparse.BooleanOptionalAction, default=None,
                         help="background SIFT in the same images as the joints "
                              "(default: on when the scene has videos/ or images/)")
+    parser.add_argument("--config", type=Path, default=None,
+                        help='JSON file with stage options, e.g. {"match": {"track_length": 5}, '
+                             '"reconstruct": {"joint_noise_px": 4}} (keys: each stage\'s default_conf); '
+                             "the flags above win")
     parser.add_argument("--overwrite", action="store_true", help="re-run stages whose outputs exist")
 
 
+def read_run_config(path: Path) -> dict:
+    """A --config file: {"detect": {...}, "match": {...}, "reconstruct": {...}, "overlays": bool}."""
+    from pme_sfm.scene import load_json
+
+    data = load_json(Path(path), "a JSON object of stage options")
+    stages = ("detect", "match", "reconstruct")
+    if not isinstance(data, dict) or set(data) - set(stages) - {"overlays"}:
+        raise InputError(f"{path}: expected an object with keys among {list(stages) + ['overlays']}, "
+                         f"got {sorted(data) if isinstance(data, dict) else type(data).__name__}")
+    for stage in stages:
+        if not isinstance(data.get(stage, {}), dict):
+            raise InputError(f"{path}: {stage!r} must be an object of {stage} options")
+    return data
+
+
 def _run_config(args: argparse.Namespace) -> dict:
-    conf: dict = {"overwrite": args.overwrite, "detect": {}, "match": {}, "reconstruct": {}}
+    file_conf = read_run_config(args.config) if args.config is not None else {}
+    conf: dict = {"overwrite": args.overwrite, **{k: v for k, v in file_conf.items() if k == "overlays"}}
+    for stage in ("detect", "match", "reconstruct"):
+        conf[stage] = dict(file_conf.get(stage, {}))
     if args.num_people is not None:
         conf["match"]["num_people"] = args.num_people
     if args.models_dir is not None:

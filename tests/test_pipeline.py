@@ -43,3 +43,16 @@ def test_demo_prints_the_figures(tmp_path, capsys):
     out = capsys.readouterr().out
     assert "| demo | 5/5 |" in out
     assert (tmp_path / "demo" / "result" / "skeletons.jsonl").is_file()
+
+
+def test_run_takes_stage_options_from_a_config_file(synth_scene, tmp_path):
+    scene = synth_scene("easy", num_frames=20)
+    config = tmp_path / "run.json"
+    config.write_text(json.dumps({"match": {"track_length": 5}, "reconstruct": {"joint_noise_px": 2.0}}))
+    out = tmp_path / "out"
+    assert main(["-q", "run", str(scene), "-o", str(out), "--config", str(config)]) == 0
+    assert json.loads((out / "matching.json").read_text())["options"]["track_length"] == 5
+    config.write_text(json.dumps({"mtch": {}}))
+    assert main(["-q", "run", str(scene), "-o", str(tmp_path / "out2"), "--config", str(config)]) == 2
+    config.write_text(json.dumps({"match": {"no_such_option": 1}}))
+    assert main(["-q", "run", str(scene), "-o", str(tmp_path / "out3"), "--config", str(config)]) == 2
