@@ -46,7 +46,6 @@ def main(scene_dir: str | Path, out_dir: str | Path, config: dict | None = None)
     if not (scene_dir / "cameras.json").is_file():
         raise InputError(f"{scene_dir / 'cameras.json'}: missing; a scene needs cameras.json")
     overwrite = conf["overwrite"]
-    out_dir.mkdir(parents=True, exist_ok=True)
     timings = {}
 
     if _needs_detection(scene_dir):

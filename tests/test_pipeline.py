@@ -56,3 +56,12 @@ def test_run_takes_stage_options_from_a_config_file(synth_scene, tmp_path):
     assert main(["-q", "run", str(scene), "-o", str(tmp_path / "out2"), "--config", str(config)]) == 2
     config.write_text(json.dumps({"match": {"no_such_option": 1}}))
     assert main(["-q", "run", str(scene), "-o", str(tmp_path / "out3"), "--config", str(config)]) == 2
+
+
+def test_failed_run_leaves_no_output_folder(tmp_path):
+    scene = tmp_path / "scene"
+    (scene / "poses").mkdir(parents=True)
+    (scene / "cameras.json").write_text(json.dumps({"cameras": {"a": {
+        "model": "PINHOLE", "width": 10, "height": 10, "params": [1, 1, 5, 5]}}}))
+    assert main(["-q", "run", str(scene), "-o", str(tmp_path / "out")]) == 2
+    assert not (tmp_path / "out").exists()
