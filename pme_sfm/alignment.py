@@ -187,11 +187,11 @@ def fit_similarity_ransac(src: np.ndarray, dst: np.ndarray, max_error: float,
     return sim, mask
 
 
+def camera_center(R: np.ndarray, t: np.ndarray) -> np.ndarray:
+    """Camera centre in world coordinates [3] of the world->camera pose (R [3 x 3], t [3]): -R^T t."""
+    return -np.asarray(R, dtype=float).reshape(3, 3).T @ np.asarray(t, dtype=float).reshape(3)
+
+
 def camera_centers(cam_from_world: dict) -> dict:
     """Camera centres in world coordinates, ``-R^T t``: {name: (R [3 x 3], t [3])} -> {name: [3]}."""
-    centers = {}
-    for name, (R, t) in cam_from_world.items():
-        R = np.asarray(R, dtype=float).reshape(3, 3)
-        t = np.asarray(t, dtype=float).reshape(3)
-        centers[name] = -R.T @ t
-    return centers
+    return {name: camera_center(R, t) for name, (R, t) in cam_from_world.items()}

@@ -12,7 +12,8 @@ import pytest
 from conftest import shared_path
 
 from pme_sfm import cli, skeleton
-from pme_sfm.datasets import camera_centre, convert, pizza, pose2sim, project_world, shelf
+from pme_sfm.alignment import camera_center
+from pme_sfm.datasets import convert, pizza, pose2sim, project_world, shelf
 from pme_sfm.errors import InputError
 from pme_sfm.scene import Camera, load_scene, read_gt
 
@@ -21,7 +22,7 @@ def look_at_point(poses: dict) -> np.ndarray:
     """The point closest (least squares) to all optical axes [3]."""
     A, b = np.zeros((3, 3)), np.zeros(3)
     for R, t in poses.values():
-        c, d = camera_centre(R, t), R[2]
+        c, d = camera_center(R, t), R[2]
         P = np.eye(3) - np.outer(d, d)
         A += P
         b += P @ c
@@ -149,7 +150,7 @@ def test_panoptic_projects_gt_into_spread_hd_cameras(tmp_path, noise_px):
     assert {c.model for c in scene.cameras.values()} == {"OPENCV"}
     assert gt.joint_layout == "COCO17" and sorted(gt.joints3d[168]) == [0, 1, 2]
     # Spread around: neighbouring azimuths (about the vertical, -y) differ by > 36 degrees.
-    C = np.array([camera_centre(*gt.cam_from_world[c]) for c in scene.camera_names])
+    C = np.array([camera_center(*gt.cam_from_world[c]) for c in scene.camera_names])
     C -= C.mean(axis=0)
     az = np.sort(np.degrees(np.arctan2(C[:, 0], C[:, 2])))
     assert np.diff(np.r_[az, az[0] + 360]).min() > 36
@@ -205,7 +206,7 @@ def test_pizza_intrinsics_follow_the_image_mapping(tmp_path):
                                    atol=1e-6)
     # t = -R C with C the camera centre in mm -> metres.
     R, t = gt.cam_from_world["view_1"]
-    np.testing.assert_allclose(camera_centre(R, t), np.ravel(entries[1]["T"]) / 1000, atol=1e-9)
+    np.testing.assert_allclose(camera_center(R, t), np.ravel(entries[1]["T"]) / 1000, atol=1e-9)
 
 
 def test_pizza_cameras_look_at_one_place_in_the_room(tmp_path):
@@ -218,7 +219,7 @@ def test_pizza_cameras_look_at_one_place_in_the_room(tmp_path):
         assert depth[0] > 1.0
         assert abs(px[0, 0] - 480) < 0.15 * 960 and abs(px[0, 1] - 256) < 0.15 * 512
         # Cameras 2-5 m away from the look-at point, at 1.5-3.5 m height: Panoptic's dome.
-        C = camera_centre(*poses[name])
+        C = camera_center(*poses[name])
         assert 2.0 < np.linalg.norm(C - X) < 5.0 and 1.4 < C[2] < 3.5
 
 
@@ -229,7 +230,7 @@ def test_pose2sim_qualisys_cameras_look_at_the_person(tmp_path):
     root = convert.main("pose2sim", src, tmp_path / "scene", {"media": "symlink"})
     scene, gt = scene_cameras_and_gt(root)
     assert scene.camera_names == ["cam01", "cam02", "cam03", "cam04"]
-    C = np.array([camera_centre(*gt.cam_from_world[c]) for c in scene.camera_names])
+    C = np.array([camera_center(*gt.cam_from_world[c]) for c in scene.camera_names])
     centroid = C.mean(axis=0)
     X = look_at_point(gt.cam_from_world)
     for name, cam in scene.cameras.items():

@@ -25,11 +25,6 @@ from pme_sfm.scene import Camera, GroundTruth, PoseFrame, write_cameras, write_g
 
 logger = logging.getLogger(__name__)
 
-def camera_centre(R: np.ndarray, t: np.ndarray) -> np.ndarray:
-    """Camera centre in world coordinates [3] of the world->camera pose (R [3 x 3], t [3])."""
-    return -np.asarray(R).T @ np.asarray(t).reshape(3)
-
-
 def project_world(camera: Camera, R: np.ndarray, t: np.ndarray, points_world: np.ndarray
                   ) -> tuple[np.ndarray, np.ndarray]:
     """World points [N x 3] -> (OpenCV pixels [N x 2], depth [N]); NaN points stay NaN.

@@ -22,7 +22,8 @@ from pathlib import Path
 import numpy as np
 
 from pme_sfm import skeleton
-from pme_sfm.datasets import camera_centre, check_conf, project_world, write_scene_folder
+from pme_sfm.alignment import camera_center
+from pme_sfm.datasets import check_conf, project_world, write_scene_folder
 from pme_sfm.errors import InputError
 from pme_sfm.scene import Camera, GroundTruth, PoseFrame, frame_index_from_name, load_json
 
@@ -168,7 +169,7 @@ def convert(src: str | Path, out_dir: str | Path, conf: dict | None = None,
         if unknown:
             raise InputError(f"{calib_paths[0]}: no HD camera(s) {unknown}; HD cameras: {sorted(rig)}")
     else:
-        names = spread_cameras({k: camera_centre(c.R, c.t_m) for k, c in rig.items()},
+        names = spread_cameras({k: camera_center(c.R, c.t_m) for k, c in rig.items()},
                                int(conf["num_cameras"]))
     pose_paths = sorted((src / "hdPose3d_stage1_coco19").glob("body3DScene_*.json"))
     if not pose_paths:

@@ -33,6 +33,7 @@ from pathlib import Path
 import numpy as np
 
 from pme_sfm import skeleton
+from pme_sfm.alignment import camera_center
 from pme_sfm.atomic import staged_outputs, write_json
 from pme_sfm.errors import InputError, StageError
 from pme_sfm.reconstruction import database, export, mapping, scale, smoothing
@@ -417,7 +418,7 @@ def run_reconstruction(scene: Scene, identities: dict[tuple[str, int], np.ndarra
 # ----------------------------------------------------------------------------- the stage
 
 def scene_extent_m(poses) -> float:
-    centres = np.stack([scale.camera_centre(R, t) for R, t in poses.values()])
+    centres = np.stack([camera_center(R, t) for R, t in poses.values()])
     return float(np.linalg.norm(centres.max(0) - centres.min(0)))
 
 

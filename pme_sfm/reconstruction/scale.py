@@ -11,6 +11,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from pme_sfm import skeleton
+from pme_sfm.alignment import camera_center
 
 logger = logging.getLogger(__name__)
 
@@ -46,10 +47,6 @@ class Similarity3:
         import pycolmap
 
         return pycolmap.Sim3d(float(self.scale), pycolmap.Rotation3d(self.R), self.t)
-
-
-def camera_centre(R: np.ndarray, t: np.ndarray) -> np.ndarray:
-    return -np.asarray(R).T @ np.asarray(t).reshape(3)
 
 
 def stack_people(skeletons: dict[int, dict[int, np.ndarray]]) -> np.ndarray:
@@ -88,7 +85,7 @@ def scale_from_camera_distance(poses, cam_a: str, cam_b: str, metres: float) -> 
         if c not in poses:
             raise ValueError(f"camera {c!r} of the camera distance is not registered "
                              f"(registered: {sorted(poses)})")
-    d = float(np.linalg.norm(camera_centre(*poses[cam_a]) - camera_centre(*poses[cam_b])))
+    d = float(np.linalg.norm(camera_center(*poses[cam_a]) - camera_center(*poses[cam_b])))
     if d <= 0:
         raise ValueError(f"cameras {cam_a} and {cam_b} have the same centre")
     return metres / d, {"method": "camera_distance", "cameras": [cam_a, cam_b], "metres": metres,
@@ -141,7 +138,7 @@ def floor_frame(skeletons, origin_pose, scale: float, ankle_height_m: float = 0.
     x /= np.linalg.norm(x)
     y = np.cross(up, x)
     R = np.stack([x, y, up])  # rows: new axes in old coordinates
-    c = camera_centre(R_o, t_o)
+    c = camera_center(R_o, t_o)
     origin = c - (c @ up - floor_h) * up  # the origin camera's foot point on the floor
     t = -scale * R @ origin
     return Similarity3(scale, R, t), info

@@ -3,6 +3,7 @@ from __future__ import annotations
 
 import numpy as np
 
+from pme_sfm.alignment import camera_center
 from pme_sfm.scene import Camera
 
 
@@ -20,10 +21,6 @@ def look_at(center_world: np.ndarray, target_world: np.ndarray, roll_rad: float 
     right, down = c * right + s * down, -s * right + c * down
     R = np.stack([right, down, fwd])
     return R, -R @ center_world
-
-
-def camera_center(R: np.ndarray, t: np.ndarray) -> np.ndarray:
-    return -R.T @ t
 
 
 def make_rig(num_cameras: int, area_size_m, rng: np.random.Generator, distance_m=(4.0, 8.0),
