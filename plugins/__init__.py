@@ -23,6 +23,7 @@ from pathlib import Path
 import numpy as np
 
 from pme_sfm.errors import InputError
+from pme_sfm.options import merge_options
 
 logger = logging.getLogger(__name__)
 
@@ -93,12 +94,7 @@ class Plugin:
 
     def __init__(self, conf: dict | None = None, models_dir: str | Path | None = None,
                  num_threads: int = 0):
-        conf = dict(conf or {})
-        unknown = sorted(set(conf) - set(self.default_conf))
-        if unknown:
-            raise InputError(f"{self.kind} backend {self.name!r}: unknown option(s) {unknown}; "
-                             f"known: {sorted(self.default_conf)}")
-        self.conf = {**self.default_conf, **conf}
+        self.conf = merge_options(conf, self.default_conf, f"{self.kind} backend {self.name!r}")
         self.models_dir = models_dir
         self.num_threads = int(num_threads)
         self._setup()

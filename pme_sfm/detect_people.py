@@ -8,7 +8,6 @@ The poses folder appears only complete (written inside ``atomic_dir``).
 from __future__ import annotations
 
 import argparse
-import json
 import logging
 import os
 from pathlib import Path
@@ -17,6 +16,7 @@ import numpy as np
 
 from pme_sfm.atomic import atomic_dir
 from pme_sfm.errors import InputError
+from pme_sfm.options import merge_options, parse_key_values
 from pme_sfm.scene import PoseFrame, read_cameras, write_pose_frames
 
 logger = logging.getLogger(__name__)
@@ -43,11 +43,7 @@ default_conf = {
 
 
 def _merge_conf(config: dict | None) -> dict:
-    config = dict(config or {})
-    unknown = sorted(set(config) - set(default_conf))
-    if unknown:
-        raise InputError(f"detect: unknown option(s) {unknown}; known: {sorted(default_conf)}")
-    conf = {**default_conf, **config}
+    conf = merge_options(config, default_conf, "detect")
     for key in ("every", "workers"):
         if not isinstance(conf[key], int) or conf[key] < 1:
             raise InputError(f"detect: {key} must be a positive integer, got {conf[key]!r}")
@@ -222,20 +218,6 @@ def main(scene_dir: str | Path, config: dict | None = None) -> Path:
 
 # ----------------------------------------------------------------------------- CLI
 
-def _key_values(items: list[str] | None, option: str) -> dict:
-    """["key=value", ...] -> dict; values parsed as JSON when they are JSON, else kept as strings."""
-    out = {}
-    for item in items or []:
-        key, sep, value = item.partition("=")
-        if not sep or not key:
-            raise InputError(f"{option}: expected KEY=VALUE, got {item!r}")
-        try:
-            out[key] = json.loads(value)
-        except json.JSONDecodeError:
-            out[key] = value
-    return out
-
-
 def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("scene", type=Path, help="scene folder with cameras.json and videos/ or images/")
     parser.add_argument("--models-dir", type=Path, default=None,
@@ -263,9 +245,9 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 def cli(args: argparse.Namespace) -> int:
     config = {
         "models_dir": args.models_dir, "detector": args.detector, "pose": args.pose, "reid": args.reid,
-        "detector_conf": _key_values(args.detector_conf, "--detector-conf"),
-        "pose_conf": _key_values(args.pose_conf, "--pose-conf"),
-        "reid_conf": _key_values(args.reid_conf, "--reid-conf"),
+        "detector_conf": parse_key_values(args.detector_conf, "--detector-conf"),
+        "pose_conf": parse_key_values(args.pose_conf, "--pose-conf"),
+        "reid_conf": parse_key_values(args.reid_conf, "--reid-conf"),
         "workers": args.workers, "every": args.every, "max_frames": args.max_frames,
         "cameras": args.cameras, "overwrite": args.overwrite, "progress": not args.no_progress,
         "pose_nms_frac": args.pose_nms_frac or None,

@@ -29,6 +29,7 @@ import numpy as np
 
 from pme_sfm.alignment import Similarity, line_spread
 from pme_sfm.errors import InputError
+from pme_sfm.options import merge_options
 from pme_sfm.scene import IMAGE_EXTENSIONS
 
 logger = logging.getLogger(__name__)
@@ -213,10 +214,7 @@ def main(human_model: str | Path, scene_model: str | Path, out_dir: str | Path,
     from pme_sfm.atomic import atomic_dir, write_json
     from pme_sfm.pointcloud import write_point_cloud
 
-    conf = {**default_conf, **(config or {})}
-    unknown = set(conf) - set(default_conf)
-    if unknown:
-        raise InputError(f"unknown merge option(s) {sorted(unknown)}; known: {sorted(default_conf)}")
+    conf = merge_options(config, default_conf, "merge")
     human_model, scene_model, out_dir = Path(human_model), Path(scene_model), Path(out_dir)
     human, scene = read_model(human_model), read_model(scene_model)
     shared = shared_images(human, scene)

@@ -13,6 +13,7 @@ import time
 from pathlib import Path
 
 from pme_sfm.errors import InputError
+from pme_sfm.options import merge_options
 
 logger = logging.getLogger(__name__)
 
@@ -38,10 +39,7 @@ def _needs_detection(scene_dir: Path) -> bool:
 
 def main(scene_dir: str | Path, out_dir: str | Path, config: dict | None = None) -> Path:
     """Run every applicable stage on ``scene_dir``; outputs go to ``out_dir``. Returns ``out_dir``."""
-    conf = {**default_conf, **(config or {})}
-    unknown = set(conf) - set(default_conf)
-    if unknown:
-        raise InputError(f"unknown pipeline option(s) {sorted(unknown)}; known: {sorted(default_conf)}")
+    conf = merge_options(config, default_conf, "run")
     scene_dir, out_dir = Path(scene_dir), Path(out_dir)
     if not (scene_dir / "cameras.json").is_file():
         raise InputError(f"{scene_dir / 'cameras.json'}: missing; a scene needs cameras.json")

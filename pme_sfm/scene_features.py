@@ -37,6 +37,7 @@ from pathlib import Path
 import numpy as np
 
 from pme_sfm.errors import InputError
+from pme_sfm.options import merge_options
 from pme_sfm.scene import (IMAGE_EXTENSIONS, Camera, PoseFrame, find_media, frame_index_from_name,
                            opencv_to_colmap_px)
 
@@ -96,11 +97,7 @@ class SceneFeatures:
 
 
 def _conf(config: dict | None) -> dict:
-    conf = {**default_conf, **(config or {})}
-    unknown = set(conf) - set(default_conf)
-    if unknown:
-        raise InputError(f"unknown scene-feature option(s) {sorted(unknown)}; known: {sorted(default_conf)}")
-    return conf
+    return merge_options(config, default_conf, "scene features")
 
 
 # ----------------------------------------------------------------------------- media

@@ -67,7 +67,7 @@ def test_geometry_only_when_the_scene_has_no_features(synth_scene, tmp_path):
 
 
 def test_bad_options_raise_input_error(scene, tmp_path):
-    for conf, match in (({"colour": 1}, "unknown match option"),
+    for conf, match in (({"colour": 1}, "match: unknown option"),
                         ({"track_feature": "median"}, "track_feature"),
                         ({"num_people": 0}, "num_people"),
                         ({"cues": "sound"}, "cues")):

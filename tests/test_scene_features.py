@@ -227,5 +227,5 @@ def test_scene_without_media_is_an_input_error(tmp_path):
     write_scene(tmp_path / "scene", cams, {}, gt=GroundTruth(cam_from_world=poses))
     with pytest.raises(InputError, match="no videos/ or images/"):
         extract_scene_features(tmp_path / "scene")
-    with pytest.raises(InputError, match="unknown scene-feature option"):
+    with pytest.raises(InputError, match="scene features: unknown option"):
         extract_scene_features(tmp_path / "scene", {"bogus": 1})

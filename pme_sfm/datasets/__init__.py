@@ -49,15 +49,6 @@ def check_file(path: Path, what: str) -> Path:
     return path
 
 
-def check_conf(conf: dict | None, default_conf: dict, dataset: str) -> dict:
-    """``default_conf`` updated by ``conf``; unknown keys are an error, not silently ignored."""
-    conf = dict(conf or {})
-    unknown = sorted(set(conf) - set(default_conf))
-    if unknown:
-        raise InputError(f"convert {dataset}: unknown option(s) {unknown}; known: {sorted(default_conf)}")
-    return {**default_conf, **conf}
-
-
 def write_scene_folder(out_dir: str | Path, cameras: dict[str, Camera],
                        poses: dict[str, dict[int, PoseFrame]] | None = None,
                        gt: GroundTruth | None = None,

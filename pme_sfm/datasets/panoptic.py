@@ -23,8 +23,9 @@ import numpy as np
 
 from pme_sfm import skeleton
 from pme_sfm.alignment import camera_center
-from pme_sfm.datasets import check_conf, project_world, write_scene_folder
+from pme_sfm.datasets import project_world, write_scene_folder
 from pme_sfm.errors import InputError
+from pme_sfm.options import merge_options
 from pme_sfm.scene import Camera, GroundTruth, PoseFrame, frame_index_from_name, load_json
 
 logger = logging.getLogger(__name__)
@@ -152,7 +153,7 @@ def observe(camera: Camera, R: np.ndarray, t: np.ndarray, joints_world: np.ndarr
 def convert(src: str | Path, out_dir: str | Path, conf: dict | None = None,
             overwrite: bool = False) -> Path:
     """Panoptic sequence folder -> scene folder of projected GT people (module docstring)."""
-    conf = check_conf(conf, default_conf, "panoptic")
+    conf = merge_options(conf, default_conf, "convert panoptic")
     src = Path(src)
     if not src.is_dir():
         raise InputError(f"{src}: Panoptic sequence folder not found")

@@ -20,8 +20,9 @@ from pathlib import Path
 
 import numpy as np
 
-from pme_sfm.datasets import check_conf, check_file, write_scene_folder
+from pme_sfm.datasets import check_file, write_scene_folder
 from pme_sfm.errors import InputError
+from pme_sfm.options import merge_options
 from pme_sfm.scene import Camera, GroundTruth, load_json
 
 logger = logging.getLogger(__name__)
@@ -90,7 +91,7 @@ def read_calibration(path: str | Path, camera_model: str = "FULL_OPENCV"
 def convert(src: str | Path, out_dir: str | Path, conf: dict | None = None,
             overwrite: bool = False) -> Path:
     """Pizza folder -> scene folder with images and gt/cameras.json (module docstring)."""
-    conf = check_conf(conf, default_conf, "pizza")
+    conf = merge_options(conf, default_conf, "convert pizza")
     if conf["camera_model"] not in ("OPENCV", "FULL_OPENCV"):
         raise InputError(f"convert pizza: camera_model must be OPENCV or FULL_OPENCV, "
                          f"got {conf['camera_model']!r}")

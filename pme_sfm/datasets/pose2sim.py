@@ -26,8 +26,9 @@ from pathlib import Path
 
 import numpy as np
 
-from pme_sfm.datasets import check_conf, check_file, write_scene_folder
+from pme_sfm.datasets import check_file, write_scene_folder
 from pme_sfm.errors import InputError
+from pme_sfm.options import merge_options
 from pme_sfm.scene import VIDEO_EXTENSIONS, Camera, GroundTruth
 
 logger = logging.getLogger(__name__)
@@ -105,7 +106,7 @@ def video_size(path: Path) -> tuple[int, int]:
 def convert(src: str | Path, out_dir: str | Path, conf: dict | None = None,
             overwrite: bool = False) -> Path:
     """Pose2Sim demo folder -> scene folder with videos and gt/cameras.json (module docstring)."""
-    conf = check_conf(conf, default_conf, "pose2sim")
+    conf = merge_options(conf, default_conf, "convert pose2sim")
     if conf["media"] not in ("copy", "symlink"):
         raise InputError(f"convert pose2sim: media must be 'copy' or 'symlink', got {conf['media']!r}")
     src = Path(src)

@@ -24,8 +24,9 @@ import numpy as np
 from tqdm import tqdm
 
 from pme_sfm import skeleton
-from pme_sfm.datasets import check_conf, check_file, project_world, write_scene_folder
+from pme_sfm.datasets import check_file, project_world, write_scene_folder
 from pme_sfm.errors import InputError
+from pme_sfm.options import merge_options
 from pme_sfm.scene import Camera, GroundTruth, frame_index_from_name, load_json
 
 logger = logging.getLogger(__name__)
@@ -186,7 +187,7 @@ def _in_image(px: np.ndarray, camera: Camera) -> np.ndarray:
 def convert(src: str | Path, out_dir: str | Path, conf: dict | None = None,
             overwrite: bool = False) -> Path:
     """Shelf source folder -> scene folder with gt/ (see the module docstring)."""
-    conf = check_conf(conf, default_conf, "shelf")
+    conf = merge_options(conf, default_conf, "convert shelf")
     src = Path(src)
     if not src.is_dir():
         raise InputError(f"{src}: Shelf folder not found")

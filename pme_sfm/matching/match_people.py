@@ -29,6 +29,7 @@ import numpy as np
 
 from pme_sfm.atomic import write_json
 from pme_sfm.errors import InputError
+from pme_sfm.options import merge_options
 from pme_sfm.scene import Scene, load_scene, write_identities
 
 logger = logging.getLogger(__name__)
@@ -267,11 +268,7 @@ def _partition(labels: np.ndarray) -> tuple:
 # ----------------------------------------------------------------------------- stage
 
 def _check_conf(config: dict | None) -> dict:
-    config = dict(config or {})
-    unknown = sorted(set(config) - set(default_conf))
-    if unknown:
-        raise InputError(f"unknown match option(s) {unknown}; known: {sorted(default_conf)}")
-    conf = {**default_conf, **config}
+    conf = merge_options(config, default_conf, "match")
     from pme_sfm.matching.track_features import TRACK_FEATURE_METHODS
 
     if conf["track_feature"] not in TRACK_FEATURE_METHODS:

@@ -22,7 +22,6 @@ OUT/report.json          registration, reasons for failures, errors, scale, timi
 from __future__ import annotations
 
 import argparse
-import copy
 import json
 import logging
 import shutil
@@ -36,6 +35,7 @@ from pme_sfm import skeleton
 from pme_sfm.alignment import camera_center
 from pme_sfm.atomic import staged_outputs, write_json
 from pme_sfm.errors import InputError, StageError
+from pme_sfm.options import merge_options
 from pme_sfm.reconstruction import database, export, mapping, scale, smoothing
 from pme_sfm.reconstruction.correspondences import (Observations, all_matches, build_observations,
                                                     min_score_per_joint)
@@ -104,11 +104,7 @@ class Reconstruction:
 
 
 def merge_conf(config: dict | None) -> dict:
-    conf = copy.deepcopy(default_conf)
-    unknown = sorted(set(config or {}) - set(conf))
-    if unknown:
-        raise InputError(f"reconstruct: unknown option(s) {unknown}; known: {sorted(conf)}")
-    conf.update(copy.deepcopy(config or {}))
+    conf = merge_options(config, default_conf, "reconstruct")
     if conf["mapper"] not in ("incremental", "global"):
         raise InputError(f"reconstruct: mapper must be 'incremental' or 'global', got {conf['mapper']!r}")
     if conf["skeleton_source"] not in ("model", "dlt"):

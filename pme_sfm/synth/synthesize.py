@@ -19,6 +19,7 @@ import numpy as np
 
 import pme_sfm
 from pme_sfm.errors import InputError
+from pme_sfm.options import check_options, parse_key_values
 from pme_sfm.scene import GroundTruth, PoseFrame, write_scene
 from pme_sfm.synth import appearance, observe, people, rig
 
@@ -98,9 +99,7 @@ def list_presets() -> dict[str, str]:
 
 
 def _check_keys(cfg: dict, source: str) -> None:
-    unknown = sorted(set(cfg) - set(DEFAULT_CONFIG))
-    if unknown:
-        raise InputError(f"{source}: unknown synth option(s) {unknown}; known: {sorted(DEFAULT_CONFIG)}")
+    check_options(cfg, DEFAULT_CONFIG, f"{source}: synth")
     if "feature_weights" in cfg:
         fw = cfg["feature_weights"]
         if not isinstance(fw, dict) or set(fw) - set(appearance.DEFAULT_WEIGHTS):
@@ -363,19 +362,6 @@ def main(out_dir: str | Path, preset: str = "default", overrides: dict | None = 
 
 # ----------------------------------------------------------------------------- CLI
 
-def _parse_set(items: list[str]) -> dict:
-    out = {}
-    for item in items:
-        key, sep, value = item.partition("=")
-        if not sep or not key:
-            raise InputError(f"--set {item!r}: expected KEY=VALUE (VALUE in JSON, e.g. noise_px=3.5)")
-        try:
-            out[key] = json.loads(value)
-        except json.JSONDecodeError:
-            out[key] = value  # a bare string
-    return out
-
-
 def add_arguments(parser) -> None:
     parser.add_argument("out", nargs="?", help="scene folder to write")
     parser.add_argument("--preset", default="default",
@@ -400,7 +386,7 @@ def cli(args) -> int:
         return 0
     if not args.out:
         raise InputError("synth: the output folder OUT is required (or use --list-presets)")
-    overrides = _parse_set(args.set)
+    overrides = parse_key_values(args.set, "--set")
     for key, value in (("num_cameras", args.cameras), ("num_people", args.people),
                        ("num_frames", args.frames), ("seed", args.seed), ("noise_px", args.noise_px),
                        ("spurious_rate", args.spurious_rate)):
