@@ -28,7 +28,7 @@ def parse_key_values(items: list[str] | None, option: str) -> dict:
     for item in items or []:
         key, sep, value = item.partition("=")
         if not sep or not key:
-            raise InputError(f"{option}: expected KEY=VALUE (VALUE in JSON, e.g. noise_px=3.5), got {item!r}")
+            raise InputError(f"{option}: expected KEY=VALUE (VALUE in JSON or a plain string), got {item!r}")
         try:
             out[key] = json.loads(value)
         except json.JSONDecodeError:
