@@ -11,6 +11,7 @@ from pme_sfm.matching.geometric import (GeometricMatching, PairGeometry, default
                                         epipolar_cost, estimate_pair_geometries, group_frame,
                                         match_by_geometry)
 from pme_sfm.scene import Camera, PoseFrame
+from pme_sfm.synth.rig import look_at
 
 SHARED = Path(os.environ.get("PME_SFM_SHARED", Path(__file__).resolve().parents[2] / "shared"))
 
@@ -20,17 +21,6 @@ TEMPLATE = np.array([
     [-0.19, 0, 1.43], [0.19, 0, 1.43], [-0.24, 0, 1.15], [0.24, 0, 1.15], [-0.25, 0.05, 0.88],
     [0.25, 0.05, 0.88], [-0.11, 0, 0.93], [0.11, 0, 0.93], [-0.11, 0.02, 0.5], [0.11, 0.02, 0.5],
     [-0.11, 0, 0.07], [0.11, 0, 0.07]])
-
-
-def look_at(centre: np.ndarray, target: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    """cam_from_world (R, t) of a camera at ``centre`` looking at ``target`` (z up in the world)."""
-    z = target - centre
-    z /= np.linalg.norm(z)
-    x = np.cross(z, [0, 0, 1.0])
-    x /= np.linalg.norm(x)
-    y = np.cross(z, x)
-    R = np.stack([x, y, z])
-    return R, -R @ centre
 
 
 def synthetic_scene(num_people=3, num_frames=60, noise_px=1.0, seed=0):

@@ -10,6 +10,7 @@ from pme_sfm.alignment import Similarity, camera_centers
 from pme_sfm.metrics import (PCP_LIMB_NAMES, camera_errors, clustering_scores, coco17_to_shelf14,
                              mpjpe, pcp, pooled_clustering_scores, rotation_error_deg)
 from pme_sfm.skeleton import JOINT_INDEX, LAYOUTS
+from pme_sfm.synth.rig import look_at
 
 SHELF = {name: i for i, name in enumerate(LAYOUTS["SHELF15"])}
 
@@ -215,15 +216,7 @@ def test_pcp_bad_layout_raises():
 # ----------------------------------------------------------------------------- cameras
 
 def _look_at(center, target=(0.0, 0.0, 1.0)):
-    """world->camera (R, t) of a camera at ``center`` looking at ``target`` (z forward, y down, world z up)."""
-    center = np.asarray(center, float)
-    z = np.asarray(target) - center
-    z /= np.linalg.norm(z)
-    x = np.cross(z, [0, 0, 1.0])
-    x /= np.linalg.norm(x)
-    y = np.cross(z, x)
-    R = np.stack([x, y, z])
-    return R, -R @ center
+    return look_at(np.asarray(center, float), np.asarray(target, float))
 
 
 def _ring(n=4, radius=4.0):
