@@ -49,13 +49,6 @@ def shared_dir() -> Path:
 
 # ----------------------------------------------------------------------------- checks
 
-def _dlt(P: np.ndarray, xy: np.ndarray) -> np.ndarray:
-    """Point [3] from projection matrices [V x 3 x 4] and normalised image points [V x 2]."""
-    A = np.concatenate([xy[:, :1] * P[:, 2] - P[:, 0], xy[:, 1:2] * P[:, 2] - P[:, 1]])
-    X = np.linalg.svd(A)[2][-1]
-    return X[:3] / X[3]
-
-
 def match_consistency(scene, identities: dict, cam_from_world: dict, min_score: float = 0.3
                       ) -> list[dict]:
     """Each matched person view checked against the GT calibration.
@@ -65,6 +58,8 @@ def match_consistency(scene, identities: dict, cam_from_world: dict, min_score: 
     A view matched to the wrong person reprojects far off (tens to hundreds of pixels).
     Returns [{frame, id, camera, person, error_px, views}] (error NaN without a shared joint).
     """
+    from pme_sfm.reconstruction.mapping import linear_triangulation
+
     rows = []
     for f in scene.frames:
         members: dict[int, list[tuple[str, int]]] = {}
@@ -85,7 +80,7 @@ def match_consistency(scene, identities: dict, cam_from_world: dict, min_score: 
                 P = np.stack([np.hstack([cam_from_world[c][0], cam_from_world[c][1][:, None]])
                               for c, _, _ in obs])
                 xy = np.stack([scene.cameras[c].undistort_to_normalized(k[None, :2])[0] for c, _, k in obs])
-                X = _dlt(P, xy)
+                X = linear_triangulation(P, xy[None], np.ones((1, len(obs))))[0]
                 for c, d, k in obs:
                     R, t = cam_from_world[c]
                     errs[(c, d)].append(float(np.linalg.norm(scene.cameras[c].project((R @ X + t)[None])[0]

@@ -183,7 +183,7 @@ def clean_model(rec, image_keys: dict[int, np.ndarray], max_reproj_error_px: flo
 
 # ----------------------------------------------------------------------------- triangulation
 
-def _dlt(P: np.ndarray, uv: np.ndarray, w: np.ndarray) -> np.ndarray:
+def linear_triangulation(P: np.ndarray, uv: np.ndarray, w: np.ndarray) -> np.ndarray:
     """Linear triangulation of N points: P [C x 3 x 4], uv [N x C x 2], w [N x C] row weights (0 = unused)."""
     rows_u = (uv[..., 0:1] * P[None, :, 2] - P[None, :, 0]) * w[..., None]
     rows_v = (uv[..., 1:2] * P[None, :, 2] - P[None, :, 1]) * w[..., None]
@@ -229,7 +229,7 @@ def triangulate_dlt(cam_from_world: np.ndarray, uv: np.ndarray, valid: np.ndarra
             idx = np.flatnonzero(valid[:, a] & valid[:, b])
             if len(idx) == 0:
                 continue
-            Xp = _dlt(P[[a, b]], uv[idx][:, [a, b]], np.ones((len(idx), 2)))
+            Xp = linear_triangulation(P[[a, b]], uv[idx][:, [a, b]], np.ones((len(idx), 2)))
             ok = valid[idx] & (_reprojection_px(P, Xp, uv[idx], focal_px) <= max_error_px)
             ok &= ok[:, [a]] & ok[:, [b]]  # the pair must explain itself
             # tiny tie-break towards more views, then towards the lower pair index (deterministic)
@@ -243,7 +243,7 @@ def triangulate_dlt(cam_from_world: np.ndarray, uv: np.ndarray, valid: np.ndarra
     for _ in range(max(1, int(num_refinements))):
         if len(active) == 0:
             break
-        X[active] = _dlt(P, uv[active], inl[active].astype(float))
+        X[active] = linear_triangulation(P, uv[active], inl[active].astype(float))
         err[active] = _reprojection_px(P, X[active], uv[active], focal_px)
         new = valid[active] & (err[active] <= max_error_px)
         keep = new.sum(1) >= 2  # a refinement that loses its support keeps the previous inliers
