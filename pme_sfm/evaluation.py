@@ -16,16 +16,23 @@ from pme_sfm.scene import read_gt, read_skeletons
 from pme_sfm.skeleton import BODY_JOINTS, COCO17_JOINTS, LAYOUTS
 
 
-def read_poses(out: Path) -> dict:
+def model_poses(model) -> dict:
+    """{image name: (R [3 x 3], t [3])} world->camera of the registered images of a COLMAP model
+    (a pycolmap.Reconstruction or its folder)."""
     import pycolmap
 
-    rec = pycolmap.Reconstruction(str(out / "sparse" / "0"))
+    rec = model if isinstance(model, pycolmap.Reconstruction) else pycolmap.Reconstruction(str(model))
     poses = {}
     for img in rec.images.values():
         if img.has_pose:
             m = img.cam_from_world().matrix()
             poses[img.name] = (m[:, :3], m[:, 3])
     return poses
+
+
+def read_poses(out: Path) -> dict:
+    """Camera poses of a pme-sfm output folder (OUT/sparse/0)."""
+    return model_poses(Path(out) / "sparse" / "0")
 
 
 def map_ids(pred: dict, gt: dict, to_gt_layout) -> dict[int, int]:

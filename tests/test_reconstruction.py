@@ -10,6 +10,7 @@ import pytest
 
 from pme_sfm import skeleton
 from pme_sfm.errors import InputError
+from pme_sfm.evaluation import read_poses
 from pme_sfm.metrics import camera_errors, mpjpe
 from pme_sfm.reconstruction import export, reconstruct
 from pme_sfm.scene import load_scene, read_gt, read_identities, read_skeletons, write_identities
@@ -34,14 +35,6 @@ def out(scene, tmp_path_factory):
     return reconstruct.main(scene, scene / "gt" / "identities.jsonl", out)
 
 
-def model_poses(out: Path) -> dict:
-    import pycolmap
-
-    rec = pycolmap.Reconstruction(str(out / "sparse" / "0"))
-    return {im.name: (im.cam_from_world().matrix()[:, :3], im.cam_from_world().matrix()[:, 3])
-            for im in rec.images.values() if im.has_pose}
-
-
 def aligned_mpjpe(out: Path, gt, errors) -> float:
     sim = errors["similarity"]
     skel = read_skeletons(out / "skeletons.jsonl")
@@ -57,7 +50,7 @@ def test_all_cameras_registered_and_accurate(out, gt):
     report = json.loads((out / "report.json").read_text())
     assert report["cameras_registered"] == sorted(gt.cam_from_world)
     assert report["cameras_not_registered"] == {}
-    err = camera_errors(model_poses(out), gt.cam_from_world)
+    err = camera_errors(read_poses(out), gt.cam_from_world)
     assert err["missing"] == []
     assert err["rotation_deg_max"] < 0.3
     assert err["position_rel_max"] < 0.01
@@ -78,9 +71,9 @@ def test_metric_scale_from_camera_distance(scene, gt, tmp_path):
     d = float(np.linalg.norm(-Ra.T @ ta + Rb.T @ tb))
     out = reconstruct.main(scene, scene / "gt" / "identities.jsonl", tmp_path / "out",
                            {"camera_distance": ["cam0", "cam2", d], "origin_camera": "cam1"})
-    err = camera_errors(model_poses(out), gt.cam_from_world)
+    err = camera_errors(read_poses(out), gt.cam_from_world)
     assert err["scale_error_rel"] < 0.01
-    R1, t1 = model_poses(out)["cam1"]
+    R1, t1 = read_poses(out)["cam1"]
     np.testing.assert_allclose(R1, np.eye(3), atol=1e-9)  # the origin camera is the world frame
     np.testing.assert_allclose(t1, 0, atol=1e-9)
 
@@ -88,7 +81,7 @@ def test_metric_scale_from_camera_distance(scene, gt, tmp_path):
 def test_floor_world_frame(scene, gt, tmp_path):
     out = reconstruct.main(scene, scene / "gt" / "identities.jsonl", tmp_path / "out",
                            {"world_frame": "floor", "ankle_height_m": 0.0})
-    err = camera_errors(model_poses(out), gt.cam_from_world)
+    err = camera_errors(read_poses(out), gt.cam_from_world)
     # the synthetic world is z up with the floor at z = 0: est up must map onto GT up
     up_in_gt = err["similarity"].R @ np.array([0.0, 0.0, 1.0])
     assert np.degrees(np.arccos(up_in_gt[2])) < 3.0
@@ -103,7 +96,7 @@ def test_outputs_are_readable(out, scene, gt):
     import pycolmap
     import trimesh
 
-    poses = model_poses(out)
+    poses = read_poses(out)
     report = json.loads((out / "report.json").read_text())
     rec = pycolmap.Reconstruction(str(out / "sparse" / "0"))
     assert rec.num_points3D() == report["num_points3D"] > 0
@@ -173,7 +166,7 @@ def test_fixed_cameras_keep_the_gt_poses(scene, gt, tmp_path):
     fixed = {n: [R.tolist(), t.tolist()] for n, (R, t) in gt.cam_from_world.items()}
     out = reconstruct.main(scene, scene / "gt" / "identities.jsonl", tmp_path / "out",
                            {"fixed_cam_from_world": fixed})
-    poses = model_poses(out)
+    poses = read_poses(out)
     for n, (R, t) in gt.cam_from_world.items():
         np.testing.assert_allclose(poses[n][0], R, atol=1e-9)
         np.testing.assert_allclose(poses[n][1], t, atol=1e-9)

@@ -51,6 +51,7 @@ def evaluate(scene_dir: Path, work_dir: Path, config: dict) -> dict:
     import pycolmap
 
     from pme_sfm.errors import InputError
+    from pme_sfm.evaluation import model_poses
     from pme_sfm.metrics import camera_errors
     from pme_sfm.scene import read_cameras, read_gt
     from pme_sfm.scene_features import sift_only_reconstruction
@@ -67,9 +68,7 @@ def evaluate(scene_dir: Path, work_dir: Path, config: dict) -> dict:
     row["seconds"] = time.perf_counter() - t0
     row["pairs"] = pair_inliers(work_dir / "database.db")
     rec = pycolmap.Reconstruction(str(model))
-    est = {img.name: (np.asarray(img.cam_from_world().rotation.matrix()),
-                      np.asarray(img.cam_from_world().translation))
-           for img in rec.images.values() if img.has_pose}
+    est = model_poses(rec)
     row.update(registered=len(est), points=rec.num_points3D(), names=sorted(est))
     if gt is not None and gt.cam_from_world and len(set(est) & set(gt.cam_from_world)) >= 3:
         err = camera_errors(est, gt.cam_from_world)
