@@ -56,7 +56,9 @@ default_conf = {
                                       # min_num_matches and initial / absolute-pose inliers); auto as above
     "mapper": "incremental",          # "incremental" (COLMAP) or "global" (GLOMAP)
     "max_reproj_error": 4.0,          # model points: drop observations beyond this, x joint_noise_px
-    "min_track_length": 3,            # model points seen by fewer cameras are dropped (two-view outliers)
+    "min_track_length": 2,            # model points seen by fewer cameras are dropped; 2 keeps two-view
+                                      # joints, which with 4-5 cameras constrain the poses (3 gave 2.02 deg
+                                      # instead of 1.75 on pose2sim, 2.04 instead of 1.87 on pizza)
     "triangulation_max_error": 4.0,   # skeleton DLT: views beyond this are dropped, x joint_noise_px
     "min_tri_angle_deg": 2.0,         # skeleton DLT: widest ray pair must open this much
     "skeleton_min_score": 0.1,        # skeleton DLT uses joints down to this score (the SfM keeps min_score)
