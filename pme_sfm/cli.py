@@ -23,6 +23,7 @@ COMMANDS = {
     "detect": ("pme_sfm.detect_people", "people, 2D joints and re-ID features from videos or images"),
     "match": ("pme_sfm.matching.match_people", "match people across cameras (PME) -> identities.jsonl"),
     "reconstruct": ("pme_sfm.reconstruction.reconstruct", "cameras and 3D people with COLMAP"),
+    "overlays": ("pme_sfm.overlays", "draw each view's people in one colour per identity (a picture to check)"),
     "merge": ("pme_sfm.merge_models", "align a scene (e.g. SIFT) model to the people's model and merge them"),
 }
 

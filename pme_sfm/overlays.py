@@ -65,16 +65,55 @@ def _read_frame(media_path: Path, frame: int) -> np.ndarray | None:
     return None
 
 
+BACKGROUNDS = ("media", "blank")
+default_conf = {
+    "frame": None,         # frame to draw; None = the first frame that has poses
+    "background": "media",  # "media": the camera's image (blank canvas without media); "blank": always blank
+}
+BLANK_BGR = (48, 48, 48)
+
+
+def contact_sheet(images: list[np.ndarray], labels: list[str], tile_height: int = 360,
+                  columns: int | None = None) -> np.ndarray:
+    """Tile images (BGR) scaled to ``tile_height`` into one picture, each labelled top-left."""
+    import cv2
+
+    if not images:
+        raise ValueError("no images for the contact sheet")
+    tiles = []
+    for image, label in zip(images, labels):
+        scale = tile_height / image.shape[0]
+        tile = cv2.resize(image, (max(1, int(round(image.shape[1] * scale))), tile_height),
+                          interpolation=cv2.INTER_AREA)
+        cv2.rectangle(tile, (0, 0), (12 + 11 * len(label), 24), (0, 0, 0), -1)
+        cv2.putText(tile, label, (6, 17), cv2.FONT_HERSHEY_SIMPLEX, 0.55, (255, 255, 255), 1, cv2.LINE_AA)
+        tiles.append(tile)
+    columns = columns or int(np.ceil(np.sqrt(len(tiles))))
+    width = max(t.shape[1] for t in tiles)
+    rows = []
+    for r in range(0, len(tiles), columns):
+        row = [np.pad(t, ((0, 0), (0, width - t.shape[1]), (0, 0))) for t in tiles[r:r + columns]]
+        row += [np.zeros((tile_height, width, 3), np.uint8)] * (columns - len(row))
+        rows.append(np.hstack(row))
+    return np.vstack(rows)
+
+
 def draw_overlays(scene_dir: str | Path, identities: dict[tuple[str, int], np.ndarray] | None,
-                  out_dir: str | Path, frame: int | None = None) -> list[Path]:
-    """One image per view ``out_dir/<camera>_<frame:06d>.jpg`` with people coloured by identity.
+                  out_dir: str | Path, frame: int | None = None, background: str = "media") -> list[Path]:
+    """One image per view ``out_dir/<camera>_<frame:06d>.jpg`` with people coloured by identity,
+    and all views tiled in ``out_dir/all_views.jpg``. ``out_dir`` appears complete or not at all.
 
     identities: {(camera, frame): [P] id per pose entry, -1 = unmatched}; None draws everyone grey.
-    frame: the frame to draw (default: the first frame that has poses). Cameras without media are
-    skipped with a warning. Returns the written files.
+    frame: the frame to draw (default: the first frame that has poses). background: "media" draws
+    on the camera's image (a blank canvas of the camera's size when it has none), "blank" always on
+    the blank canvas (e.g. a figure without the dataset's pixels). Returns the written files.
     """
     import cv2
 
+    from pme_sfm.atomic import atomic_dir
+
+    if background not in BACKGROUNDS:
+        raise ValueError(f"background must be one of {BACKGROUNDS}, got {background!r}")
     scene = load_scene(scene_dir)
     identities = identities or {}
     if frame is None:
@@ -82,24 +121,58 @@ def draw_overlays(scene_dir: str | Path, identities: dict[tuple[str, int], np.nd
             raise InputError(f"{scene.root}: no pose frames to draw")
         frame = scene.frames[0]
     out_dir = Path(out_dir)
-    out_dir.mkdir(parents=True, exist_ok=True)
-    written = []
-    for cam in scene.camera_names:
+    views, names = [], []
+    for cam, camera in scene.cameras.items():
         pf = scene.poses.get(cam, {}).get(frame)
-        media = scene.media(cam)
-        if media is None:
-            logger.warning("camera %r has no video or images; no overlay drawn", cam)
-            continue
-        image = _read_frame(media, frame)
+        media = scene.media(cam) if background == "media" else None
+        image = _read_frame(media, frame) if media is not None else None
+        if media is not None and image is None:
+            logger.warning("%s: no frame %d; camera %r drawn on a blank canvas", media, frame, cam)
         if image is None:
-            logger.warning("%s: no frame %d; no overlay drawn for camera %r", media, frame, cam)
-            continue
+            image = np.full((camera.height, camera.width, 3), BLANK_BGR, np.uint8)
         kps = pf.keypoints if pf is not None else np.zeros((0, 17, 3))
         ids = identities.get((cam, frame))
         if ids is not None and len(ids) != len(kps):
             raise InputError(f"identities of ({cam!r}, frame {frame}) list {len(ids)} ids for {len(kps)} people")
-        path = out_dir / f"{cam}_{frame:06d}.jpg"
-        if not cv2.imwrite(str(path), draw_people(image, kps, ids)):
-            raise OSError(f"{path}: could not write the image")
-        written.append(path)
+        views.append(draw_people(image, kps, ids))
+        names.append(cam)
+    written = []
+    with atomic_dir(out_dir) as tmp:
+        for cam, view in zip(names, views):
+            written.append(out_dir / f"{cam}_{frame:06d}.jpg")
+            if not cv2.imwrite(str(tmp / written[-1].name), view):
+                raise OSError(f"{written[-1]}: could not write the image")
+        sheet = contact_sheet(views, [f"{c}  frame {frame}" for c in names])
+        written.append(out_dir / "all_views.jpg")
+        if not cv2.imwrite(str(tmp / "all_views.jpg"), sheet):
+            raise OSError(f"{written[-1]}: could not write the image")
     return written
+
+
+def main(scene_dir, identities_path, out_dir, config: dict | None = None) -> Path:
+    """Draw ``out_dir`` (one image per view and all_views.jpg) from a scene and its
+    identities.jsonl (None: everyone grey). config: frame, background. Returns ``out_dir``."""
+    from pme_sfm.scene import read_identities
+
+    from pme_sfm.options import merge_options
+
+    conf = merge_options(config, default_conf, "overlays")
+    identities = read_identities(identities_path) if identities_path is not None else None
+    draw_overlays(scene_dir, identities, out_dir, frame=conf["frame"], background=conf["background"])
+    return Path(out_dir)
+
+
+def add_arguments(parser) -> None:
+    parser.add_argument("scene", type=Path, help="scene folder (cameras.json, poses/, optional media)")
+    parser.add_argument("--identities", type=Path, default=None,
+                        help="identities.jsonl of `pme-sfm match` (default: everyone drawn grey)")
+    parser.add_argument("-o", "--output", type=Path, required=True, help="folder for the pictures")
+    parser.add_argument("--frame", type=int, default=None, help="frame to draw (default: the first with poses)")
+    parser.add_argument("--background", choices=BACKGROUNDS, default="media",
+                        help="'media': the camera's image (blank without media); 'blank': always blank")
+
+
+def cli(args) -> int:
+    out = main(args.scene, args.identities, args.output, {"frame": args.frame, "background": args.background})
+    logger.info("overlays: %s (all views: %s)", out, out / "all_views.jpg")
+    return 0

@@ -22,7 +22,7 @@ default_conf = {
     "detect": {},            # options of pme_sfm.detect_people (used only when poses/ is missing)
     "match": {},             # options of pme_sfm.matching.match_people
     "reconstruct": {},       # options of pme_sfm.reconstruction.reconstruct
-    "overlays": True,        # draw matched people on the first frame of each view when media exist
+    "overlays": True,        # draw matched people on the first frame of each view (blank canvas without media)
 }
 
 
@@ -80,15 +80,11 @@ def main(scene_dir: str | Path, out_dir: str | Path, config: dict | None = None)
 
 
 def _draw_overlays(scene_dir: Path, identities_path: Path, overlays_dir: Path) -> None:
-    from pme_sfm.scene import find_media, read_cameras, read_identities
-
-    cameras = read_cameras(scene_dir / "cameras.json")
-    if not any(find_media(scene_dir, cam) for cam in cameras):
-        return
     from pme_sfm import overlays
+    from pme_sfm.scene import read_identities
 
     overlays.draw_overlays(scene_dir, read_identities(identities_path), overlays_dir)
-    logger.info("overlays of the matched people: %s", overlays_dir)
+    logger.info("overlays of the matched people: %s (all views: all_views.jpg)", overlays_dir)
 
 
 def summarize(out_dir: Path) -> str:

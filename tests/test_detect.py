@@ -90,7 +90,7 @@ def test_detect_image_sequences_with_color_histogram_and_overlays(pizza_scene, m
         assert frames[0].features.shape[1] == 5 * 64
     ids = {(cam, 0): np.arange(len(frames[0])) - 1 for cam, frames in scene.poses.items()}
     written = draw_overlays(pizza_scene, ids, tmp_path / "overlays")
-    assert [p.name for p in written] == [f"view_{v}_000000.jpg" for v in range(5)]
+    assert [p.name for p in written] == [f"view_{v}_000000.jpg" for v in range(5)] + ["all_views.jpg"]
     import cv2
 
     image = cv2.imread(str(written[0]))

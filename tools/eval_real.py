@@ -5,6 +5,7 @@ the calibrations of the real datasets in ../shared/data.
     .venv/bin/python tools/eval_real.py -o outputs/real                    # both scenes
     .venv/bin/python tools/eval_real.py -o outputs/real --scenes pizza     # one
     .venv/bin/python tools/eval_real.py -o outputs/real --max-frames 30    # quicker pose2sim
+    .venv/bin/python tools/eval_real.py -o outputs/real --figure-dir docs  # + docs/<scene>_matched_people.png
 
 Scenes:
 - pose2sim: Pose2Sim's Demo_SinglePerson, 4 real videos of one person (bystanders in two
@@ -138,8 +139,31 @@ def run_scene(name: str, out: Path, models_dir: Path, data_dir: Path, every: int
     n_frames = len(scene.frames)
     return {"figures": figures, "consistency": cons, "timings": timings,
             "num_people": match_report["num_people"], "identities": match_report["counts"]["identities"],
-            "frames": n_frames, "overlays": sorted(str(p) for p in (result_dir / "overlays").glob("*")),
+            "frames": n_frames, "overlays": [str(result_dir / "overlays" / "all_views.jpg")],
             "not_registered": recon_report["cameras_not_registered"]}
+
+
+def write_figure(work: Path, path: Path) -> Path:
+    """The matched people of every view on a blank canvas, tiled, as a PNG."""
+    import shutil
+    import tempfile
+
+    import cv2
+
+    from pme_sfm.overlays import draw_overlays
+    from pme_sfm.scene import read_identities
+
+    tmp = Path(tempfile.mkdtemp())
+    try:
+        written = draw_overlays(work / "scene", read_identities(work / "result" / "identities.jsonl"),
+                                tmp / "overlays", background="blank")
+        sheet = cv2.imread(str(written[-1]))
+        path.parent.mkdir(parents=True, exist_ok=True)
+        if not cv2.imwrite(str(path), sheet, [cv2.IMWRITE_PNG_COMPRESSION, 9]):
+            raise OSError(f"{path}: could not write the figure")
+    finally:
+        shutil.rmtree(tmp, ignore_errors=True)
+    return path
 
 
 def format_tables(results: dict[str, dict], tolerance_px: float) -> str:
@@ -175,6 +199,9 @@ def main(argv=None) -> int:
     ap.add_argument("--match-tolerance-px", type=float, default=25.0)
     ap.add_argument("--overwrite", action="store_true", help="redo conversion and detection")
     ap.add_argument("--json", action="store_true", help="print the figures as JSON too")
+    ap.add_argument("--figure-dir", type=Path, default=None,
+                    help="also write <scene>_matched_people.png: every view's matched people on a blank "
+                         "canvas (no dataset pixels, so it can go into the docs), e.g. docs/")
     args = ap.parse_args(argv)
     logging.basicConfig(level=logging.INFO, format="%(levelname).1s %(name)s: %(message)s")
     import pycolmap
@@ -188,6 +215,9 @@ def main(argv=None) -> int:
         results[name] = run_scene(name, args.output, models, data, every, max_frames, args.workers,
                                   args.overwrite, args.match_tolerance_px)
     print(format_tables(results, args.match_tolerance_px))
+    if args.figure_dir:
+        for name in results:
+            print(f"\n{name}: figure {write_figure(args.output / name, args.figure_dir / f'{name}_matched_people.png')}")
     for n, r in results.items():
         print(f"\n{n}: overlays {', '.join(r['overlays'])}")
         for cam, why in r["not_registered"].items():

@@ -32,6 +32,12 @@ import numpy as np
 logger = logging.getLogger("eval_scene_features")
 
 
+def scene_label(scene_dir: Path) -> str:
+    """The scene's name: its folder's, or the parent's for eval_real's OUT/<name>/scene layout."""
+    scene_dir = Path(scene_dir).resolve()
+    return scene_dir.parent.name if scene_dir.name == "scene" else scene_dir.name
+
+
 def pair_inliers(database_path: Path) -> dict[str, int]:
     """{"camA-camB": verified matches} from a COLMAP database."""
     import pycolmap
@@ -58,7 +64,7 @@ def evaluate(scene_dir: Path, work_dir: Path, config: dict) -> dict:
 
     cameras = read_cameras(scene_dir / "cameras.json")
     gt = read_gt(scene_dir)
-    row = {"scene": scene_dir.name, "mode": "SIFT only", "cameras": len(cameras), "registered": 0, "points": 0}
+    row = {"scene": scene_label(scene_dir), "mode": "SIFT only", "cameras": len(cameras), "registered": 0, "points": 0}
     t0 = time.perf_counter()
     try:
         model = sift_only_reconstruction(scene_dir, work_dir, config)
@@ -124,7 +130,7 @@ def evaluate_joints(scene_dir: Path, work_dir: Path, identities: Path, scene_fea
     from pme_sfm.scene import read_cameras, read_gt
 
     cameras = read_cameras(scene_dir / "cameras.json")
-    row = {"scene": scene_dir.name, "mode": "joints + SIFT" if scene_features else "joints only",
+    row = {"scene": scene_label(scene_dir), "mode": "joints + SIFT" if scene_features else "joints only",
            "cameras": len(cameras), "registered": 0, "points": 0}
     out = work_dir / ("both" if scene_features else "joints")
     t0 = time.perf_counter()
@@ -213,13 +219,13 @@ def main(argv=None) -> int:
         work = args.work or Path(tmp)
         for scene in args.scenes:
             if "sift" in modes:
-                rows.append(evaluate(scene, work / scene.name / "sift", config))
+                rows.append(evaluate(scene, work / scene_label(scene) / "sift", config))
             if {"joints", "both"} & set(modes):
                 identities = scene / "gt" / "identities.jsonl"
                 if not args.gt_identities:
                     from pme_sfm.matching import match_people
 
-                    identities = match_people.main(scene, work / scene.name / "match", {"overwrite": True})
+                    identities = match_people.main(scene, work / scene_label(scene) / "match", {"overwrite": True})
                 for mode in ("joints", "both"):
                     if mode in modes:
                         rows.append(evaluate_joints(scene, work / scene.name, identities, mode == "both", config))
