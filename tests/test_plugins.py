@@ -230,6 +230,62 @@ def test_rtmpose_missing_model_names_the_source(tmp_path):
         plugins.create("pose", "rtmpose", models_dir=tmp_path)
 
 
+def _simcc_test_model(path, split_ratio: int = 2) -> None:
+    """An ONNX model with RTMPose's signature whose every joint sits on the crop's reddest pixel:
+    input "input" [N x 3 x 256 x 192] (normalised RGB), outputs simcc_x [N x 17 x 384] = the red
+    channel's column maxima, simcc_y [N x 17 x 512] = its row maxima, each bin repeated twice."""
+    import onnx
+    from onnx import TensorProto, helper
+
+    def const(name, values):
+        return helper.make_node("Constant", [], [name], value=helper.make_tensor(
+            name + "_v", TensorProto.INT64, [len(values)], values))
+
+    nodes = [const("c0", [0]), const("c1", [1]), const("ax1", [1]), const("shape", [0, 1, -1]),
+             const("expand", [1, 17, 1]), const("ax_last", [-1]),
+             helper.make_node("Slice", ["input", "c0", "c1", "ax1"], ["red"])]
+    for axis, reduce_axis, out in ((3, 2, "simcc_x"), (2, 3, "simcc_y")):
+        p = f"p{axis}"
+        nodes += [helper.make_node("ReduceMax", ["red"], [p], axes=[reduce_axis], keepdims=0),  # [N x 1 x L]
+                  helper.make_node("Unsqueeze", [p, "ax_last"], [p + "u"]),
+                  helper.make_node("Concat", [p + "u"] * split_ratio, [p + "c"], axis=-1),
+                  helper.make_node("Reshape", [p + "c", "shape"], [p + "r"]),
+                  helper.make_node("Expand", [p + "r", "expand"], [out])]
+    graph = helper.make_graph(
+        nodes, "simcc_test",
+        [helper.make_tensor_value_info("input", TensorProto.FLOAT, ["N", 3, 256, 192])],
+        [helper.make_tensor_value_info("simcc_x", TensorProto.FLOAT, ["N", 17, 384]),
+         helper.make_tensor_value_info("simcc_y", TensorProto.FLOAT, ["N", 17, 512])])
+    model = helper.make_model(graph, opset_imports=[helper.make_opsetid("", 17)])
+    model.ir_version = 8
+    onnx.checker.check_model(model)
+    onnx.save(model, str(path))
+
+
+def test_rtmpose_backend_runs_an_onnx_model_of_its_signature(tmp_path):
+    """No RTMPose weights exist on this machine: a model with RTMPose's exact input/outputs runs
+    through the backend (onnxruntime session, RGB normalisation, affine crops, SimCC decoding, back to
+    image pixels) and puts each person's joints on the red blob inside that person's box."""
+    _simcc_test_model(tmp_path / "rtmpose_test.onnx")
+    pose = plugins.create("pose", "rtmpose", {"model": "rtmpose_test.onnx"}, models_dir=tmp_path)
+    assert pose.input_hw == (256, 192)
+    image = np.zeros((480, 640, 3), np.uint8)
+    yy, xx = np.mgrid[:480, :640]
+    blobs = [(150.0, 200.0), (470.0, 300.0)]  # (x, y), one per person box
+    for bx, by in blobs:
+        blob = np.exp(-((xx - bx) ** 2 + (yy - by) ** 2) / (2 * 4.0 ** 2))
+        image[..., 2] = np.maximum(image[..., 2], (255 * blob).astype(np.uint8))  # red in BGR
+    image[..., 0] = 255 * (xx == 10)  # a blue line: must not count, the model reads red only
+    boxes = np.array([[90, 60, 230, 420, 0.9], [400, 150, 540, 460, 0.8]], np.float32)
+    joints = pose(image, boxes)
+    assert joints.shape == (2, 17, 3)
+    for person, (bx, by) in enumerate(blobs):
+        np.testing.assert_allclose(joints[person, :, 0], bx, atol=3)
+        np.testing.assert_allclose(joints[person, :, 1], by, atol=3)
+    assert (joints[..., 2] == 1).all()  # normalised red 255 -> 2.2, clipped to a score of 1
+    assert pose(image, np.zeros((0, 5))).shape == (0, 17, 3)
+
+
 # ----------------------------------------------------------------------------- re-ID
 
 def _cross_view_similarity(reid, movenet, pizza):
