@@ -35,6 +35,8 @@ COCO17_BONES = tuple(
 )
 LOWER_LEGS = ((JOINT_INDEX["l_knee"], JOINT_INDEX["l_ankle"]),
               (JOINT_INDEX["r_knee"], JOINT_INDEX["r_ankle"]))
+THIGHS = ((JOINT_INDEX["l_hip"], JOINT_INDEX["l_knee"]),
+          (JOINT_INDEX["r_hip"], JOINT_INDEX["r_knee"]))
 ANKLES = (JOINT_INDEX["l_ankle"], JOINT_INDEX["r_ankle"])
 
 # Source joint names per layout, in the layout's own order.

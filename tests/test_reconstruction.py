@@ -57,13 +57,16 @@ def test_all_cameras_registered_and_accurate(out, gt):
     assert aligned_mpjpe(out, gt, err) < 0.025
 
 
-def test_metric_scale_from_lower_legs(out):
+def test_metric_scale_makes_the_median_person_the_default_stature(out):
     from pme_sfm.reconstruction.reconstruct import default_conf
-    from pme_sfm.reconstruction.scale import lower_leg_lengths
+    from pme_sfm.reconstruction.scale import person_statures
 
-    lengths = lower_leg_lengths(read_skeletons(out / "skeletons.jsonl"))
-    # before interpolation the median is exact
-    assert np.median(lengths) == pytest.approx(default_conf["lower_leg_m"], rel=0.02)
+    statures = person_statures(read_skeletons(out / "skeletons.jsonl"))
+    assert len(statures) >= 2
+    # measured on the final (interpolated, filtered) skeletons, so close to but not exactly the prior
+    assert np.median(list(statures.values())) == pytest.approx(default_conf["stature_m"], rel=0.02)
+    report = json.loads((out / "report.json").read_text())
+    assert report["scale"]["method"] == "stature_from_legs"
 
 
 def test_metric_scale_from_camera_distance(scene, gt, tmp_path):

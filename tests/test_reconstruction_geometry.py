@@ -75,6 +75,39 @@ def test_scale_and_origin_frame():
         scale.scale_from_lower_legs({0: {0: np.full((17, 3), np.nan)}})
 
 
+def test_statures_from_legs_weigh_people_alike_and_skip_fragments():
+    """Person 0 (1.60 m) in 30 frames, person 1 (1.90 m) in 5, a fragment with one thigh, person 2
+    (1.80 m) in 12: the median person is 1.80 m whatever the frame counts; the fragment is left out."""
+    from pme_sfm.skeleton import JOINT_INDEX as J
+
+    def legs(stature):
+        j = np.full((17, 3), np.nan)
+        for side in ("l", "r"):
+            j[J[f"{side}_hip"]] = [0, 0, 0.53 * stature]
+            j[J[f"{side}_knee"]] = [0, 0, (0.53 - 0.245) * stature]
+            j[J[f"{side}_ankle"]] = [0, 0, (0.53 - 0.245 - 0.246) * stature]
+        return j
+
+    frag = np.full((17, 3), np.nan)
+    frag[J["l_hip"]], frag[J["l_knee"]] = [0, 0, 1.0], [0, 0, 0.2]
+    skel = {f: {0: legs(1.6)} for f in range(30)}
+    for f in range(5):
+        skel[f][1] = legs(1.9)
+    for f in range(12):
+        skel[f][2] = legs(1.8)
+    skel[0][7] = frag
+    statures = scale.person_statures(skel, min_measures=10)
+    assert set(statures) == {0, 1, 2}  # 5 frames x 4 bones = 20 measures; the fragment has 1
+    assert statures[0] == pytest.approx(1.6) and statures[1] == pytest.approx(1.9)
+    factor, info = scale.scale_from_statures({f: {p: 2 * j for p, j in people.items()}
+                                              for f, people in skel.items() if 7 not in people}, 1.75)
+    assert factor == pytest.approx(1.75 / 3.6) and info["num_people"] == 3
+    # one instant: nobody reaches min_measures, everyone counts
+    assert set(scale.person_statures({0: skel[0]}, min_measures=10)) == {0, 1, 2, 7}
+    with pytest.raises(ValueError, match="lower leg or thigh"):
+        scale.scale_from_statures({0: {0: np.full((17, 3), np.nan)}})
+
+
 def _ring_cameras(num: int, radius: float = 4.0):
     """num cameras on a circle at 1.5 m height looking at the origin: (names, {name: Camera}, poses)."""
     cams, poses = {}, {}

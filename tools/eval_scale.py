@@ -1,12 +1,13 @@
 #!/usr/bin/env python
-"""How far the lower-leg prior puts the metric scale, over many synthetic scenes.
+"""How far the anthropometric priors put the metric scale, over many synthetic scenes.
 
     .venv/bin/python tools/eval_scale.py -o /tmp/scale --preset default --seeds 10
 
 For each seed the tool synthesises the preset, runs `pme-sfm run` (PME matching, reconstruction
-with the default lower-leg prior), and prints per seed: the scene people's true median lower leg,
-the scale error with the prior, and the error with the true median (the reconstruction's own
-share). The summary row gives the median absolute error and how many seeds are within 3%.
+with the default scale: statures from the legs, median person 1.75 m), reconstructs again with the
+paper's rule (median lower leg = 0.43 m) and with the scene people's true median lower leg (the
+reconstruction's own share of the error), and prints the scale errors per seed. The summary rows
+give the median absolute error and how many seeds are within 3%.
 """
 from __future__ import annotations
 
@@ -39,7 +40,8 @@ def main(argv=None) -> int:
     import pycolmap
 
     pycolmap.logging.minloglevel = 2
-    prior = reconstruct.default_conf["lower_leg_m"]
+    stature = reconstruct.default_conf["stature_m"]
+    prior_leg = 0.43
     rows = []
     for seed in range(args.seeds):
         overrides = {"seed": seed, **({"num_frames": args.frames} if args.frames else {})}
@@ -48,21 +50,21 @@ def main(argv=None) -> int:
         out = args.output / f"seed{seed}" / "result"
         pipeline.main(scene, out, {"overwrite": True, "overlays": False})
         true_leg = gt_lower_leg_m(scene)
-        with_prior = evaluate(scene, out)["scale_error_rel"]
-        out_true = args.output / f"seed{seed}" / "result_true_leg"
-        reconstruct.main(scene, out / "identities.jsonl", out_true, {"lower_leg_m": true_leg})
-        with_true = evaluate(scene, out_true)["scale_error_rel"]
-        rows.append((seed, true_leg, with_prior, with_true))
-        logger.warning("seed %d: true lower leg %.3f m, scale error %.2f%% (prior), %.2f%% (true leg)",
-                       seed, true_leg, 100 * with_prior, 100 * with_true)
-    print(f"| seed | people's median lower leg (m) | scale error, prior {prior} m | scale error, true median |")
-    print("|---|---|---|---|")
-    for seed, leg, a, b in rows:
-        print(f"| {seed} | {leg:.3f} | {100 * a:.2f}% | {100 * b:.2f}% |")
-    a = np.abs([r[2] for r in rows])
-    b = np.abs([r[3] for r in rows])
-    print(f"| median of abs | - | {100 * np.median(a):.2f}% | {100 * np.median(b):.2f}% |")
-    print(f"| within 3% | - | {(a <= 0.03).sum()}/{len(a)} | {(b <= 0.03).sum()}/{len(b)} |")
+        errors = [evaluate(scene, out)["scale_error_rel"]]
+        for name, leg in (("lower_leg_prior", prior_leg), ("true_lower_leg", true_leg)):
+            reconstruct.main(scene, out / "identities.jsonl", out.with_name(name), {"lower_leg_m": leg})
+            errors.append(evaluate(scene, out.with_name(name))["scale_error_rel"])
+        rows.append((seed, true_leg, *errors))
+        logger.warning("seed %d: true lower leg %.3f m, scale errors %s", seed, true_leg,
+                       ", ".join(f"{100 * e:.2f}%" for e in errors))
+    print(f"| seed | people's median lower leg (m) | default: statures from legs, {stature} m | "
+          f"paper's rule: lower leg {prior_leg} m | lower leg = true median |")
+    print("|---|---|---|---|---|")
+    for seed, leg, *errors in rows:
+        print(f"| {seed} | {leg:.3f} | " + " | ".join(f"{100 * e:.2f}%" for e in errors) + " |")
+    cols = [np.abs([r[k] for r in rows]) for k in (2, 3, 4)]
+    print("| median of abs | - | " + " | ".join(f"{100 * np.median(c):.2f}%" for c in cols) + " |")
+    print("| within 3% | - | " + " | ".join(f"{(c <= 0.03).sum()}/{len(c)}" for c in cols) + " |")
     return 0
 
 

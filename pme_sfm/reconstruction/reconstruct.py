@@ -70,9 +70,11 @@ default_conf = {
     "skeleton_source": "model",       # "model": COLMAP's points where it has them, robust DLT for the rest;
                                       # "dlt": robust DLT (two-view RANSAC, score-weighted) for every joint
     "fix_left_right": True,           # skeletons: relabel joints whose left/right label is swapped in a view
-    "lower_leg_m": 0.43,              # metric scale: median knee-ankle length; 0.246 x 1.75 m stature
-                                      # (Drillis & Contini). The paper assumes 0.5 m, which over-scales
-                                      # real people: the Shelf GT lower legs have a median of 0.39 m
+    "stature_m": 1.75,                # metric scale: the median person is this tall, each person's stature
+                                      # from their lower legs (0.246 H) and thighs (0.245 H), Drillis & Contini
+    "lower_leg_m": None,              # metres: the paper's rule instead, median knee-ankle = this (the paper
+                                      # uses 0.5 m, which over-scales real people: the Shelf GT lower legs
+                                      # have a median of 0.39 m; 0.246 x 1.75 m = 0.43 m)
     "camera_distance": None,          # [cam_a, cam_b, metres]: metric scale from a known distance instead
     "world_frame": "camera",          # "camera" (origin camera's frame) or "floor" (z up, floor at z = 0)
     "origin_camera": None,            # camera at the world origin; None = first registered in scene order
@@ -366,8 +368,10 @@ def run_reconstruction(scene: Scene, identities: dict[tuple[str, int], np.ndarra
             if conf["camera_distance"] is not None:
                 a, b, metres = conf["camera_distance"]
                 factor, scale_info = scale.scale_from_camera_distance(poses, a, b, float(metres))
+            elif conf["lower_leg_m"] is not None:
+                factor, scale_info = scale.scale_from_lower_legs(skeletons, float(conf["lower_leg_m"]))
             else:
-                factor, scale_info = scale.scale_from_lower_legs(skeletons, conf["lower_leg_m"])
+                factor, scale_info = scale.scale_from_statures(skeletons, float(conf["stature_m"]))
         except ValueError as e:
             raise ReconstructionError(f"metric scale: {e}") from None
         frame_info = {"world_frame": conf["world_frame"], "origin_camera": origin}
@@ -496,8 +500,10 @@ def add_arguments(parser) -> None:
     parser.add_argument("--min-score", type=float, default=default_conf["min_score"],
                         help="detector confidence a joint needs to be used")
     parser.add_argument("--face-joints", action="store_true", help="use the face joints as correspondences too")
-    parser.add_argument("--lower-leg-m", type=float, default=default_conf["lower_leg_m"],
-                        help="metric scale: median knee-ankle length in metres")
+    parser.add_argument("--stature-m", type=float, default=default_conf["stature_m"],
+                        help="metric scale: the people's median height in metres, measured on their legs")
+    parser.add_argument("--lower-leg-m", type=float, default=None,
+                        help="metric scale from the median knee-ankle length in metres instead (the paper's rule)")
     parser.add_argument("--camera-distance", nargs=3, metavar=("CAM_A", "CAM_B", "METRES"), default=None,
                         help="metric scale from a known distance between two cameras instead")
     parser.add_argument("--world-frame", choices=("camera", "floor"), default=default_conf["world_frame"],
@@ -516,7 +522,7 @@ def add_arguments(parser) -> None:
 def cli(args) -> int:
     identities = args.identities or args.scene / "identities.jsonl"
     config = {"mapper": args.mapper, "joint_noise_px": args.joint_noise_px, "min_score": args.min_score,
-              "lower_leg_m": args.lower_leg_m, "world_frame": args.world_frame,
+              "stature_m": args.stature_m, "lower_leg_m": args.lower_leg_m, "world_frame": args.world_frame,
               "origin_camera": args.origin_camera, "seed": args.seed, "text": args.text,
               "overwrite": args.overwrite}
     if args.scene_features is not None:

@@ -66,7 +66,7 @@ def lower_leg_lengths(skeletons: dict[int, dict[int, np.ndarray]]) -> np.ndarray
 
 
 def scale_from_lower_legs(skeletons, lower_leg_m: float = 0.43, min_count: int = 3) -> tuple[float, dict]:
-    """Factor that makes the median lower leg ``lower_leg_m`` long."""
+    """Factor that makes the median lower leg ``lower_leg_m`` long (the paper's rule)."""
     lengths = lower_leg_lengths(skeletons)
     if len(lengths) < min_count:
         raise ValueError(f"only {len(lengths)} lower legs (knee and ankle) were triangulated; "
@@ -77,6 +77,51 @@ def scale_from_lower_legs(skeletons, lower_leg_m: float = 0.43, min_count: int =
     med = float(np.median(lengths))
     return lower_leg_m / med, {"method": "lower_leg", "lower_leg_m": lower_leg_m,
                                "median_lower_leg_model_units": med, "num_lower_legs": int(len(lengths))}
+
+
+# Leg segments as fractions of stature (Drillis & Contini 1966, tabulated by Winter): knee-ankle
+# 0.246 H, hip-knee 0.245 H. The two long bones whose 2D joints detectors place most consistently.
+LEG_BONES_STATURE_FRACTION = ((skeleton.LOWER_LEGS, 0.246), (skeleton.THIGHS, 0.245))
+
+
+def person_statures(skeletons, min_measures: int = 10) -> dict[int, float]:
+    """{person id: stature estimate} in model units, from the person's legs.
+
+    Per person, the median knee-ankle and the median hip-knee length (both sides, all frames) are
+    divided by their stature fractions and averaged. People with fewer than ``min_measures`` leg
+    lengths (fragments, short-lived ids) are left out, unless no one has that many (one instant).
+    """
+    lengths: dict[int, dict[int, list[float]]] = {}
+    for people in skeletons.values():
+        for pid, joints in people.items():
+            joints = np.asarray(joints, float)
+            for b, (pairs, _) in enumerate(LEG_BONES_STATURE_FRACTION):
+                for a, c in pairs:
+                    d = float(np.linalg.norm(joints[a] - joints[c]))
+                    if np.isfinite(d):
+                        lengths.setdefault(pid, {}).setdefault(b, []).append(d)
+    counts = {pid: sum(len(v) for v in per.values()) for pid, per in lengths.items()}
+    keep = [p for p, n in counts.items() if n >= min_measures] or list(counts)
+    return {pid: float(np.mean([np.median(v) / LEG_BONES_STATURE_FRACTION[b][1]
+                                for b, v in lengths[pid].items()])) for pid in keep}
+
+
+def scale_from_statures(skeletons, stature_m: float = 1.75, min_measures: int = 10) -> tuple[float, dict]:
+    """Factor that makes the median person ``stature_m`` tall, statures from the legs
+    (``person_statures``). Two bones per person instead of one and every person weighted alike
+    make it steadier than the lower legs alone (README, "Cameras and 3D people")."""
+    statures = person_statures(skeletons, min_measures)
+    if not statures:
+        raise ValueError("no person has a triangulated lower leg or thigh (knee with ankle or hip); "
+                         "cannot fix the metric scale (give a camera distance instead)")
+    num = sum(1 for people in skeletons.values() for _ in people)
+    if num < 10:
+        logger.warning("metric scale from the legs of people at only %d instants: expect an error of 10%% "
+                       "or more (a known camera distance, --camera-distance, is better here)", num)
+    med = float(np.median(list(statures.values())))
+    return stature_m / med, {"method": "stature_from_legs", "stature_m": stature_m,
+                             "median_stature_model_units": med, "num_people": len(statures),
+                             "person_statures_model_units": {str(p): round(v, 5) for p, v in statures.items()}}
 
 
 def scale_from_camera_distance(poses, cam_a: str, cam_b: str, metres: float) -> tuple[float, dict]:
