@@ -98,20 +98,15 @@ def contact_sheet(images: list[np.ndarray], labels: list[str], tile_height: int 
     return np.vstack(rows)
 
 
-def draw_overlays(scene_dir: str | Path, identities: dict[tuple[str, int], np.ndarray] | None,
-                  out_dir: str | Path, frame: int | None = None, background: str = "media") -> list[Path]:
-    """One image per view ``out_dir/<camera>_<frame:06d>.jpg`` with people coloured by identity,
-    and all views tiled in ``out_dir/all_views.jpg``. ``out_dir`` appears complete or not at all.
+def render_views(scene_dir: str | Path, identities: dict[tuple[str, int], np.ndarray] | None,
+                 frame: int | None = None, background: str = "media") -> tuple[int, dict[str, np.ndarray]]:
+    """(frame, {camera: BGR image with its people drawn}) in the scene's camera order.
 
     identities: {(camera, frame): [P] id per pose entry, -1 = unmatched}; None draws everyone grey.
     frame: the frame to draw (default: the first frame that has poses). background: "media" draws
     on the camera's image (a blank canvas of the camera's size when it has none), "blank" always on
-    the blank canvas (e.g. a figure without the dataset's pixels). Returns the written files.
+    the blank canvas (e.g. a figure without the dataset's pixels).
     """
-    import cv2
-
-    from pme_sfm.atomic import atomic_dir
-
     if background not in BACKGROUNDS:
         raise ValueError(f"background must be one of {BACKGROUNDS}, got {background!r}")
     scene = load_scene(scene_dir)
@@ -120,8 +115,7 @@ def draw_overlays(scene_dir: str | Path, identities: dict[tuple[str, int], np.nd
         if not scene.frames:
             raise InputError(f"{scene.root}: no pose frames to draw")
         frame = scene.frames[0]
-    out_dir = Path(out_dir)
-    views, names = [], []
+    views = {}
     for cam, camera in scene.cameras.items():
         pf = scene.poses.get(cam, {}).get(frame)
         media = scene.media(cam) if background == "media" else None
@@ -134,27 +128,40 @@ def draw_overlays(scene_dir: str | Path, identities: dict[tuple[str, int], np.nd
         ids = identities.get((cam, frame))
         if ids is not None and len(ids) != len(kps):
             raise InputError(f"identities of ({cam!r}, frame {frame}) list {len(ids)} ids for {len(kps)} people")
-        views.append(draw_people(image, kps, ids))
-        names.append(cam)
-    written = []
+        views[cam] = draw_people(image, kps, ids)
+    return frame, views
+
+
+def views_sheet(frame: int, views: dict[str, np.ndarray]) -> np.ndarray:
+    """All views of ``render_views`` tiled, each labelled with its camera and the frame."""
+    return contact_sheet(list(views.values()), [f"{cam}  frame {frame}" for cam in views])
+
+
+def draw_overlays(scene_dir: str | Path, identities: dict[tuple[str, int], np.ndarray] | None,
+                  out_dir: str | Path, frame: int | None = None, background: str = "media") -> list[Path]:
+    """One image per view ``out_dir/<camera>_<frame:06d>.jpg`` with people coloured by identity
+    (``render_views``), and all views tiled in ``out_dir/all_views.jpg``. ``out_dir`` appears
+    complete or not at all. Returns the written files, all_views.jpg last."""
+    import cv2
+
+    from pme_sfm.atomic import atomic_dir
+
+    frame, views = render_views(scene_dir, identities, frame, background)
+    out_dir = Path(out_dir)
+    images = {f"{cam}_{frame:06d}.jpg": view for cam, view in views.items()}
+    images["all_views.jpg"] = views_sheet(frame, views)
     with atomic_dir(out_dir) as tmp:
-        for cam, view in zip(names, views):
-            written.append(out_dir / f"{cam}_{frame:06d}.jpg")
-            if not cv2.imwrite(str(tmp / written[-1].name), view):
-                raise OSError(f"{written[-1]}: could not write the image")
-        sheet = contact_sheet(views, [f"{c}  frame {frame}" for c in names])
-        written.append(out_dir / "all_views.jpg")
-        if not cv2.imwrite(str(tmp / "all_views.jpg"), sheet):
-            raise OSError(f"{written[-1]}: could not write the image")
-    return written
+        for name, image in images.items():
+            if not cv2.imwrite(str(tmp / name), image):
+                raise OSError(f"{out_dir / name}: could not write the image")
+    return [out_dir / name for name in images]
 
 
 def main(scene_dir, identities_path, out_dir, config: dict | None = None) -> Path:
     """Draw ``out_dir`` (one image per view and all_views.jpg) from a scene and its
     identities.jsonl (None: everyone grey). config: frame, background. Returns ``out_dir``."""
-    from pme_sfm.scene import read_identities
-
     from pme_sfm.options import merge_options
+    from pme_sfm.scene import read_identities
 
     conf = merge_options(config, default_conf, "overlays")
     identities = read_identities(identities_path) if identities_path is not None else None

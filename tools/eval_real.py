@@ -145,24 +145,16 @@ def run_scene(name: str, out: Path, models_dir: Path, data_dir: Path, every: int
 
 def write_figure(work: Path, path: Path) -> Path:
     """The matched people of every view on a blank canvas, tiled, as a PNG."""
-    import shutil
-    import tempfile
-
     import cv2
 
-    from pme_sfm.overlays import draw_overlays
+    from pme_sfm.overlays import render_views, views_sheet
     from pme_sfm.scene import read_identities
 
-    tmp = Path(tempfile.mkdtemp())
-    try:
-        written = draw_overlays(work / "scene", read_identities(work / "result" / "identities.jsonl"),
-                                tmp / "overlays", background="blank")
-        sheet = cv2.imread(str(written[-1]))
-        path.parent.mkdir(parents=True, exist_ok=True)
-        if not cv2.imwrite(str(path), sheet, [cv2.IMWRITE_PNG_COMPRESSION, 9]):
-            raise OSError(f"{path}: could not write the figure")
-    finally:
-        shutil.rmtree(tmp, ignore_errors=True)
+    frame, views = render_views(work / "scene", read_identities(work / "result" / "identities.jsonl"),
+                                background="blank")
+    path.parent.mkdir(parents=True, exist_ok=True)
+    if not cv2.imwrite(str(path), views_sheet(frame, views), [cv2.IMWRITE_PNG_COMPRESSION, 9]):
+        raise OSError(f"{path}: could not write the figure")
     return path
 
 
