@@ -6,6 +6,7 @@ ids by a minimum-cost assignment of mean joint errors over shared frames.
 from __future__ import annotations
 
 import json
+import logging
 from pathlib import Path
 
 import numpy as np
@@ -14,6 +15,8 @@ from pme_sfm.errors import InputError
 from pme_sfm.metrics import PCP_LIMB_NAMES, camera_errors, mpjpe, pcp
 from pme_sfm.scene import read_gt, read_skeletons
 from pme_sfm.skeleton import BODY_JOINTS, COCO17_JOINTS, LAYOUTS
+
+logger = logging.getLogger(__name__)
 
 
 def model_poses(model) -> dict:
@@ -71,6 +74,16 @@ def evaluate(scene: Path, out: Path) -> dict:
         raise InputError(f"{scene}/gt/cameras.json: no ground truth to compare with")
     report = json.loads((out / "report.json").read_text())
     est = read_poses(out)
+    shared = sorted(set(est) & set(gt.cam_from_world))
+    if len(shared) < 3:
+        # A similarity needs three camera centres: say what registered, nothing more to compare.
+        logger.warning("%s: only %s registered (and in the GT); at least 3 are needed to align with the GT",
+                       out, shared)
+        return {"registered": f"{len(shared)}/{len(gt.cam_from_world)}",
+                "missing": sorted(set(gt.cam_from_world) - set(est)),
+                "reprojection_px": report.get("mean_reprojection_error_px"),
+                "points3D": report.get("num_points3D"), "mapper": report.get("mapper"),
+                "reconstruct_s": round(sum(report.get("timings_s", {}).values()), 2)}
     cam = camera_errors(est, gt.cam_from_world, align="similarity")
     sim = cam["similarity"]
     skel = read_skeletons(out / "skeletons.jsonl")

@@ -283,3 +283,23 @@ def test_evaluation_reports_limbs_and_the_gt_leg_prior(out, scene):
     assert table.splitlines()[0].startswith("| run | r_lower_leg") and "| run | 1" in table.splitlines()[2]
     report = json.loads((out / "report.json").read_text())
     assert set(report["skeletons"]["left_right_relabelled"]) <= set(report["cameras"])
+
+
+def test_evaluation_of_two_registered_cameras_says_so_instead_of_failing(out, scene, tmp_path):
+    """Two cameras cannot be aligned with the GT by a similarity: the figures say what registered."""
+    import shutil
+
+    import pycolmap
+
+    from pme_sfm.evaluation import evaluate, format_table
+
+    copy = tmp_path / "out"
+    shutil.copytree(out, copy)
+    rec = pycolmap.Reconstruction(str(copy / "sparse" / "0"))
+    for frame_id in sorted(rec.reg_frame_ids())[2:]:
+        rec.deregister_frame(frame_id)
+    rec.write(str(copy / "sparse" / "0"))
+    figures = evaluate(scene, copy)
+    assert figures["registered"] == "2/5" and len(figures["missing"]) == 3
+    assert "rotation_deg_max" not in figures
+    assert format_table({"two": figures}).splitlines()[2].startswith("| two | 2/5 | - |")

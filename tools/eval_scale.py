@@ -50,10 +50,10 @@ def main(argv=None) -> int:
         out = args.output / f"seed{seed}" / "result"
         pipeline.main(scene, out, {"overwrite": True, "overlays": False})
         true_leg = gt_lower_leg_m(scene)
-        errors = [evaluate(scene, out)["scale_error_rel"]]
+        errors = [evaluate(scene, out).get("scale_error_rel", np.nan)]
         for name, leg in (("lower_leg_prior", prior_leg), ("true_lower_leg", true_leg)):
             reconstruct.main(scene, out / "identities.jsonl", out.with_name(name), {"lower_leg_m": leg})
-            errors.append(evaluate(scene, out.with_name(name))["scale_error_rel"])
+            errors.append(evaluate(scene, out.with_name(name)).get("scale_error_rel", np.nan))
         rows.append((seed, true_leg, *errors))
         logger.warning("seed %d: true lower leg %.3f m, scale errors %s", seed, true_leg,
                        ", ".join(f"{100 * e:.2f}%" for e in errors))
@@ -63,7 +63,7 @@ def main(argv=None) -> int:
     for seed, leg, *errors in rows:
         print(f"| {seed} | {leg:.3f} | " + " | ".join(f"{100 * e:.2f}%" for e in errors) + " |")
     cols = [np.abs([r[k] for r in rows]) for k in (2, 3, 4)]
-    print("| median of abs | - | " + " | ".join(f"{100 * np.median(c):.2f}%" for c in cols) + " |")
+    print("| median of abs | - | " + " | ".join(f"{100 * np.nanmedian(c):.2f}%" for c in cols) + " |")
     print("| within 3% | - | " + " | ".join(f"{(c <= 0.03).sum()}/{len(c)}" for c in cols) + " |")
     return 0
 
