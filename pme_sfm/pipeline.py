@@ -124,6 +124,12 @@ def add_run_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--scene-features", action=argparse.BooleanOptionalAction, default=None,
                         help="background SIFT in the same images as the joints "
                              "(default: on when the scene has videos/ or images/)")
+    parser.add_argument("--stature-m", type=float, default=None,
+                        help="metric scale: the people's median height in metres (default: the reconstruction's, 1.75)")
+    parser.add_argument("--camera-distance", nargs=3, metavar=("CAM_A", "CAM_B", "METRES"), default=None,
+                        help="metric scale from a known distance between two cameras instead")
+    parser.add_argument("--world-frame", choices=("camera", "floor"), default=None,
+                        help="camera: the first camera's frame (default); floor: z up, floor at z = 0")
     parser.add_argument("--config", type=Path, default=None,
                         help='JSON file with stage options, e.g. {"match": {"track_length": 5}, '
                              '"reconstruct": {"joint_noise_px": 4}} (keys: each stage\'s default_conf); '
@@ -159,6 +165,16 @@ def _run_config(args: argparse.Namespace) -> dict:
         conf["reconstruct"]["mapper"] = args.mapper
     if args.scene_features is not None:
         conf["reconstruct"]["scene_features"] = args.scene_features
+    if args.stature_m is not None:
+        conf["reconstruct"]["stature_m"] = args.stature_m
+    if args.world_frame is not None:
+        conf["reconstruct"]["world_frame"] = args.world_frame
+    if args.camera_distance is not None:
+        a, b, metres = args.camera_distance
+        try:
+            conf["reconstruct"]["camera_distance"] = [a, b, float(metres)]
+        except ValueError:
+            raise InputError(f"--camera-distance: {metres!r} is not a distance in metres") from None
     return conf
 
 

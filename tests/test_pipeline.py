@@ -65,3 +65,18 @@ def test_failed_run_leaves_no_output_folder(tmp_path):
         "model": "PINHOLE", "width": 10, "height": 10, "params": [1, 1, 5, 5]}}}))
     assert main(["-q", "run", str(scene), "-o", str(tmp_path / "out")]) == 2
     assert not (tmp_path / "out").exists()
+
+
+def test_run_scale_flags_reach_the_reconstruction(synth_scene, tmp_path):
+    scene = synth_scene("easy", num_frames=20)
+    out = tmp_path / "out"
+    assert main(["-q", "run", str(scene), "-o", str(out), "--stature-m", "1.6", "--world-frame", "floor"]) == 0
+    report = json.loads((out / "report.json").read_text())
+    assert report["scale"]["method"] == "stature_from_legs" and report["scale"]["stature_m"] == 1.6
+    assert report["frame"]["world_frame"] == "floor"
+    assert main(["-q", "run", str(scene), "-o", str(out), "--overwrite",
+                 "--camera-distance", "cam0", "cam1", "4.0"]) == 0
+    assert json.loads((out / "report.json").read_text())["scale"]["method"] == "camera_distance"
+    assert main(["-q", "run", str(scene), "-o", str(tmp_path / "bad"),
+                 "--camera-distance", "cam0", "cam1", "far"]) == 2
+    assert not (tmp_path / "bad").exists()
