@@ -81,6 +81,10 @@ default_conf = {
     "ankle_height_m": 0.08,           # floor frame: ankle joint centre above the floor
     "fixed_cam_from_world": None,     # {camera: [R 3x3, t 3]} metres: poses fixed (GT protocol); no mapper
     "seed": 0,                        # RANSAC and mapper seed (runs are reproducible)
+    "mapper_restarts": 3,             # mapper runs with seeds seed, seed + 1, ...; the model registering the
+                                      # most cameras with the most observations is kept (on pose2sim one
+                                      # seed in ten ended in a self-consistent model 180 deg off, with 22%
+                                      # fewer observations than the others)
     "text": False,                    # also write the model as COLMAP text
     "incremental_options": {},        # overrides for pycolmap.IncrementalPipelineOptions (nested dict)
     "global_options": {},             # overrides for pycolmap.GlobalPipelineOptions (nested dict)
@@ -257,6 +261,29 @@ def interpolate_gaps(skeletons: dict[int, dict[int, np.ndarray]], max_gap_frames
     return filled
 
 
+def _map(db_path: Path, work_dir: Path, conf: dict, noise: float, seed: int) -> list:
+    """One mapper run with ``seed``; its models, largest first."""
+    import pycolmap
+
+    if conf["mapper"] == "incremental":
+        options = mapping.incremental_options(noise, conf["min_num_inliers"], seed, conf["incremental_options"])
+    else:
+        options = mapping.global_options(noise, conf["min_num_inliers"], seed, conf["global_options"])
+    pycolmap.set_random_seed(seed)
+    return mapping.run_mapper(db_path, work_dir, conf["mapper"], options)
+
+
+def _model_size(model) -> dict:
+    """What a mapper run explains, for choosing between runs: registered cameras, then observations."""
+    return {"registered": int(model.num_reg_images()),
+            "observations": int(sum(p.track.length() for p in model.points3D.values()))}
+
+
+def _size_key(model) -> tuple[int, int]:
+    size = _model_size(model)
+    return size["registered"], size["observations"]
+
+
 def run_reconstruction(scene: Scene, identities: dict[tuple[str, int], np.ndarray], work_dir: Path,
                        config: dict | None = None) -> Reconstruction:
     """Correspondences -> database -> mapping -> clean-up -> skeletons -> metric world frame.
@@ -311,6 +338,7 @@ def run_reconstruction(scene: Scene, identities: dict[tuple[str, int], np.ndarra
     lap("database_s")
 
     other_models: dict[str, list[str]] = {}
+    restarts: list[dict] = []
     fixed = conf["fixed_cam_from_world"]
     if fixed:
         fixed_poses = {c: (np.asarray(R, float).reshape(3, 3), np.asarray(t, float).reshape(3))
@@ -319,15 +347,17 @@ def run_reconstruction(scene: Scene, identities: dict[tuple[str, int], np.ndarra
                                                conf["triangulation_max_error"] * noise, conf["min_tri_angle_deg"],
                                                conf["min_track_length"])
     else:
-        if conf["mapper"] == "incremental":
-            options = mapping.incremental_options(noise, conf["min_num_inliers"], conf["seed"],
-                                                  conf["incremental_options"])
-        else:
-            options = mapping.global_options(noise, conf["min_num_inliers"], conf["seed"], conf["global_options"])
-        import pycolmap
-
-        pycolmap.set_random_seed(int(conf["seed"]))
-        models = mapping.run_mapper(db_path, work_dir / ".work", conf["mapper"], options) if db_geometries else []
+        models = []
+        for run in range(max(int(conf["mapper_restarts"]), 1) if db_geometries else 0):
+            seed = int(conf["seed"]) + run
+            run_models = _map(db_path, work_dir / ".work" / f"run{run}", conf, noise, seed)
+            restarts.append({"seed": seed, **(_model_size(run_models[0]) if run_models else
+                                               {"registered": 0, "observations": 0})})
+            if run_models and (not models or _size_key(run_models[0]) > _size_key(models[0])):
+                models = run_models
+        if restarts:
+            logger.info("mapper runs (seed: registered cameras, observations): %s",
+                        ", ".join(f"{r['seed']}: {r['registered']}, {r['observations']}" for r in restarts))
         if not models or models[0].num_reg_images() < 2:
             reasons = {c: _failure_reason(c, diag[c], shared, conf, {}) for c in scene.camera_names}
             raise ReconstructionError("no camera pair could be reconstructed: " +
@@ -397,6 +427,7 @@ def run_reconstruction(scene: Scene, identities: dict[tuple[str, int], np.ndarra
         "cameras_registered": registered,
         "cameras_not_registered": not_registered,
         "mapper": "fixed_cam_from_world" if fixed else conf["mapper"],
+        "mapper_runs": restarts,
         "mean_reprojection_error_px": float(model.compute_mean_reprojection_error()),
         "num_points3D": int(model.num_points3D()),
         "mean_track_length": float(model.compute_mean_track_length()) if model.num_points3D() else 0.0,
