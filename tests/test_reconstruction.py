@@ -50,6 +50,8 @@ def test_all_cameras_registered_and_accurate(out, gt):
     report = json.loads((out / "report.json").read_text())
     assert report["cameras_registered"] == sorted(gt.cam_from_world)
     assert report["cameras_not_registered"] == {}
+    runs = report["mapper_runs"]  # at least two mapper seeds, the largest model kept
+    assert 2 <= len(runs) <= 3 and max(r["registered"] for r in runs) == len(gt.cam_from_world)
     err = camera_errors(read_poses(out), gt.cam_from_world)
     assert err["missing"] == []
     assert err["rotation_deg_max"] < 0.3

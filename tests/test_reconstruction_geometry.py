@@ -276,3 +276,14 @@ def test_shelf_head_rules_mvpose_and_voxelpose():
     np.testing.assert_array_equal(vp[:12], mv[:12])
     with pytest.raises(ValueError, match="head_rule"):
         metrics.coco17_to_shelf14(pose, head_rule="ears")
+
+
+def test_mapper_runs_stop_when_two_agree_and_the_largest_model_wins():
+    from pme_sfm.reconstruction.reconstruct import _runs_agree
+
+    same = [{"registered": 4, "observations": 4812}, {"registered": 4, "observations": 4815}]
+    assert _runs_agree(same)
+    flipped = [{"registered": 4, "observations": 4812}, {"registered": 4, "observations": 3969}]
+    assert not _runs_agree(flipped)
+    assert _runs_agree(flipped + [{"registered": 4, "observations": 4800}])
+    assert not _runs_agree([{"registered": 5, "observations": 100}, {"registered": 4, "observations": 100}])

@@ -81,10 +81,11 @@ default_conf = {
     "ankle_height_m": 0.08,           # floor frame: ankle joint centre above the floor
     "fixed_cam_from_world": None,     # {camera: [R 3x3, t 3]} metres: poses fixed (GT protocol); no mapper
     "seed": 0,                        # RANSAC and mapper seed (runs are reproducible)
-    "mapper_restarts": 3,             # mapper runs with seeds seed, seed + 1, ...; the model registering the
-                                      # most cameras with the most observations is kept (on pose2sim one
-                                      # seed in ten ended in a self-consistent model 180 deg off, with 22%
-                                      # fewer observations than the others)
+    "mapper_restarts": 3,             # at most this many mapper runs (seeds seed, seed + 1, ...), stopping
+                                      # when two agree (same cameras, observations within 1%); the model
+                                      # registering the most cameras with the most observations is kept (on
+                                      # pose2sim one seed in ten ended in a self-consistent model 180 deg
+                                      # off, with 22% fewer observations than the others)
     "text": False,                    # also write the model as COLMAP text
     "incremental_options": {},        # overrides for pycolmap.IncrementalPipelineOptions (nested dict)
     "global_options": {},             # overrides for pycolmap.GlobalPipelineOptions (nested dict)
@@ -279,6 +280,12 @@ def _model_size(model) -> dict:
             "observations": int(sum(p.track.length() for p in model.points3D.values()))}
 
 
+def _runs_agree(runs: list[dict], rel: float = 0.01) -> bool:
+    """The two largest runs register the same cameras count and explain observations within ``rel``."""
+    a, b = sorted(runs, key=lambda r: (r["registered"], r["observations"]), reverse=True)[:2]
+    return a["registered"] == b["registered"] and a["observations"] - b["observations"] <= rel * a["observations"]
+
+
 def _size_key(model) -> tuple[int, int]:
     size = _model_size(model)
     return size["registered"], size["observations"]
@@ -355,6 +362,8 @@ def run_reconstruction(scene: Scene, identities: dict[tuple[str, int], np.ndarra
                                                {"registered": 0, "observations": 0})})
             if run_models and (not models or _size_key(run_models[0]) > _size_key(models[0])):
                 models = run_models
+            if len(restarts) >= 2 and _runs_agree(restarts):
+                break  # two runs found the same model: a third would not change the choice
         if restarts:
             logger.info("mapper runs (seed: registered cameras, observations): %s",
                         ", ".join(f"{r['seed']}: {r['registered']}, {r['observations']}" for r in restarts))
