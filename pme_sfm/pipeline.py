@@ -170,11 +170,9 @@ def _run_config(args: argparse.Namespace) -> dict:
     if args.world_frame is not None:
         conf["reconstruct"]["world_frame"] = args.world_frame
     if args.camera_distance is not None:
-        a, b, metres = args.camera_distance
-        try:
-            conf["reconstruct"]["camera_distance"] = [a, b, float(metres)]
-        except ValueError:
-            raise InputError(f"--camera-distance: {metres!r} is not a distance in metres") from None
+        from pme_sfm.reconstruction.reconstruct import parse_camera_distance
+
+        conf["reconstruct"]["camera_distance"] = parse_camera_distance(args.camera_distance)
     return conf
 
 

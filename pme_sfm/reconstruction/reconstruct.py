@@ -275,20 +275,22 @@ def _map(db_path: Path, work_dir: Path, conf: dict, noise: float, seed: int) -> 
 
 
 def _model_size(model) -> dict:
-    """What a mapper run explains, for choosing between runs: registered cameras, then observations."""
+    """What a mapper run explains, for choosing between runs: registered cameras, then observations
+    (None: the run made no model)."""
+    if model is None:
+        return {"registered": 0, "observations": 0}
     return {"registered": int(model.num_reg_images()),
             "observations": int(sum(p.track.length() for p in model.points3D.values()))}
 
 
+def _size_key(size: dict) -> tuple[int, int]:
+    return size["registered"], size["observations"]
+
+
 def _runs_agree(runs: list[dict], rel: float = 0.01) -> bool:
     """The two largest runs register the same cameras count and explain observations within ``rel``."""
-    a, b = sorted(runs, key=lambda r: (r["registered"], r["observations"]), reverse=True)[:2]
+    a, b = sorted(runs, key=_size_key, reverse=True)[:2]
     return a["registered"] == b["registered"] and a["observations"] - b["observations"] <= rel * a["observations"]
-
-
-def _size_key(model) -> tuple[int, int]:
-    size = _model_size(model)
-    return size["registered"], size["observations"]
 
 
 def run_reconstruction(scene: Scene, identities: dict[tuple[str, int], np.ndarray], work_dir: Path,
@@ -354,14 +356,13 @@ def run_reconstruction(scene: Scene, identities: dict[tuple[str, int], np.ndarra
                                                conf["triangulation_max_error"] * noise, conf["min_tri_angle_deg"],
                                                conf["min_track_length"])
     else:
-        models = []
+        models, best = [], None
         for run in range(max(int(conf["mapper_restarts"]), 1) if db_geometries else 0):
             seed = int(conf["seed"]) + run
             run_models = _map(db_path, work_dir / ".work" / f"run{run}", conf, noise, seed)
-            restarts.append({"seed": seed, **(_model_size(run_models[0]) if run_models else
-                                               {"registered": 0, "observations": 0})})
-            if run_models and (not models or _size_key(run_models[0]) > _size_key(models[0])):
-                models = run_models
+            restarts.append({"seed": seed, **_model_size(run_models[0] if run_models else None)})
+            if run_models and (best is None or _size_key(restarts[-1]) > _size_key(best)):
+                models, best = run_models, restarts[-1]
             if len(restarts) >= 2 and _runs_agree(restarts):
                 break  # two runs found the same model: a third would not change the choice
         if restarts:
@@ -559,6 +560,15 @@ def add_arguments(parser) -> None:
                              "(default: on when the scene has videos/ or images/)")
 
 
+def parse_camera_distance(values: list[str]) -> list:
+    """``--camera-distance CAM_A CAM_B METRES`` -> [cam_a, cam_b, metres] (the ``camera_distance`` option)."""
+    a, b, metres = values
+    try:
+        return [a, b, float(metres)]
+    except ValueError:
+        raise InputError(f"--camera-distance: {metres!r} is not a distance in metres") from None
+
+
 def cli(args) -> int:
     identities = args.identities or args.scene / "identities.jsonl"
     config = {"mapper": args.mapper, "joint_noise_px": args.joint_noise_px, "min_score": args.min_score,
@@ -570,11 +580,7 @@ def cli(args) -> int:
     if args.face_joints:
         config["joints"] = list(range(skeleton.NUM_JOINTS))
     if args.camera_distance:
-        a, b, m = args.camera_distance
-        try:
-            config["camera_distance"] = [a, b, float(m)]
-        except ValueError:
-            raise InputError(f"--camera-distance: {m!r} is not a distance in metres") from None
+        config["camera_distance"] = parse_camera_distance(args.camera_distance)
     if args.fixed_cameras:
         config["fixed_cam_from_world"] = read_fixed_cameras(args.fixed_cameras)
     try:
