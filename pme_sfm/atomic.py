@@ -1,16 +1,29 @@
-"""Outputs that appear only complete: write to a temporary sibling, then rename into place.
+"""Outputs that appear only complete, and only where they may go.
 
-An interrupted run leaves at most a hidden ``.tmp-*`` sibling, never a half-written output.
+Every output is written to a temporary folder or file, then renamed into place, so an interrupted
+run leaves at most a hidden temporary entry named after its process (``.tmp-<name>-<pid>-*``),
+which the next run writing the same output removes once that process is gone.
+
+The rules for output folders (``check_output_dir``):
+- an output folder never is, contains or lies inside an input of the same command;
+- an existing folder is written into or replaced only when it holds ``MARKER`` (this project wrote
+  it) or is empty; ``overwrite`` is needed to replace outputs that exist.
 """
 from __future__ import annotations
 
 import contextlib
 import json
 import os
+import re
 import shutil
 import tempfile
 from pathlib import Path
-from typing import Iterator
+from typing import Iterable, Iterator
+
+from pme_sfm.errors import InputError
+
+MARKER = ".pme_sfm_output"  # in every folder this project writes; its presence allows replacing it
+_TEMP_PREFIXES = (".tmp", ".old")
 
 
 def _umask() -> int:
@@ -19,21 +32,99 @@ def _umask() -> int:
     return mask
 
 
+def _pid_alive(pid: int) -> bool:
+    try:
+        os.kill(pid, 0)
+    except ProcessLookupError:
+        return False
+    except (PermissionError, OverflowError, ValueError):
+        return True  # someone else's process, or not a pid we can judge: leave its files alone
+    return True
+
+
+def remove_stale_temporaries(parent: Path, name: str) -> list[Path]:
+    """Remove ``parent/.tmp-<name>-<pid>-*`` (and ``.old-``) entries of processes that are gone:
+    what a killed run of this output left. Entries of running processes are kept."""
+    if not parent.is_dir():
+        return []
+    pattern = re.compile(rf"^(?:{'|'.join(re.escape(p) for p in _TEMP_PREFIXES)})-{re.escape(name)}-(\d+)(?:-.*)?$")
+    removed = []
+    try:
+        entries = list(parent.iterdir())
+    except OSError:
+        return []
+    for entry in entries:
+        m = pattern.match(entry.name)
+        if m is None or _pid_alive(int(m.group(1))):
+            continue
+        if entry.is_dir() and not entry.is_symlink():
+            shutil.rmtree(entry, ignore_errors=True)
+        else:
+            with contextlib.suppress(OSError):
+                entry.unlink()
+        removed.append(entry)
+    return removed
+
+
+def _is_within(path: Path, folder: Path) -> bool:
+    return path == folder or folder in path.parents
+
+
+def check_output_dir(out_dir: str | Path, inputs: Iterable[str | Path] = (), replace: bool = True) -> None:
+    """InputError when ``out_dir`` may not be written: it is, lies inside or (when the whole folder
+    is ``replace``d) contains one of ``inputs``, or it exists, is not empty and was not written by
+    this project (no ``MARKER``)."""
+    out = Path(out_dir)
+    resolved = out.resolve()
+    for item in inputs:
+        if item is None:
+            continue
+        src = Path(item).resolve()
+        if _is_within(resolved, src):
+            raise InputError(f"{out}: the output folder is {'the input' if resolved == src else 'inside the input'} "
+                             f"{item}; choose an output folder outside the inputs")
+        if replace and _is_within(src, resolved):
+            raise InputError(f"{out}: the output folder holds the input {item}, which writing it would "
+                             "replace; choose another output folder")
+    if out.is_symlink() or (out.exists() and not out.is_dir()):
+        raise InputError(f"{out}: exists and is not a folder; choose another output folder")
+    if out.is_dir() and not (out / MARKER).is_file():
+        try:
+            empty = next(out.iterdir(), None) is None
+        except OSError as e:
+            raise InputError(f"{out}: cannot read the output folder ({e.strerror})") from None
+        if not empty:
+            raise InputError(f"{out}: exists, is not empty and was not written by pme_sfm (no {MARKER}); "
+                             "it is left untouched: choose a new or empty output folder")
+
+
+def _write_marker(folder: Path) -> None:
+    from pme_sfm import __version__
+
+    (folder / MARKER).write_text(json.dumps({"written_by": "pme_sfm", "version": __version__}) + "\n")
+
+
 @contextlib.contextmanager
-def atomic_dir(path: str | Path, overwrite: bool = True) -> Iterator[Path]:
-    """Yield a temporary folder that replaces ``path`` when the block ends without error."""
+def atomic_dir(path: str | Path, overwrite: bool = True, inputs: Iterable[str | Path] = ()) -> Iterator[Path]:
+    """Yield a temporary folder that replaces ``path`` when the block ends without error.
+
+    ``path`` is replaced only if this project wrote it (``check_output_dir``) and ``overwrite``.
+    """
     path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    if path.exists() and not overwrite:
+    check_output_dir(path, inputs, replace=True)
+    if path.exists() and not overwrite and any(path.iterdir()):
         raise FileExistsError(f"{path} exists (use --overwrite to replace it)")
-    tmp = Path(tempfile.mkdtemp(prefix=f".tmp-{path.name}-", dir=path.parent))
+    path.parent.mkdir(parents=True, exist_ok=True)
+    remove_stale_temporaries(path.parent, path.name)
+    tmp = Path(tempfile.mkdtemp(prefix=f".tmp-{path.name}-{os.getpid()}-", dir=path.parent))
     os.chmod(tmp, 0o777 & ~_umask())  # mkdtemp makes 0700; outputs get the user's usual mode
     try:
+        _write_marker(tmp)
         yield tmp
+        _replace(tmp, path)
     except BaseException:
         shutil.rmtree(tmp, ignore_errors=True)
         raise
-    _replace(tmp, path)
 
 
 def _replace(src: Path, target: Path) -> None:
@@ -48,26 +139,45 @@ def _replace(src: Path, target: Path) -> None:
 
 
 @contextlib.contextmanager
-def staged_outputs(out_dir: str | Path, overwrite: bool = True,
-                   last: tuple[str, ...] = ("report.json",)) -> Iterator[Path]:
-    """Yield a temporary folder; when the block succeeds, move each of its entries into
-    ``out_dir`` (replacing entries of the same name), the ``last`` names at the end.
+def staged_outputs(out_dir: str | Path, overwrite: bool = True, last: tuple[str, ...] = ("report.json",),
+                   inputs: Iterable[str | Path] = (), expected: Iterable[str] = ()) -> Iterator[Path]:
+    """Yield a temporary folder inside ``out_dir``; when the block succeeds, move each of its
+    entries into ``out_dir`` (replacing entries of the same name), the ``last`` names at the end.
 
     Unlike ``atomic_dir`` the other files of ``out_dir`` stay: stages of one run share OUT/
     (matching writes identities.jsonl, reconstruction sparse/ and skeletons.jsonl). Each entry
     appears complete, and the marker written last (report.json) appears only when all did.
+    Existing entries are replaced only with ``overwrite``: the ``expected`` names are checked
+    before the work starts, every written entry again at the end.
     """
     out_dir = Path(out_dir)
-    with atomic_dir(out_dir.parent / f".stage-{out_dir.name}-{os.getpid()}") as tmp:
-        yield tmp
-        out_dir.mkdir(parents=True, exist_ok=True)
+    check_output_dir(out_dir, inputs, replace=False)
+    clashes = [n for n in expected if (out_dir / n).exists()]
+    if clashes and not overwrite:
+        raise FileExistsError(f"{out_dir} already holds {clashes} (use --overwrite to replace)")
+    created = not out_dir.exists()
+    out_dir.mkdir(parents=True, exist_ok=True)
+    if not (out_dir / MARKER).is_file():
+        _write_marker(out_dir)
+    remove_stale_temporaries(out_dir, "stage")
+    tmp = Path(tempfile.mkdtemp(prefix=f".tmp-stage-{os.getpid()}-", dir=out_dir))
+    os.chmod(tmp, 0o777 & ~_umask())
+    try:
+        try:
+            yield tmp
+        except BaseException:
+            if created:  # a folder this call made and nothing landed in: it goes too
+                shutil.rmtree(out_dir, ignore_errors=True)
+            raise
         entries = sorted(tmp.iterdir(), key=lambda p: (p.name in last, p.name))
+        entries = [e for e in entries if e.name != MARKER]
         clashes = [p.name for p in entries if (out_dir / p.name).exists()]
         if clashes and not overwrite:
             raise FileExistsError(f"{out_dir} already holds {clashes} (use --overwrite to replace)")
         for entry in entries:
             _replace(entry, out_dir / entry.name)
-    shutil.rmtree(out_dir.parent / f".stage-{out_dir.name}-{os.getpid()}", ignore_errors=True)
+    finally:
+        shutil.rmtree(tmp, ignore_errors=True)
 
 
 @contextlib.contextmanager
@@ -75,7 +185,8 @@ def atomic_file(path: str | Path, mode: str = "w") -> Iterator:
     """Yield an open file whose content replaces ``path`` only once fully written."""
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(prefix=f".tmp-{path.name}-", dir=path.parent)
+    remove_stale_temporaries(path.parent, path.name)
+    fd, tmp = tempfile.mkstemp(prefix=f".tmp-{path.name}-{os.getpid()}-", dir=path.parent)
     try:
         os.chmod(tmp, 0o666 & ~_umask())  # mkstemp makes 0600
         with os.fdopen(fd, mode) as f:

@@ -111,8 +111,10 @@ class Models:
         if timings is not None:
             for key, dt in (("detect", t1 - t0), ("pose", t2 - t1), ("reid", t3 - t2)):
                 timings.setdefault(key, []).append(dt)
-        return PoseFrame(keypoints=np.asarray(joints, float).reshape(-1, 17, 3),
-                         features=np.asarray(feats, float).reshape(len(joints), -1))
+        keypoints = np.asarray(joints, float).reshape(-1, 17, 3)
+        if not len(keypoints):  # an empty frame: no one to describe
+            return PoseFrame(keypoints=keypoints, features=None)
+        return PoseFrame(keypoints=keypoints, features=np.asarray(feats, float).reshape(len(joints), -1))
 
 
 def detect_camera(camera: str, media_path: Path, conf: dict, models: Models | None = None,
@@ -208,7 +210,7 @@ def main(scene_dir: str | Path, config: dict | None = None) -> Path:
             for cam, frames in pool.map(_worker, jobs):
                 results[cam] = frames
 
-    with atomic_dir(poses_dir, overwrite=conf["overwrite"]) as tmp:
+    with atomic_dir(poses_dir, overwrite=conf["overwrite"], inputs=media.values()) as tmp:
         for cam, frames in results.items():
             write_pose_frames(tmp / cam, frames)
     n_people = sum(len(pf) for frames in results.values() for pf in frames.values())

@@ -39,7 +39,7 @@ default_conf = {
     "min_shared_images": 2,        # fewer shared registered images: InputError
     "ply_voxel_size": None,        # voxel down-sampling of OUT/points.ply (model units); None = off
     "ply_outlier_std": 2.0,        # statistical outlier removal of OUT/points.ply; None = off
-    "overwrite": True,
+    "overwrite": False,            # replace an existing OUT (only one that pme_sfm wrote)
 }
 
 
@@ -236,7 +236,7 @@ def main(human_model: str | Path, scene_model: str | Path, out_dir: str | Path,
     logger.info("merge: %d shared images, %s, scale %.4f, centre residual max %.3g", len(shared), method,
                 sim.scale, max(residuals.values()))
     merged, info = merge_reconstructions(human, scene, sim)
-    with atomic_dir(out_dir, overwrite=bool(conf["overwrite"])) as tmp:
+    with atomic_dir(out_dir, overwrite=bool(conf["overwrite"]), inputs=[human_model, scene_model]) as tmp:
         model_dir = tmp / "sparse" / "0"
         model_dir.mkdir(parents=True)
         merged.write(str(model_dir))
@@ -264,10 +264,13 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                         help="RANSAC threshold on camera centres, fraction of the camera extent")
     parser.add_argument("--voxel-size", type=float, default=None,
                         help="voxel down-sampling of points.ply (model units)")
+    parser.add_argument("--overwrite", action="store_true",
+                        help="replace OUT if it exists (only a folder pme_sfm wrote)")
 
 
 def cli(args: argparse.Namespace) -> int:
     out = main(args.human_model, args.scene_model, args.output,
-               {"max_center_error_rel": args.max_center_error_rel, "ply_voxel_size": args.voxel_size})
+               {"max_center_error_rel": args.max_center_error_rel, "ply_voxel_size": args.voxel_size,
+                "overwrite": args.overwrite})
     logger.info("merged model: %s", out / "sparse" / "0")
     return 0

@@ -69,6 +69,7 @@ BACKGROUNDS = ("media", "blank")
 default_conf = {
     "frame": None,         # frame to draw; None = the first frame that has poses
     "background": "media",  # "media": the camera's image (blank canvas without media); "blank": always blank
+    "overwrite": False,    # replace an existing output folder (only one that pme_sfm wrote)
 }
 BLANK_BGR = (48, 48, 48)
 
@@ -138,7 +139,8 @@ def views_sheet(frame: int, views: dict[str, np.ndarray]) -> np.ndarray:
 
 
 def draw_overlays(scene_dir: str | Path, identities: dict[tuple[str, int], np.ndarray] | None,
-                  out_dir: str | Path, frame: int | None = None, background: str = "media") -> list[Path]:
+                  out_dir: str | Path, frame: int | None = None, background: str = "media",
+                  overwrite: bool = False) -> list[Path]:
     """One image per view ``out_dir/<camera>_<frame:06d>.jpg`` with people coloured by identity
     (``render_views``), and all views tiled in ``out_dir/all_views.jpg``. ``out_dir`` appears
     complete or not at all. Returns the written files, all_views.jpg last."""
@@ -150,7 +152,7 @@ def draw_overlays(scene_dir: str | Path, identities: dict[tuple[str, int], np.nd
     out_dir = Path(out_dir)
     images = {f"{cam}_{frame:06d}.jpg": view for cam, view in views.items()}
     images["all_views.jpg"] = views_sheet(frame, views)
-    with atomic_dir(out_dir) as tmp:
+    with atomic_dir(out_dir, overwrite=overwrite, inputs=[scene_dir]) as tmp:
         for name, image in images.items():
             if not cv2.imwrite(str(tmp / name), image):
                 raise OSError(f"{out_dir / name}: could not write the image")
@@ -165,7 +167,8 @@ def main(scene_dir, identities_path, out_dir, config: dict | None = None) -> Pat
 
     conf = merge_options(config, default_conf, "overlays")
     identities = read_identities(identities_path) if identities_path is not None else None
-    draw_overlays(scene_dir, identities, out_dir, frame=conf["frame"], background=conf["background"])
+    draw_overlays(scene_dir, identities, out_dir, frame=conf["frame"], background=conf["background"],
+                  overwrite=conf["overwrite"])
     return Path(out_dir)
 
 
@@ -177,9 +180,12 @@ def add_arguments(parser) -> None:
     parser.add_argument("--frame", type=int, default=None, help="frame to draw (default: the first with poses)")
     parser.add_argument("--background", choices=BACKGROUNDS, default="media",
                         help="'media': the camera's image (blank without media); 'blank': always blank")
+    parser.add_argument("--overwrite", action="store_true",
+                        help="replace OUT if it exists (only a folder pme_sfm wrote)")
 
 
 def cli(args) -> int:
-    out = main(args.scene, args.identities, args.output, {"frame": args.frame, "background": args.background})
+    out = main(args.scene, args.identities, args.output, {"frame": args.frame, "background": args.background,
+                                                            "overwrite": args.overwrite})
     logger.info("overlays: %s (all views: %s)", out, out / "all_views.jpg")
     return 0

@@ -85,7 +85,7 @@ def _draw_overlays(scene_dir: Path, identities_path: Path, overlays_dir: Path) -
     from pme_sfm import overlays
     from pme_sfm.scene import read_identities
 
-    overlays.draw_overlays(scene_dir, read_identities(identities_path), overlays_dir)
+    overlays.draw_overlays(scene_dir, read_identities(identities_path), overlays_dir, overwrite=True)
     logger.info("overlays of the matched people: %s (all views: all_views.jpg)", overlays_dir)
 
 

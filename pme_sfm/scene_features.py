@@ -532,7 +532,7 @@ def sift_only_reconstruction(scene_dir: str | Path, out_dir: str | Path, config:
     scene_dir, out_dir = Path(scene_dir), Path(out_dir)
     cameras = read_cameras(scene_dir / "cameras.json")
     features, matches, images = extract_scene_features(scene_dir, conf)
-    with atomic_dir(out_dir) as tmp:
+    with atomic_dir(out_dir, inputs=[scene_dir]) as tmp:
         db_path = tmp / "database.db"
         image_ids = {name: i + 1 for i, name in enumerate(features)}
         with pycolmap.Database.open(str(db_path)) as db:

@@ -108,13 +108,14 @@ def test_link_identities_follows_tracklets_across_relabelled_frames():
         np.testing.assert_array_equal(ids[f], [0, 1, 0, 1] if f < 2 else [0, 1, 1, 0])
 
 
-def test_cli_runs_and_skips_existing(scene, tmp_path, caplog):
+def test_cli_runs_and_refuses_existing_outputs(scene, tmp_path, caplog):
     out = tmp_path / "cli"
     argv = ["match", str(scene), "-o", str(out), "--num-people", "3", "--no-tracking",
             "--cues", "appearance"]
     assert cli.main(argv) == 0
     first = (out / "identities.jsonl").stat().st_mtime_ns
-    assert cli.main(argv) == 0  # skipped: exists
+    assert cli.main(argv) == 2  # refused before any work: the outputs exist and --overwrite is not given
+    assert "--overwrite" in caplog.text
     assert (out / "identities.jsonl").stat().st_mtime_ns == first
     assert cli.main(argv + ["--overwrite", "--track-length", "5"]) == 0
     assert json.loads((out / "matching.json").read_text())["tracking"]["enabled"] is False

@@ -8,7 +8,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from pme_sfm import skeleton
+from pme_sfm import atomic, skeleton
 from pme_sfm.errors import InputError
 from pme_sfm.evaluation import read_poses
 from pme_sfm.metrics import camera_errors, mpjpe
@@ -305,6 +305,7 @@ def test_no_run_agreeing_with_the_pairs_is_said_and_still_exported(scene, tmp_pa
 def test_interrupted_export_leaves_no_output(scene, tmp_path, monkeypatch):
     (tmp_path / "out").mkdir()
     (tmp_path / "out" / "old.txt").write_text("previous run")
+    (tmp_path / "out" / atomic.MARKER).write_text("{}")  # a folder pme_sfm wrote
 
     def interrupted(*args, **kwargs):
         raise KeyboardInterrupt
@@ -313,7 +314,8 @@ def test_interrupted_export_leaves_no_output(scene, tmp_path, monkeypatch):
     with pytest.raises(KeyboardInterrupt):
         reconstruct.main(scene, scene / "gt" / "identities.jsonl", tmp_path / "out")
     assert sorted(p.name for p in tmp_path.iterdir()) == ["out"]
-    assert [p.name for p in (tmp_path / "out").iterdir()] == ["old.txt"]  # the previous output is intact
+    # the previous output is intact, and no temporary entry is left
+    assert sorted(p.name for p in (tmp_path / "out").iterdir()) == sorted([atomic.MARKER, "old.txt"])
 
 
 @pytest.mark.parametrize("config, message", [

@@ -186,8 +186,8 @@ def test_staged_outputs_keep_other_stages_files(tmp_path):
     from pme_sfm.atomic import staged_outputs, write_json
 
     out = tmp_path / "out"
-    out.mkdir()
-    (out / "identities.jsonl").write_text("{}\n")
+    with staged_outputs(out) as tmp:  # the matching stage
+        (tmp / "identities.jsonl").write_text("{}\n")
     with staged_outputs(out) as tmp:
         (tmp / "sparse").mkdir()
         write_json(tmp / "report.json", {"ok": True})
@@ -202,6 +202,7 @@ def test_staged_outputs_keep_other_stages_files(tmp_path):
         with staged_outputs(out, overwrite=False) as tmp:
             write_json(tmp / "report.json", {})
     assert sorted(p.name for p in tmp_path.iterdir()) == ["out"], "no temporary folders left"
+    assert not [p for p in out.iterdir() if p.name.startswith(".tmp")], "no temporary folders left"
 
 
 def test_compressed_writes_survive_pycolmap():

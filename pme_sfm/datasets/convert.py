@@ -17,8 +17,10 @@ import logging
 from pathlib import Path
 from typing import Callable
 
+from pme_sfm.atomic import check_output_dir
 from pme_sfm.datasets import panoptic, pizza, pose2sim, shelf
 from pme_sfm.errors import InputError
+from pme_sfm.options import merge_options
 
 logger = logging.getLogger(__name__)
 
@@ -51,7 +53,9 @@ def main(dataset: str, src: str | Path, out_dir: str | Path, config: dict | None
     """Convert dataset ``dataset`` from folder ``src`` into the scene folder ``out_dir``."""
     if dataset not in CONVERTERS:
         raise InputError(f"unknown dataset {dataset!r}; known: {list(CONVERTERS)}")
-    convert, _ = CONVERTERS[dataset]
+    convert, dataset_conf = CONVERTERS[dataset]
+    merge_options(config, dataset_conf, f"convert {dataset}")  # options first, before any output check
+    check_output_dir(out_dir, [src])
     return convert(Path(src), Path(out_dir), config, overwrite=overwrite)
 
 

@@ -27,7 +27,7 @@ from pathlib import Path
 
 import numpy as np
 
-from pme_sfm.atomic import write_json
+from pme_sfm.atomic import staged_outputs, write_json
 from pme_sfm.errors import InputError
 from pme_sfm.options import merge_options
 from pme_sfm.scene import Scene, load_scene, write_identities
@@ -416,16 +416,14 @@ def main(scene_dir: str | Path, out_dir: str | Path, config: dict | None = None)
     conf = _check_conf(config)
     out_dir = Path(out_dir)
     out = out_dir / "identities.jsonl"
-    if out.exists() and not conf["overwrite"]:
-        logger.info("%s exists, skipped (use --overwrite to redo)", out)
-        return out
     scene = load_scene(scene_dir)
-    ids, report = match_scene(scene, conf)
-    report["options"] = {k: v for k, v in conf.items() if k != "overwrite"}
-    report["scene"] = str(Path(scene_dir))
-    out_dir.mkdir(parents=True, exist_ok=True)
-    write_json(out_dir / "matching.json", report)
-    write_identities(out, ids)
+    with staged_outputs(out_dir, overwrite=conf["overwrite"], last=("identities.jsonl",),
+                        inputs=[scene_dir], expected=["identities.jsonl", "matching.json"]) as tmp:
+        ids, report = match_scene(scene, conf)
+        report["options"] = {k: v for k, v in conf.items() if k != "overwrite"}
+        report["scene"] = str(Path(scene_dir))
+        write_json(tmp / "matching.json", report)
+        write_identities(tmp / "identities.jsonl", ids)
     c = report["counts"]
     logger.info("matched %d of %d detections into %d identities in %.1f s -> %s", c["matched"],
                 c["detections"], c["identities"], report["timing"]["total_s"], out)

@@ -562,7 +562,8 @@ def main(scene_dir, identities_path, out_dir, config: dict | None = None) -> Pat
         raise InputError(f"{identities_path}: camera(s) {unknown} are not in the scene {scene_dir}")
     out_dir = Path(out_dir)
     t0 = time.perf_counter()
-    with staged_outputs(out_dir, overwrite=conf["overwrite"]) as tmp:
+    with staged_outputs(out_dir, overwrite=conf["overwrite"], inputs=[scene_dir, identities_path],
+                        expected=["sparse", "skeletons.jsonl", "report.json"]) as tmp:
         res = run_reconstruction(scene, identities, tmp, conf)
         shutil.rmtree(tmp / ".work", ignore_errors=True)
         write_outputs(res, scene.cameras, tmp, text=conf["text"])
