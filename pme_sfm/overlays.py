@@ -72,6 +72,7 @@ default_conf = {
     "overwrite": False,    # replace an existing output folder (only one that pme_sfm wrote)
 }
 BLANK_BGR = (48, 48, 48)
+MAX_VIEW_SIDE_PX = 4096
 
 
 def contact_sheet(images: list[np.ndarray], labels: list[str], tile_height: int = 360,
@@ -123,9 +124,18 @@ def render_views(scene_dir: str | Path, identities: dict[tuple[str, int], np.nda
         image = _read_frame(media, frame) if media is not None else None
         if media is not None and image is None:
             logger.warning("%s: no frame %d; camera %r drawn on a blank canvas", media, frame, cam)
+        # views beyond MAX_VIEW_SIDE_PX are drawn scaled down: a picture to look at, not a canvas
+        # of whatever size cameras.json claims
+        scale = min(1.0, MAX_VIEW_SIDE_PX / max(camera.width, camera.height))
+        size_wh = (max(1, round(camera.width * scale)), max(1, round(camera.height * scale)))
         if image is None:
-            image = np.full((camera.height, camera.width, 3), BLANK_BGR, np.uint8)
-        kps = pf.keypoints if pf is not None else np.zeros((0, 17, 3))
+            image = np.full((size_wh[1], size_wh[0], 3), BLANK_BGR, np.uint8)
+        elif scale < 1:
+            import cv2
+
+            image = cv2.resize(image, size_wh, interpolation=cv2.INTER_AREA)
+        kps = pf.keypoints.copy() if pf is not None else np.zeros((0, 17, 3))
+        kps[..., :2] *= scale
         ids = identities.get((cam, frame))
         if ids is not None and len(ids) != len(kps):
             raise InputError(f"identities of ({cam!r}, frame {frame}) list {len(ids)} ids for {len(kps)} people")
@@ -163,10 +173,13 @@ def main(scene_dir, identities_path, out_dir, config: dict | None = None) -> Pat
     """Draw ``out_dir`` (one image per view and all_views.jpg) from a scene and its
     identities.jsonl (None: everyone grey). config: frame, background. Returns ``out_dir``."""
     from pme_sfm.options import merge_options
-    from pme_sfm.scene import read_identities
+    from pme_sfm.scene import check_identities, read_identities
 
     conf = merge_options(config, default_conf, "overlays")
-    identities = read_identities(identities_path) if identities_path is not None else None
+    identities = None
+    if identities_path is not None:
+        identities = read_identities(identities_path)
+        check_identities(Path(identities_path), identities, load_scene(scene_dir))
     draw_overlays(scene_dir, identities, out_dir, frame=conf["frame"], background=conf["background"],
                   overwrite=conf["overwrite"])
     return Path(out_dir)

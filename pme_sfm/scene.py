@@ -21,6 +21,7 @@ import json
 import logging
 import math
 import re
+import unicodedata
 from dataclasses import dataclass, field
 from pathlib import Path
 
@@ -178,45 +179,118 @@ class Scene:
 
 # ----------------------------------------------------------------------------- cameras.json
 
+# Limits of what the readers accept; each is far beyond any real capture.
+MAX_IMAGE_SIDE_PX = 65536          # width and height (JPEG's limit)
+MAX_FRAME_INDEX = 10**9            # frame numbers in file names and identities.jsonl
+MAX_PEOPLE_PER_FILE = 1000         # person entries in one pose file
+MAX_FOCAL_PER_SIDE = 100.0         # focal length at most this many times the larger image side
+MAX_DISTORTION_COEFF = 100.0       # |k|, |p| of the distortion models
+
+
+def _unique_keys(pairs):
+    keys = [k for k, _ in pairs]
+    if len(set(keys)) != len(keys):
+        dup = sorted({k for k in keys if keys.count(k) > 1})
+        raise InputError(f"duplicate key(s) {dup} in one object")
+    return dict(pairs)
+
+
 def load_json(path: Path, what: str | None = None):
     """Parsed JSON of ``path``; InputError naming the file (and ``what`` it should be) when it
-    is missing or malformed."""
+    is missing, unreadable, malformed, nested absurdly deep or repeats a key within an object
+    (JSON allows it, but the last value would silently win)."""
     expected = f" (expected {what})" if what else ""
     if not path.is_file():
         raise InputError(f"{path}: file not found{expected}")
     try:
-        return json.loads(path.read_text())
+        return json.loads(path.read_text(), object_pairs_hook=_unique_keys)
     except json.JSONDecodeError as e:
         raise InputError(f"{path}: malformed JSON ({e}){expected}") from None
     except UnicodeDecodeError as e:
         raise InputError(f"{path}: not a text file ({e}){expected}") from None
+    except RecursionError:
+        raise InputError(f"{path}: JSON nested too deeply{expected}") from None
+    except InputError as e:
+        raise InputError(f"{path}: {e}{expected}") from None
+    except OSError as e:
+        raise InputError(f"{path}: cannot read ({e.strerror}){expected}") from None
+
+
+def check_camera_name(name, source) -> str:
+    """A camera name becomes file and folder names: refuse what could leave a folder or hide."""
+    if not isinstance(name, str) or not name.strip():
+        raise InputError(f"{source}: camera name {name!r} is empty")
+    if name != name.strip() or name in (".", "..") or name.startswith("."):
+        raise InputError(f"{source}: camera name {name!r} must not start with '.' or with/end in spaces")
+    bad = [c for c in name if c in '/\\:' or unicodedata.category(c) in ("Cc", "Cf", "Cs", "Co", "Cn")]
+    if bad:
+        raise InputError(f"{source}: camera name {name!r} contains {sorted(set(bad))!r}; camera names become "
+                         "file names: use letters, digits, '_' or '-'")
+    if len(name.encode("utf-8")) > 200:
+        raise InputError(f"{source}: camera name {name[:20]!r}... is longer than 200 bytes")
+    return name
+
+
+def real_number(value) -> float | None:
+    """``value`` as a finite float if it is a JSON number (not a bool), else None."""
+    if isinstance(value, bool) or not isinstance(value, (int, float)):
+        return None
+    try:
+        value = float(value)
+    except OverflowError:  # an integer like 10**400
+        return None
+    return value if math.isfinite(value) else None
+
+
+def whole_number(value) -> int | None:
+    """``value`` as an int if it is a JSON integer (or a float with no fraction), else None."""
+    number = real_number(value)
+    return int(number) if number is not None and number == int(number) else None
 
 
 def parse_camera(name: str, entry, source: Path) -> Camera:
     where = f"{source}: camera {name!r}"
+    check_camera_name(name, source)
     if not isinstance(entry, dict):
         raise InputError(f"{where}: expected an object with model, width, height, params")
     missing = [k for k in ("model", "width", "height", "params") if k not in entry]
     if missing:
         raise InputError(f"{where}: missing key(s) {missing}")
     model = entry["model"]
-    if model not in CAMERA_MODELS:
+    if not isinstance(model, str) or model not in CAMERA_MODELS:
         raise InputError(f"{where}: unknown camera model {model!r}; known: {sorted(CAMERA_MODELS)}")
-    params = entry["params"]
-    expected = CAMERA_MODELS[model]
-    if (not isinstance(params, list) or len(params) != len(expected)
-            or not all(isinstance(p, (int, float)) for p in params)):
-        raise InputError(f"{where}: model {model} needs {len(expected)} numeric params "
-                         f"{list(expected)}, got {params!r}")
-    if not all(math.isfinite(p) for p in params):
-        raise InputError(f"{where}: params contain NaN or infinity: {params}")
-    try:
-        width, height = int(entry["width"]), int(entry["height"])
-    except (TypeError, ValueError):
-        raise InputError(f"{where}: width and height must be integers") from None
-    if width <= 0 or height <= 0:
-        raise InputError(f"{where}: width and height must be positive, got {width}x{height}")
+    size = {k: whole_number(entry[k]) for k in ("width", "height")}
+    for key, value in size.items():
+        if value is None or not 1 <= value <= MAX_IMAGE_SIDE_PX:
+            raise InputError(f"{where}: {key} must be a whole number of pixels in 1..{MAX_IMAGE_SIDE_PX}, "
+                             f"got {entry[key]!r}")
+    width, height = size["width"], size["height"]
+    raw, names = entry["params"], CAMERA_MODELS[model]
+    params = [real_number(p) for p in raw] if isinstance(raw, list) else None
+    if params is None or len(params) != len(names) or None in params:
+        raise InputError(f"{where}: model {model} needs {len(names)} finite numbers {list(names)} "
+                         f"as params, got {raw!r}")
+    check_intrinsics(where, model, width, height, params)
     return Camera(name=name, model=model, width=width, height=height, params=np.array(params, float))
+
+
+def check_intrinsics(where: str, model: str, width: int, height: int, params: list[float]) -> None:
+    """Focal lengths positive and below 100 x the image side, the principal point within one image
+    size of the image, distortion coefficients of sane size: outside that the camera is a typo."""
+    named = dict(zip(CAMERA_MODELS[model], params))
+    side = max(width, height)
+    for key in ("f", "fx", "fy"):
+        if key in named and not 0 < named[key] <= MAX_FOCAL_PER_SIDE * side:
+            raise InputError(f"{where}: focal length {key} = {named[key]!r} px; expected > 0 and at most "
+                             f"{MAX_FOCAL_PER_SIDE:g} x the image side ({MAX_FOCAL_PER_SIDE * side:g} px)")
+    for key, size in (("cx", width), ("cy", height)):
+        if not -size <= named[key] <= 2 * size:
+            raise InputError(f"{where}: principal point {key} = {named[key]!r} px is far outside the "
+                             f"{width}x{height} image")
+    for key, value in named.items():
+        if key not in ("f", "fx", "fy", "cx", "cy") and abs(value) > MAX_DISTORTION_COEFF:
+            raise InputError(f"{where}: distortion coefficient {key} = {value!r}; expected |{key}| <= "
+                             f"{MAX_DISTORTION_COEFF:g}")
 
 
 def read_cameras(path: str | Path) -> dict[str, Camera]:
@@ -226,7 +300,7 @@ def read_cameras(path: str | Path) -> dict[str, Camera]:
         raise InputError(f'{path}: expected {{"cameras": {{"<name>": {{...}}}}}}')
     if not data["cameras"]:
         raise InputError(f"{path}: no cameras listed")
-    return {str(name): parse_camera(str(name), entry, path) for name, entry in data["cameras"].items()}
+    return {name: parse_camera(name, entry, path) for name, entry in data["cameras"].items()}
 
 
 def write_cameras(path: str | Path, cameras: dict[str, Camera]) -> Path:
@@ -242,6 +316,8 @@ def frame_index_from_name(path: Path) -> int:
     m = _LAST_INT.search(path.stem)
     if m is None:
         raise InputError(f"{path}: no frame number in the file name (the last integer is the frame)")
+    if len(m.group(1)) > 12 or int(m.group(1)) > MAX_FRAME_INDEX:
+        raise InputError(f"{path}: frame number {m.group(1)[:20]} is above the limit {MAX_FRAME_INDEX}")
     return int(m.group(1))
 
 
@@ -251,6 +327,9 @@ def read_openpose_json(path: str | Path) -> PoseFrame:
     data = load_json(path)
     if not isinstance(data, dict) or not isinstance(data.get("people"), list):
         raise InputError(f'{path}: expected an OpenPose object with a "people" list')
+    if len(data["people"]) > MAX_PEOPLE_PER_FILE:
+        raise InputError(f"{path}: {len(data['people'])} people in one frame; at most {MAX_PEOPLE_PER_FILE} "
+                         "are read (is this a detector's raw output?)")
     keypoints, features = [], []
     for i, person in enumerate(data["people"]):
         kp = person.get("pose_keypoints_2d") if isinstance(person, dict) else None
@@ -259,21 +338,20 @@ def read_openpose_json(path: str | Path) -> PoseFrame:
         if len(kp) % 3 or len(kp) // 3 not in skeleton.LAYOUT_BY_COUNT:
             raise InputError(f"{path}: person {i} has {len(kp)} values in pose_keypoints_2d; expected "
                              "3 x 25 (BODY_25), 3 x 18 (COCO-18) or 3 x 17 (COCO-17)")
-        try:
-            arr = np.array(kp, dtype=float).reshape(-1, 3)
-        except (TypeError, ValueError):
-            raise InputError(f"{path}: person {i} has non-numeric keypoints") from None
-        if not np.isfinite(arr).all():
-            raise InputError(f"{path}: person {i} has NaN or infinite keypoints")
+        values = [real_number(v) for v in kp]
+        if None in values:
+            raise InputError(f"{path}: person {i} has keypoint values that are not finite numbers "
+                             f"(e.g. {kp[values.index(None)]!r})")
+        arr = np.array(values, dtype=float).reshape(-1, 3)
+        if (np.abs(arr[:, :2]) > 10 * MAX_IMAGE_SIDE_PX).any() or (arr[:, 2] < 0).any():
+            raise InputError(f"{path}: person {i} has a joint far outside any image or a negative score")
         keypoints.append(skeleton.to_coco17(arr, skeleton.LAYOUT_BY_COUNT[len(arr)]))
         feat = person.get("feature")
         if feat is not None:
-            try:
-                feat = np.array(feat, dtype=float)
-            except (TypeError, ValueError):
-                raise InputError(f"{path}: person {i} has a non-numeric feature") from None
-            if feat.ndim != 1 or not np.isfinite(feat).all():
-                raise InputError(f"{path}: person {i}: feature must be a flat list of finite numbers")
+            values = [real_number(v) for v in feat] if isinstance(feat, list) and feat else [None]
+            if None in values:
+                raise InputError(f"{path}: person {i}: feature must be a non-empty flat list of finite numbers")
+            feat = np.array(values, dtype=float)
         features.append(feat)
     have = [f is not None for f in features]
     if any(have) and not all(have):
@@ -334,10 +412,12 @@ def load_scene(root: str | Path, require_poses: bool = True) -> Scene:
                              "images first, or add OpenPose JSON files")
         return scene
     feature_dims: dict[int, Path] = {}
-    for cam_dir in sorted(p for p in poses_dir.iterdir() if p.is_dir()):
+    without_features: Path | None = None  # a file whose people carry no feature
+    for cam_dir in sorted(p for p in poses_dir.iterdir() if p.is_dir() and not p.name.startswith(".")):
         if cam_dir.name not in cameras:
             raise InputError(f"{cam_dir}: camera {cam_dir.name!r} is not in {cameras_path} "
                              f"(cameras there: {sorted(cameras)})")
+        camera = cameras[cam_dir.name]
         per_cam: dict[int, PoseFrame] = {}
         origin: dict[int, Path] = {}
         for path in sorted(cam_dir.glob("*.json")):
@@ -345,15 +425,35 @@ def load_scene(root: str | Path, require_poses: bool = True) -> Scene:
             if f in per_cam:
                 raise InputError(f"{path}: frame {f} already read from {origin[f]}")
             pf = read_openpose_json(path)
+            check_inside_image(path, pf, camera)
             if pf.features is not None:
                 feature_dims.setdefault(pf.features.shape[1], path)
+            elif len(pf):
+                without_features = without_features or path
             per_cam[f], origin[f] = pf, path
         scene.poses[cam_dir.name] = per_cam
     if len(feature_dims) > 1:
         raise InputError(f"features of different lengths in {sorted(map(str, feature_dims.values()))}")
+    if feature_dims and without_features is not None:
+        raise InputError(f"{without_features}: its people carry no \"feature\" but those of "
+                         f"{next(iter(feature_dims.values()))} do; a scene's people all have features or none do")
     if require_poses and not any(scene.poses.values()):
         raise InputError(f"{poses_dir}: no pose files (expected poses/<camera>/*.json)")
     return scene
+
+
+def check_inside_image(path: Path, frame: PoseFrame, camera: Camera) -> None:
+    """Joints with a score lie within one image size around the camera's image; further out they
+    are not this camera's detections (wrong camera, wrong units, a corrupt file)."""
+    if not len(frame):
+        return
+    xy, seen = frame.keypoints[..., :2], frame.keypoints[..., 2] > 0
+    size = np.array([camera.width, camera.height], float)
+    outside = seen & ((xy < -size) | (xy > 2 * size)).any(-1)
+    if outside.any():
+        person, joint = map(int, np.argwhere(outside)[0])
+        raise InputError(f"{path}: person {person} joint {joint} at {xy[person, joint].round(1).tolist()} px is "
+                         f"far outside camera {camera.name!r}'s {camera.width}x{camera.height} image")
 
 
 def write_scene(root: str | Path, cameras: dict[str, Camera], poses: dict[str, dict[int, PoseFrame]],
@@ -383,15 +483,46 @@ def read_identities(path: str | Path) -> dict[tuple[str, int], np.ndarray]:
     if not path.is_file():
         raise InputError(f"{path}: file not found")
     out = {}
-    for n, line in enumerate(path.read_text().splitlines(), 1):
+    for n, line in enumerate(_read_lines(path), 1):
         if not line.strip():
             continue
         try:
             row = json.loads(line)
-            out[(str(row["camera"]), int(row["frame"]))] = np.array(row["ids"], dtype=int)
-        except (json.JSONDecodeError, KeyError, TypeError, ValueError) as e:
-            raise InputError(f"{path}:{n}: expected {{camera, frame, ids}} ({e})") from None
+        except (json.JSONDecodeError, RecursionError):
+            raise InputError(f"{path}:{n}: malformed JSON line") from None
+        if not isinstance(row, dict) or not isinstance(row.get("camera"), str) or not isinstance(row.get("ids"), list):
+            raise InputError(f"{path}:{n}: expected {{\"camera\": name, \"frame\": f, \"ids\": [int, ...]}}")
+        frame, ids = whole_number(row.get("frame")), [whole_number(i) for i in row["ids"]]
+        if frame is None or not 0 <= frame <= MAX_FRAME_INDEX:
+            raise InputError(f"{path}:{n}: frame must be a whole number in 0..{MAX_FRAME_INDEX}, got {row.get('frame')!r}")
+        if None in ids or any(not -1 <= i < 2**31 for i in ids):
+            raise InputError(f"{path}:{n}: ids must be whole numbers >= -1 (-1 = unmatched)")
+        if (row["camera"], frame) in out:
+            raise InputError(f"{path}:{n}: camera {row['camera']!r} frame {frame} is listed twice")
+        out[(row["camera"], frame)] = np.array(ids, dtype=int)
     return out
+
+
+def _read_lines(path: Path) -> list[str]:
+    try:
+        return path.read_text().splitlines()
+    except UnicodeDecodeError:
+        raise InputError(f"{path}: not a text file") from None
+    except OSError as e:
+        raise InputError(f"{path}: cannot read ({e.strerror})") from None
+
+
+def check_identities(path: Path, identities: dict[tuple[str, int], np.ndarray], scene: Scene) -> None:
+    """Each identities row names a camera and frame of ``scene`` and has one id per person entry
+    of that pose file (ids are matched to people by position)."""
+    for (cam, frame), ids in identities.items():
+        if cam not in scene.cameras:
+            raise InputError(f"{path}: camera {cam!r} is not in the scene {scene.root} (cameras: {scene.camera_names})")
+        pf = scene.poses.get(cam, {}).get(frame)
+        count = 0 if pf is None else len(pf)
+        if len(ids) != count:
+            raise InputError(f"{path}: camera {cam!r} frame {frame} lists {len(ids)} ids but the scene's pose file has "
+                             f"{count} people; was it made from another scene?")
 
 
 def write_skeletons(path: str | Path, skeletons: dict[int, dict[int, np.ndarray]]) -> Path:
@@ -410,7 +541,7 @@ def read_skeletons(path: str | Path) -> dict[int, dict[int, np.ndarray]]:
     if not path.is_file():
         raise InputError(f"{path}: file not found")
     out: dict[int, dict[int, np.ndarray]] = {}
-    for n, line in enumerate(path.read_text().splitlines(), 1):
+    for n, line in enumerate(_read_lines(path), 1):
         if not line.strip():
             continue
         try:
@@ -418,7 +549,7 @@ def read_skeletons(path: str | Path) -> dict[int, dict[int, np.ndarray]]:
             out[int(row["frame"])] = {
                 int(p["id"]): np.array([[np.nan] * 3 if j is None else j for j in p["joints"]], float)
                 for p in row["people"]}
-        except (json.JSONDecodeError, KeyError, TypeError, ValueError) as e:
+        except (json.JSONDecodeError, KeyError, TypeError, ValueError, RecursionError) as e:
             raise InputError(f"{path}:{n}: expected {{frame, people: [{{id, joints}}]}} ({e})") from None
     return out
 

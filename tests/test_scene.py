@@ -73,13 +73,13 @@ def test_features_are_read(tmp_path):
     (lambda root: (root / "poses" / "left" / "clip_000007_keypoints.json").write_text(
         json.dumps({"people": [{"pose_keypoints_2d": [1.0] * 30}]})), "30 values"),
     (lambda root: (root / "poses" / "left" / "clip_000007_keypoints.json").write_text(
-        '{"people": [{"pose_keypoints_2d": [' + ",".join(["NaN"] * 51) + "]}]}"), "NaN"),
+        '{"people": [{"pose_keypoints_2d": [' + ",".join(["NaN"] * 51) + "]}]}"), "not finite numbers"),
     (lambda root: (root / "cameras.json").write_text(json.dumps(
         {"cameras": {"left": {"model": "FISHY", "width": 1, "height": 1, "params": []}}})),
      "unknown camera model 'FISHY'"),
     (lambda root: (root / "cameras.json").write_text(json.dumps(
         {"cameras": {"left": {"model": "PINHOLE", "width": 640, "height": 480, "params": [1, 2]}}})),
-     "needs 4 numeric params"),
+     "needs 4 finite numbers"),
     (lambda root: (root / "poses" / "left" / "clip_000007_keypoints.json").write_text(
         json.dumps({"people": [person(17, feature=[1.0]), person(17)]})), "some people carry a feature"),
 ])

@@ -40,7 +40,7 @@ from pme_sfm.reconstruction import database, export, mapping, scale, smoothing
 from pme_sfm.reconstruction.correspondences import (Observations, all_matches, build_observations,
                                                     min_score_per_joint)
 from pme_sfm.reconstruction.database import estimate_pair_geometry, write_database
-from pme_sfm.scene import Scene, load_scene, read_identities, write_skeletons
+from pme_sfm.scene import Scene, check_identities, load_scene, read_identities, write_skeletons
 
 logger = logging.getLogger(__name__)
 
@@ -557,9 +557,7 @@ def main(scene_dir, identities_path, out_dir, config: dict | None = None) -> Pat
     scene = load_scene(scene_dir)
     identities = read_identities(identities_path)
     check_camera_names(conf, scene)
-    unknown = sorted({c for c, _ in identities} - set(scene.camera_names))
-    if unknown:
-        raise InputError(f"{identities_path}: camera(s) {unknown} are not in the scene {scene_dir}")
+    check_identities(Path(identities_path), identities, scene)
     out_dir = Path(out_dir)
     t0 = time.perf_counter()
     with staged_outputs(out_dir, overwrite=conf["overwrite"], inputs=[scene_dir, identities_path],
