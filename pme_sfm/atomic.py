@@ -209,3 +209,34 @@ def write_jsonl(path: str | Path, rows) -> Path:
         for row in rows:
             f.write(json.dumps(row, separators=(",", ":")) + "\n")
     return Path(path)
+
+
+def disk_full_hint(path: str | Path) -> str:
+    """" (the disk holding PATH is full: N kB free)" when it nearly is, else "": for failures whose
+    library does not say why (OpenCV's imwrite, COLMAP's database factory)."""
+    try:
+        free = shutil.disk_usage(Path(path)).free
+    except OSError:
+        return ""
+    return f" (the disk holding {path} is full: {free // 1024} kB free)" if free < 16 * 2**20 else ""
+
+
+def write_colmap_model(model, folder: str | Path, text: bool = False) -> Path:
+    """Write a pycolmap Reconstruction to ``folder`` (binary, or text) and read it back: pycolmap
+    leaves truncated files without a word when the disk is full, so a model that does not read
+    back with the same images and points is an OSError naming the folder."""
+    import errno
+
+    import pycolmap
+
+    folder = Path(folder)
+    folder.mkdir(parents=True, exist_ok=True)
+    try:
+        (model.write_text if text else model.write_binary)(str(folder))
+        back = pycolmap.Reconstruction(str(folder))
+    except (RuntimeError, ValueError) as e:
+        raise OSError(errno.EIO, f"the COLMAP model could not be written ({e}); is the disk full?", str(folder)) from None
+    if (back.num_images(), back.num_points3D(), back.num_cameras()) != \
+            (model.num_images(), model.num_points3D(), model.num_cameras()):
+        raise OSError(errno.ENOSPC, "the COLMAP model was written incomplete; is the disk full?", str(folder))
+    return folder

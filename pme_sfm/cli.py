@@ -87,6 +87,10 @@ def main(argv: list[str] | None = None) -> int:
     except KeyboardInterrupt:
         logger.error("interrupted; no partial outputs were kept")
         return 130
+    except OSError as e:  # the environment: no permission, a full disk, a vanished folder
+        where = e.filename or "a file"
+        logger.error("%s: %s; nothing partial was kept", where, e.strerror or e)
+        return 1
 
 
 if __name__ == "__main__":

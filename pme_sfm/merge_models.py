@@ -211,7 +211,7 @@ def main(human_model: str | Path, scene_model: str | Path, out_dir: str | Path,
          config: dict | None = None) -> Path:
     """Merge ``scene_model`` into ``human_model``'s frame; writes OUT/sparse/0, OUT/points.ply,
     OUT/merge.json. Returns ``out_dir``."""
-    from pme_sfm.atomic import atomic_dir, write_json
+    from pme_sfm.atomic import atomic_dir, write_colmap_model, write_json
     from pme_sfm.pointcloud import write_point_cloud
 
     conf = merge_options(config, default_conf, "merge")
@@ -237,9 +237,7 @@ def main(human_model: str | Path, scene_model: str | Path, out_dir: str | Path,
                 sim.scale, max(residuals.values()))
     merged, info = merge_reconstructions(human, scene, sim)
     with atomic_dir(out_dir, overwrite=bool(conf["overwrite"]), inputs=[human_model, scene_model]) as tmp:
-        model_dir = tmp / "sparse" / "0"
-        model_dir.mkdir(parents=True)
-        merged.write(str(model_dir))
+        write_colmap_model(merged, tmp / "sparse" / "0")
         pts = np.array([p.xyz for p in merged.points3D.values()], float).reshape(-1, 3)
         cols = np.array([p.color for p in merged.points3D.values()], np.uint8).reshape(-1, 3)
         if len(pts):

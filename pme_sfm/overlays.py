@@ -156,7 +156,7 @@ def draw_overlays(scene_dir: str | Path, identities: dict[tuple[str, int], np.nd
     complete or not at all. Returns the written files, all_views.jpg last."""
     import cv2
 
-    from pme_sfm.atomic import atomic_dir
+    from pme_sfm.atomic import atomic_dir, disk_full_hint
 
     frame, views = render_views(scene_dir, identities, frame, background)
     out_dir = Path(out_dir)
@@ -165,7 +165,10 @@ def draw_overlays(scene_dir: str | Path, identities: dict[tuple[str, int], np.nd
     with atomic_dir(out_dir, overwrite=overwrite, inputs=[scene_dir]) as tmp:
         for name, image in images.items():
             if not cv2.imwrite(str(tmp / name), image):
-                raise OSError(f"{out_dir / name}: could not write the image")
+                import errno
+
+                raise OSError(errno.EIO, f"could not write the image{disk_full_hint(out_dir.parent)}",
+                              str(out_dir / name))
     return [out_dir / name for name in images]
 
 

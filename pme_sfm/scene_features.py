@@ -523,7 +523,7 @@ def sift_only_reconstruction(scene_dir: str | Path, out_dir: str | Path, config:
     """
     import pycolmap
 
-    from pme_sfm.atomic import atomic_dir
+    from pme_sfm.atomic import atomic_dir, write_colmap_model
     from pme_sfm.scene import read_cameras
 
     config = dict(config or {})
@@ -572,9 +572,7 @@ def sift_only_reconstruction(scene_dir: str | Path, out_dir: str | Path, config:
                              f"({ {f'{a}-{b}': len(m) for (a, b), m in matches.items()} })")
         rec = max(recs.values(), key=lambda r: (r.num_reg_images(), r.num_points3D()))
         point_colors(rec, images)
-        model_dir = tmp / "sparse" / "0"
-        model_dir.mkdir(parents=True)
-        rec.write(str(model_dir))
+        write_colmap_model(rec, tmp / "sparse" / "0")
         logger.info("SIFT only: %d of %d cameras registered, %d points", rec.num_reg_images(),
                     len(cameras), rec.num_points3D())
     return out_dir / "sparse" / "0"

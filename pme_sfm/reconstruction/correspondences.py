@@ -148,3 +148,12 @@ def all_matches(obs: Observations, min_num_matches: int = 1) -> dict[tuple[str, 
             if len(ia) >= max(1, min_num_matches):
                 out[(a, b)] = np.stack([ia, ib], axis=1).astype(np.uint32)
     return out
+
+
+def thinnest_spread_px(xy: np.ndarray) -> float:
+    """Standard deviation of points [N x 2] across their thinnest direction: 0 when they all lie on
+    one point or one line, where no two-view geometry is defined (the mapper can then run forever)."""
+    xy = np.asarray(xy, float).reshape(-1, 2)
+    if len(xy) < 3:
+        return 0.0
+    return float(np.sqrt(max(np.linalg.eigvalsh(np.cov(xy.T))[0], 0.0)))

@@ -189,6 +189,20 @@ def write_database(path: str | Path, cameras: dict[str, Camera], obs: Observatio
                    matches: dict[tuple[str, str], np.ndarray],
                    geometries: dict[tuple[str, str], PairGeometry],
                    scene_rows: SceneRows | None = None) -> dict[str, int]:
+    """``_write_database``, with SQLite's failures (a full disk, no permission), which pycolmap
+    raises as RuntimeError, as an OSError naming the database."""
+    import errno
+
+    try:
+        return _write_database(path, cameras, obs, matches, geometries, scene_rows)
+    except RuntimeError as e:
+        raise OSError(errno.EIO, f"the COLMAP database could not be written ({e})", str(path)) from None
+
+
+def _write_database(path: str | Path, cameras: dict[str, Camera], obs: Observations,
+                    matches: dict[tuple[str, str], np.ndarray],
+                    geometries: dict[tuple[str, str], PairGeometry],
+                    scene_rows: SceneRows | None = None) -> dict[str, int]:
     """Write cameras, images, keypoints, raw matches and verified two-view geometries.
 
     Returns {camera name: image id}. Keypoints are shifted to COLMAP's pixel convention.

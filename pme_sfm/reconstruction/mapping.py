@@ -10,6 +10,7 @@ from pathlib import Path
 
 import numpy as np
 
+from pme_sfm.atomic import write_colmap_model
 from pme_sfm.metrics import rotation_error_deg
 from pme_sfm.reconstruction.correspondences import Observations, pack_keys
 from pme_sfm.scene import Camera, opencv_to_colmap_px
@@ -89,6 +90,22 @@ def run_mapper(database_path: Path, work_dir: Path, mapper: str, options) -> lis
     recs = list(models.values())
     recs.sort(key=lambda r: (r.num_reg_images(), r.num_points3D()), reverse=True)
     return recs
+
+
+def map_to_disk(database_path: Path, work_dir: Path, mapper: str, joint_noise_px: float, min_num_inliers: int,
+                seed: int, overrides: dict | None, log_level: int) -> list[str]:
+    """One mapper run as ``run_mapper``, its models written to ``work_dir/models/<i>`` (largest
+    first); returns their folders. Made to run in a child process (``pme_sfm.child_process``)."""
+    import pycolmap
+
+    pycolmap.logging.minloglevel = log_level
+    make_options = incremental_options if mapper == "incremental" else global_options
+    options = make_options(joint_noise_px, min_num_inliers, seed, overrides)
+    pycolmap.set_random_seed(seed)
+    folders = []
+    for i, model in enumerate(run_mapper(database_path, work_dir, mapper, options)):
+        folders.append(str(write_colmap_model(model, Path(work_dir) / "models" / str(i))))
+    return folders
 
 
 # ----------------------------------------------------------------------------- model clean-up

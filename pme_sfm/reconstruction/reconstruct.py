@@ -33,12 +33,12 @@ import numpy as np
 
 from pme_sfm import skeleton
 from pme_sfm.alignment import camera_center
-from pme_sfm.atomic import staged_outputs, write_json
+from pme_sfm.atomic import disk_full_hint, staged_outputs, write_colmap_model, write_json
 from pme_sfm.errors import InputError, StageError
 from pme_sfm.options import is_number, merge_options
 from pme_sfm.reconstruction import database, export, mapping, scale, smoothing
 from pme_sfm.reconstruction.correspondences import (Observations, all_matches, build_observations,
-                                                    min_score_per_joint)
+                                                    min_score_per_joint, thinnest_spread_px)
 from pme_sfm.reconstruction.database import estimate_pair_geometry, write_database
 from pme_sfm.scene import Scene, check_identities, load_scene, read_identities, write_skeletons
 
@@ -90,6 +90,7 @@ default_conf = {
     "max_two_view_disagreement_deg": 30.0,  # a model agrees with the two-view geometries when its relative
                                       # rotations are this close to theirs (median over pairs; right models
                                       # 3-8 deg on the scenes here, depth-reversed ones about 95)
+    "mapper_timeout_s": 3600.0,       # one mapper run is stopped after this long (None = no limit)
     "text": False,                    # also write the model as COLMAP text
     "fps": None,                      # frame rate of the TRC files; None = the videos' rate, else 30
     "incremental_options": {},        # overrides for pycolmap.IncrementalPipelineOptions (nested dict)
@@ -275,15 +276,24 @@ def interpolate_gaps(skeletons: dict[int, dict[int, np.ndarray]], max_gap_frames
 
 
 def _map(db_path: Path, work_dir: Path, conf: dict, noise: float, seed: int) -> list:
-    """One mapper run with ``seed``; its models, largest first."""
+    """One mapper run with ``seed``; its models, largest first. The mapper runs in a child process
+    that Ctrl-C and ``mapper_timeout_s`` end (COLMAP's C++ loop does not return to Python)."""
     import pycolmap
 
-    if conf["mapper"] == "incremental":
-        options = mapping.incremental_options(noise, conf["min_num_inliers"], seed, conf["incremental_options"])
-    else:
-        options = mapping.global_options(noise, conf["min_num_inliers"], seed, conf["global_options"])
-    pycolmap.set_random_seed(seed)
-    return mapping.run_mapper(db_path, work_dir, conf["mapper"], options)
+    from pme_sfm import child_process
+
+    overrides = conf["incremental_options"] if conf["mapper"] == "incremental" else conf["global_options"]
+    args = (db_path, work_dir, conf["mapper"], noise, conf["min_num_inliers"], seed, overrides,
+            int(pycolmap.logging.minloglevel))
+    try:
+        folders = child_process.call(mapping.map_to_disk, args, timeout_s=conf["mapper_timeout_s"],
+                                     what=f"COLMAP's {conf['mapper']} mapper (seed {seed})")
+    except child_process.ChildTimeout as e:
+        raise ReconstructionError(f"{e}; raise mapper_timeout_s, or check the joints for degenerate input "
+                                  "(e.g. every joint at one pixel)") from None
+    except StageError as e:
+        raise StageError(f"{e}{disk_full_hint(work_dir.parent)}") from None
+    return [pycolmap.Reconstruction(folder) for folder in folders]
 
 
 def _model_size(model, image_ids: dict[str, int], geometries: dict, max_disagreement_deg: float) -> dict:
@@ -338,8 +348,12 @@ def run_reconstruction(scene: Scene, identities: dict[tuple[str, int], np.ndarra
     matches = {p: m for p, m in raw_counts.items() if len(m) >= conf["min_num_matches"]}
     lap("correspondences_s")
 
-    geometries = {}
+    geometries, degenerate = {}, {}
     for (a, b), m in matches.items():
+        spread = min(thinnest_spread_px(obs.xy[a][m[:, 0]]), thinnest_spread_px(obs.xy[b][m[:, 1]]))
+        if spread < noise:
+            degenerate[f"{a}-{b}"] = round(spread, 3)
+            continue
         geo = estimate_pair_geometry(scene.cameras[a], scene.cameras[b], obs.xy[a][m[:, 0]], obs.xy[b][m[:, 1]],
                                      max_error_px=conf["two_view_max_error"] * noise,
                                      confidence=conf["two_view_confidence"], seed=conf["seed"])
@@ -348,6 +362,13 @@ def run_reconstruction(scene: Scene, identities: dict[tuple[str, int], np.ndarra
         if geo is not None and n_in >= conf["min_num_inliers"]:
             geometries[(a, b)] = geo
     lap("two_view_geometry_s")
+    if degenerate:
+        logger.warning("camera pairs whose matched joints lie on one point or line (spread in px below "
+                       "joint_noise_px %g), not used: %s", noise, degenerate)
+        if not geometries:
+            raise ReconstructionError(f"degenerate input: in every camera pair the matched joints lie on one "
+                                      f"point or one line (thinnest spread in px: {degenerate}); check the "
+                                      f"pose files in {scene.root / 'poses'}")
     diag = _camera_diagnostics(obs, matches, geometries, conf)
 
     db_path = work_dir / "database.db"
@@ -521,13 +542,9 @@ def trc_settings(scene: Scene, fps: float | None, world_frame: str) -> dict:
 def write_outputs(res: Reconstruction, cameras, out: Path, text: bool = False) -> None:
     """Every output file of the stage into ``out`` (a temporary folder)."""
     tic = time.perf_counter()
-    sparse = out / "sparse" / "0"
-    sparse.mkdir(parents=True)
-    res.model.write_binary(str(sparse))
+    write_colmap_model(res.model, out / "sparse" / "0")
     if text:
-        text_dir = out / "sparse" / "0_text"
-        text_dir.mkdir(parents=True)
-        res.model.write_text(str(text_dir))
+        write_colmap_model(res.model, out / "sparse" / "0_text", text=True)
     export.write_keypoints_index(out / "keypoints_index.npz", database.index_keys(res.observations.keys,
                                                                                    res.scene_rows))
     write_skeletons(out / "skeletons.jsonl", res.skeletons)
