@@ -16,7 +16,7 @@ import numpy as np
 
 from pme_sfm.atomic import atomic_dir
 from pme_sfm.errors import InputError
-from pme_sfm.options import is_number, merge_options, parse_key_values
+from pme_sfm.options import BOOL, OBJECT, TEXT, Kind, ListOf, Number, merge_options, parse_key_values
 from pme_sfm.scene import PoseFrame, read_cameras, write_pose_frames
 
 logger = logging.getLogger(__name__)
@@ -43,17 +43,28 @@ default_conf = {
 }
 
 
-def _merge_conf(config: dict | None) -> dict:
-    conf = merge_options(config, default_conf, "detect")
-    for key in ("every", "workers"):
-        if not isinstance(conf[key], int) or conf[key] < 1:
-            raise InputError(f"detect: {key} must be a positive integer, got {conf[key]!r}")
-    if conf["max_frames"] is not None and (not isinstance(conf["max_frames"], int) or conf["max_frames"] < 1):
-        raise InputError(f"detect: max_frames must be a positive integer or None, got {conf['max_frames']!r}")
-    frac = conf["pose_nms_frac"]
-    if frac is not None and not (is_number(frac) and 0 < frac < 1):
-        raise InputError(f"detect: pose_nms_frac must be a number in (0, 1) or None, got {frac!r}")
-    return conf
+option_constraints = {
+    "models_dir": (TEXT, Kind(Path), None),
+    "detector": TEXT,
+    "detector_conf": OBJECT,
+    "pose": TEXT,
+    "pose_conf": OBJECT,
+    "reid": (TEXT, None),
+    "reid_conf": OBJECT,
+    "every": Number(1, 10**6, integer=True),
+    "max_frames": (Number(1, 10**9, integer=True), None),
+    "max_people": Number(1, 1000, integer=True),
+    "pose_nms_frac": (Number(0, 1, low_open=True, high_open=True), None),
+    "cameras": (ListOf(TEXT, min_length=1), None),
+    "workers": Number(1, 256, integer=True),
+    "threads": Number(0, 1024, integer=True),
+    "overwrite": BOOL,
+    "progress": BOOL,
+}
+
+
+def merge_conf(config: dict | None) -> dict:
+    return merge_options(config, default_conf, "detect", option_constraints)
 
 
 def choose_reid(conf: dict) -> str:
@@ -161,7 +172,7 @@ def main(scene_dir: str | Path, config: dict | None = None) -> Path:
     """Detect people in every camera of ``scene_dir`` -> the written ``scene_dir/poses`` folder."""
     from pme_sfm.media import check_alignment, open_media, scene_media
 
-    conf = _merge_conf(config)
+    conf = merge_conf(config)
     root = Path(scene_dir)
     if not root.is_dir():
         raise InputError(f"{root}: scene folder not found")

@@ -29,7 +29,7 @@ import numpy as np
 
 from pme_sfm.alignment import Similarity, line_spread
 from pme_sfm.errors import InputError
-from pme_sfm.options import merge_options
+from pme_sfm.options import BOOL, POSITIVE, Number, merge_options
 from pme_sfm.scene import IMAGE_EXTENSIONS
 
 logger = logging.getLogger(__name__)
@@ -40,6 +40,13 @@ default_conf = {
     "ply_voxel_size": None,        # voxel down-sampling of OUT/points.ply (model units); None = off
     "ply_outlier_std": 2.0,        # statistical outlier removal of OUT/points.ply; None = off
     "overwrite": False,            # replace an existing OUT (only one that pme_sfm wrote)
+}
+option_constraints = {
+    "max_center_error_rel": Number(0, 10, low_open=True),
+    "min_shared_images": Number(2, 10**6, integer=True),
+    "ply_voxel_size": (POSITIVE, None),
+    "ply_outlier_std": (POSITIVE, None),
+    "overwrite": BOOL,
 }
 
 
@@ -214,7 +221,7 @@ def main(human_model: str | Path, scene_model: str | Path, out_dir: str | Path,
     from pme_sfm.atomic import atomic_dir, write_colmap_model, write_json
     from pme_sfm.pointcloud import write_point_cloud
 
-    conf = merge_options(config, default_conf, "merge")
+    conf = merge_options(config, default_conf, "merge", option_constraints)
     human_model, scene_model, out_dir = Path(human_model), Path(scene_model), Path(out_dir)
     human, scene = read_model(human_model), read_model(scene_model)
     shared = shared_images(human, scene)

@@ -175,10 +175,11 @@ def draw_overlays(scene_dir: str | Path, identities: dict[tuple[str, int], np.nd
 def main(scene_dir, identities_path, out_dir, config: dict | None = None) -> Path:
     """Draw ``out_dir`` (one image per view and all_views.jpg) from a scene and its
     identities.jsonl (None: everyone grey). config: frame, background. Returns ``out_dir``."""
-    from pme_sfm.options import merge_options
+    from pme_sfm.options import BOOL, Number, OneOf, merge_options
     from pme_sfm.scene import check_identities, read_identities
 
-    conf = merge_options(config, default_conf, "overlays")
+    conf = merge_options(config, default_conf, "overlays", {
+        "frame": (Number(0, 10**9, integer=True), None), "background": OneOf(BACKGROUNDS), "overwrite": BOOL})
     identities = None
     if identities_path is not None:
         identities = read_identities(identities_path)

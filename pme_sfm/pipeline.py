@@ -13,7 +13,7 @@ import time
 from pathlib import Path
 
 from pme_sfm.errors import InputError
-from pme_sfm.options import merge_options
+from pme_sfm.options import BOOL, OBJECT, merge_options
 
 logger = logging.getLogger(__name__)
 
@@ -37,27 +37,32 @@ def _needs_detection(scene_dir: Path) -> bool:
     return True
 
 
+option_constraints = {"overwrite": BOOL, "detect": OBJECT, "match": OBJECT, "reconstruct": OBJECT, "overlays": BOOL}
+
+
 def main(scene_dir: str | Path, out_dir: str | Path, config: dict | None = None) -> Path:
     """Run every applicable stage on ``scene_dir``; outputs go to ``out_dir``. Returns ``out_dir``."""
-    conf = merge_options(config, default_conf, "run")
+    conf = merge_options(config, default_conf, "run", option_constraints)
     scene_dir, out_dir = Path(scene_dir), Path(out_dir)
     if not (scene_dir / "cameras.json").is_file():
         raise InputError(f"{scene_dir / 'cameras.json'}: missing; a scene needs cameras.json")
     overwrite = conf["overwrite"]
     timings = {}
+    from pme_sfm import detect_people
+    from pme_sfm.atomic import check_output_dir
+    from pme_sfm.matching import match_people
     from pme_sfm.reconstruction import reconstruct
 
-    # The last stage's options are checked before the long ones run.
+    # Every stage's options and the output folder are checked before the long stages run.
+    detect_people.merge_conf(conf["detect"])
+    match_people.merge_conf({**conf["match"], "overwrite": True})
     reconstruct.merge_conf({**conf["reconstruct"], "overwrite": True})
+    check_output_dir(out_dir, [scene_dir], replace=False)
 
     if _needs_detection(scene_dir):
-        from pme_sfm import detect_people
-
         t0 = time.perf_counter()
         detect_people.main(scene_dir, conf["detect"])
         timings["detect_s"] = time.perf_counter() - t0
-
-    from pme_sfm.matching import match_people
 
     identities = out_dir / "identities.jsonl"
     if overwrite or not identities.is_file():

@@ -37,7 +37,7 @@ from pathlib import Path
 import numpy as np
 
 from pme_sfm.errors import InputError
-from pme_sfm.options import merge_options
+from pme_sfm.options import BOOL, FRACTION, POSITIVE, Number, OneOf, merge_options
 from pme_sfm.scene import (IMAGE_EXTENSIONS, Camera, PoseFrame, find_media, frame_index_from_name,
                            opencv_to_colmap_px)
 
@@ -96,8 +96,28 @@ class SceneFeatures:
         return np.hstack([opencv_to_colmap_px(self.keypoints), self.shapes]).astype(np.float32)
 
 
-def _conf(config: dict | None) -> dict:
-    return merge_options(config, default_conf, "scene features")
+option_constraints = {
+    "frames": (OneOf(("median",)), Number(0, 10**9, integer=True)),
+    "num_frames": Number(1, 1000, integer=True),
+    "max_image_size": Number(64, 65536, integer=True),
+    "max_num_features": Number(1, 10**6, integer=True),
+    "peak_threshold": (POSITIVE, None),
+    "mask_people": BOOL,
+    "mask_margin_px": Number(0, 10**4),
+    "mask_margin_rel": Number(0, 10),
+    "mask_min_coverage": FRACTION,
+    "min_joint_score": FRACTION,
+    "max_ratio": Number(0, 1, low_open=True),
+    "cross_check": BOOL,
+    "verify": BOOL,
+    "max_error_px": Number(0, 1000, low_open=True),
+    "min_num_matches": Number(1, 10**6, integer=True),
+    "seed": Number(0, 2**31 - 1, integer=True),
+}
+
+
+def merge_conf(config: dict | None) -> dict:
+    return merge_options(config, default_conf, "scene features", option_constraints)
 
 
 # ----------------------------------------------------------------------------- media
@@ -251,7 +271,7 @@ def extract_sift(image: np.ndarray, mask: np.ndarray | None = None, config: dict
     import cv2
     import pycolmap
 
-    conf = _conf(config)
+    conf = merge_conf(config)
     image = np.asarray(image)
     if image.dtype != np.uint8 or image.ndim not in (2, 3):
         raise ValueError(f"{image.shape=}, {image.dtype=} but expected a uint8 [H x W (x 3)] image.")
@@ -332,7 +352,7 @@ def match_features(features: dict[str, SceneFeatures], cameras: dict[str, Camera
     Pairs are ordered as ``features`` lists the cameras. With ``cameras`` and ``verify`` the
     matches are the inliers of an essential-matrix RANSAC; pairs below ``min_num_matches`` are dropped.
     """
-    conf = _conf(config)
+    conf = merge_conf(config)
     names = list(features)
     out: dict[tuple[str, str], np.ndarray] = {}
     for i, a in enumerate(names):
@@ -356,7 +376,7 @@ def match_features(features: dict[str, SceneFeatures], cameras: dict[str, Camera
 def scene_background_images(scene_dir: str | Path, cameras: dict[str, Camera],
                             config: dict | None = None) -> tuple[dict[str, np.ndarray], dict[str, list[int]]]:
     """One background image per camera that has media -> ({camera: BGR image}, {camera: frames used})."""
-    conf = _conf(config)
+    conf = merge_conf(config)
     scene_dir = Path(scene_dir)
     images, used = {}, {}
     for name, cam in cameras.items():
@@ -389,7 +409,7 @@ def extract_scene_features(scene_dir: str | Path, config: dict | None = None
 
     import pycolmap
 
-    conf = _conf(config)
+    conf = merge_conf(config)
     scene = load_scene(scene_dir, require_poses=False)
     images, used = scene_background_images(scene.root, scene.cameras, conf)
     if not images:
@@ -528,7 +548,7 @@ def sift_only_reconstruction(scene_dir: str | Path, out_dir: str | Path, config:
 
     config = dict(config or {})
     mapper_overrides = config.pop("mapper", {}) or {}
-    conf = _conf(config)
+    conf = merge_conf(config)
     scene_dir, out_dir = Path(scene_dir), Path(out_dir)
     cameras = read_cameras(scene_dir / "cameras.json")
     features, matches, images = extract_scene_features(scene_dir, conf)

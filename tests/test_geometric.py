@@ -171,7 +171,7 @@ def test_group_frame_source_constraint_and_cycle_consistency():
 
 def test_unknown_option_raises(scene):
     cameras, poses, _, _ = scene
-    with pytest.raises(ValueError, match="unknown geometric matching option"):
+    with pytest.raises(ValueError, match="geometric matching: unknown option"):
         match_by_geometry(cameras, poses, config={"match_threshold": 3})
     assert "match_threshold_px" in default_conf
     with pytest.raises(ValueError, match="no intrinsics"):

@@ -33,6 +33,7 @@ from scipy.optimize import linear_sum_assignment
 
 from pme_sfm import skeleton
 from pme_sfm.matching.tracking import Track, track_camera
+from pme_sfm.options import BOOL, COUNT, FRACTION, OBJECT, Number, merge_options
 from pme_sfm.scene import Camera, PoseFrame
 
 logger = logging.getLogger(__name__)
@@ -96,13 +97,37 @@ class GeometricMatching:
     info: dict = field(default_factory=dict)
 
 
+_PX = Number(0, 10**4, low_open=True)
+option_constraints = {
+    "min_joint_score": FRACTION,
+    "use_face_joints": BOOL,
+    "ransac_threshold_px": _PX,
+    "ransac_iterations": Number(1, 10**5, integer=True),
+    "agree_threshold_px": _PX,
+    "agree_min_fraction": FRACTION,
+    "min_common_frames": Number(2, 10**6, integer=True),
+    "max_hypotheses": Number(1, 10**4, integer=True),
+    "max_pair_hypotheses": Number(0, 1000, integer=True),
+    "max_fit_points": Number(8, 10**6, integer=True),
+    "min_agreeing_pairs": Number(1, 1000, integer=True),
+    "refine_iterations": Number(0, 100, integer=True),
+    "min_common_joints": Number(1, 17, integer=True),
+    "match_threshold_px": _PX,
+    "link_threshold_px": _PX,
+    "temporal_window": Number(0, 1000, integer=True),
+    "min_link_votes": Number(1, 10**6, integer=True),
+    "tracking": OBJECT,
+}
+tracking_constraints = {"max_length": (COUNT, None), "max_gap_frames": Number(0, 1000, integer=True)}
+
+
 def _config(config: dict | None) -> dict:
-    conf = {**default_conf, "tracking": dict(default_conf["tracking"])}
-    for key, value in (config or {}).items():
-        if key not in default_conf:
-            raise ValueError(f"unknown geometric matching option {key!r}; known: {sorted(default_conf)}")
-        conf[key] = {**conf["tracking"], **value} if key == "tracking" else value
-    return conf
+    """``default_conf`` updated by ``config`` (``tracking`` merged key by key), checked against
+    ``option_constraints``; InputError otherwise."""
+    config = dict(config or {})
+    tracking = merge_options(config.pop("tracking", None), default_conf["tracking"], "geometric matching tracking",
+                             tracking_constraints)
+    return {**merge_options(config, default_conf, "geometric matching", option_constraints), "tracking": tracking}
 
 
 def _check_poses(cameras: dict[str, Camera], poses: dict) -> dict:

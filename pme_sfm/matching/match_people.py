@@ -29,8 +29,9 @@ import numpy as np
 
 from pme_sfm.atomic import staged_outputs, write_json
 from pme_sfm.errors import InputError
-from pme_sfm.options import merge_options
-from pme_sfm.scene import Scene, load_scene, write_identities
+from pme_sfm.matching.track_features import TRACK_FEATURE_METHODS
+from pme_sfm.options import BOOL, FRACTION, OBJECT, POSITIVE, Number, OneOf, merge_options
+from pme_sfm.scene import PoseFrame, Scene, load_scene, write_identities
 
 logger = logging.getLogger(__name__)
 
@@ -52,7 +53,31 @@ default_conf = {
     "min_confident_joints": 5,   # a detection needs this many joints scoring >= min_joint_score to
     "min_joint_score": 0.3,      #   be matched; fragments and ghosts stay unmatched (-1)
     "min_identity_frames": 3,    # ids seen in fewer frames (a chance cluster) become -1
+    "max_people_per_view": 50,   # per camera and frame at most this many detections (most confident
+                                 # joints) are matched, the others stay -1 with a warning: bounds
+                                 # the per-frame cost (clustering is cubic in the detections)
+    "geometric": {},             # options of pme_sfm.matching.geometric (its default_conf keys)
     "overwrite": False,          # replace existing outputs
+}
+option_constraints = {
+    "num_people": (Number(1, 1000, integer=True), None),
+    "num_people_quantile": Number(0, 1, low_open=True),
+    "track_feature": OneOf(tuple(TRACK_FEATURE_METHODS)),
+    "track_length": Number(1, 10**4, integer=True),
+    "cues": OneOf(CUES),
+    "geometry_iterations": Number(0, 100, integer=True),
+    "epipolar_scale_frac": Number(0, 1, low_open=True),
+    "epipolar_max_cost": POSITIVE,
+    "geometry_weight": Number(0, 100),
+    "n_init": Number(1, 1000, integer=True),
+    "random_state": Number(0, 2**31 - 1, integer=True),
+    "link_min_votes": Number(1, 10**6, integer=True),
+    "min_confident_joints": Number(0, 17, integer=True),
+    "min_joint_score": FRACTION,
+    "min_identity_frames": Number(0, 10**6, integer=True),
+    "max_people_per_view": Number(1, 1000, integer=True),
+    "geometric": OBJECT,
+    "overwrite": BOOL,
 }
 
 
@@ -267,30 +292,68 @@ def _partition(labels: np.ndarray) -> tuple:
 
 # ----------------------------------------------------------------------------- stage
 
-def _check_conf(config: dict | None) -> dict:
-    conf = merge_options(config, default_conf, "match")
-    from pme_sfm.matching.track_features import TRACK_FEATURE_METHODS
+def merge_conf(config: dict | None) -> dict:
+    from pme_sfm.matching import geometric
 
-    if conf["track_feature"] not in TRACK_FEATURE_METHODS:
-        raise InputError(f"track_feature={conf['track_feature']!r} but expected one of "
-                         f"{TRACK_FEATURE_METHODS}")
-    if int(conf["track_length"]) < 1:
-        raise InputError(f"track_length={conf['track_length']} but expected >= 1")
-    if conf["num_people"] is not None and int(conf["num_people"]) < 1:
-        raise InputError(f"num_people={conf['num_people']} but expected >= 1")
-    if not 0 < float(conf["num_people_quantile"]) <= 1:
-        raise InputError(f"num_people_quantile={conf['num_people_quantile']} but expected (0, 1]")
+    conf = merge_options(config, default_conf, "match", option_constraints)
+    geometric._config(conf["geometric"])  # its options checked now, not after the appearance rounds
     return conf
 
 
 def match_scene(scene: Scene, conf: dict, progress: bool = True) -> tuple[dict, dict]:
-    """Match the people of a loaded scene. Returns ({(camera, frame): ids [P]}, report)."""
+    """Match the people of a loaded scene. Returns ({(camera, frame): ids [P]}, report).
+
+    Views with more than ``max_people_per_view`` detections are matched on their most confident
+    ones; the others stay -1 (a warning says how many)."""
+    t_start = time.perf_counter()
+    capped, kept = cap_people_per_view(scene, int(conf["max_people_per_view"]), float(conf["min_joint_score"]))
+    ids, report = _match_scene(capped, conf, progress)
+    if kept:
+        dropped = sum(len(scene.poses[c][f]) - len(k) for (c, f), k in kept.items())
+        logger.warning("%d view(s) hold more than %d detections; %d of their least confident ones stay "
+                       "unmatched (max_people_per_view)", len(kept), conf["max_people_per_view"], dropped)
+        for (cam, f), keep in kept.items():
+            full = np.full(len(scene.poses[cam][f]), -1, dtype=int)
+            full[keep] = ids[(cam, f)]
+            ids[(cam, f)] = full
+        report["people_per_view_capped"] = {"views": len(kept), "detections_left_unmatched": int(dropped)}
+    all_ids = np.concatenate([v for v in ids.values()]) if ids else np.zeros(0, int)
+    report["timing"]["total_s"] = time.perf_counter() - t_start
+    report["counts"] = {"frames": len(scene.frames), "cameras": len(scene.cameras),
+                        "detections": int(len(all_ids)), "matched": int((all_ids >= 0).sum()),
+                        "unmatched": int((all_ids < 0).sum()),
+                        "identities": int(len(np.unique(all_ids[all_ids >= 0])))}
+    return ids, report
+
+
+def cap_people_per_view(scene: Scene, limit: int, min_joint_score: float
+                        ) -> tuple[Scene, dict[tuple[str, int], np.ndarray]]:
+    """The scene with at most ``limit`` detections per camera and frame (those with the most joints
+    scoring >= ``min_joint_score``, then the highest total score), and for each capped view the
+    indices of the kept entries in file order. The scene itself is returned when nothing is capped."""
+    kept: dict[tuple[str, int], np.ndarray] = {}
+    poses = {}
+    for cam, frames in scene.poses.items():
+        poses[cam] = dict(frames)
+        for f, pf in frames.items():
+            if len(pf) <= limit:
+                continue
+            scores = pf.keypoints[..., 2]
+            order = np.lexsort((-scores.sum(1), -(scores >= min_joint_score).sum(1)))
+            keep = np.sort(order[:limit])
+            kept[(cam, f)] = keep
+            poses[cam][f] = PoseFrame(pf.keypoints[keep], None if pf.features is None else pf.features[keep])
+    if not kept:
+        return scene, {}
+    return Scene(root=scene.root, cameras=scene.cameras, poses=poses), kept
+
+
+def _match_scene(scene: Scene, conf: dict, progress: bool = True) -> tuple[dict, dict]:
     from tqdm import tqdm
 
     from pme_sfm.matching.identities import link_identities
     from pme_sfm.matching.track_features import detection_track_features
 
-    t_start = time.perf_counter()
     geometric = _geometric_module()
     cues = resolve_cues(conf["cues"], scene.has_features, geometric is not None)
     report: dict = {"cues": cues}
@@ -321,7 +384,7 @@ def match_scene(scene: Scene, conf: dict, progress: bool = True) -> tuple[dict, 
     if "appearance" not in cues:
         t0 = time.perf_counter()
         # The geometric matcher makes its own long tracklets (its tracking options).
-        result = geometric.match_by_geometry(scene.cameras, scene.poses)
+        result = geometric.match_by_geometry(scene.cameras, scene.poses, config=conf["geometric"])
         ids = {key: np.asarray(v, dtype=int) for key, v in result.ids.items()}
         report["num_pair_geometries"] = len(result.geometries)
         report["geometry_info"] = result.info
@@ -349,8 +412,8 @@ def match_scene(scene: Scene, conf: dict, progress: bool = True) -> tuple[dict, 
             t0 = time.perf_counter()
             rounds = 0
             for rounds in range(1, int(conf["geometry_iterations"]) + 1):
-                geometries = geometric.estimate_pair_geometries(scene.cameras, scene.poses,
-                                                                link_tracks, labels=ids)
+                geometries = geometric.estimate_pair_geometries(scene.cameras, scene.poses, link_tracks,
+                                                                config=conf["geometric"], labels=ids)
                 changed = 0
                 new_labels = {}
                 for s in tqdm(samples, desc=f"re-matching with geometry ({rounds})", unit="frame",
@@ -377,13 +440,7 @@ def match_scene(scene: Scene, conf: dict, progress: bool = True) -> tuple[dict, 
     for cam, frames in scene.poses.items():
         for f, pf in frames.items():
             ids.setdefault((cam, f), np.full(len(pf), -1, dtype=int))
-    all_ids = np.concatenate([v for v in ids.values()]) if ids else np.zeros(0, int)
-    timing["total_s"] = time.perf_counter() - t_start
     report["timing"] = timing
-    report["counts"] = {"frames": len(scene.frames), "cameras": len(scene.cameras),
-                        "detections": int(len(all_ids)), "matched": int((all_ids >= 0).sum()),
-                        "unmatched": int((all_ids < 0).sum()),
-                        "identities": int(len(np.unique(all_ids[all_ids >= 0])))}
     return ids, report
 
 
@@ -413,7 +470,7 @@ def _to_ids(samples: list[FrameSamples], gids: dict[int, np.ndarray], scene: Sce
 
 def main(scene_dir: str | Path, out_dir: str | Path, config: dict | None = None) -> Path:
     """Match the people of SCENE; writes OUT/identities.jsonl and OUT/matching.json."""
-    conf = _check_conf(config)
+    conf = merge_conf(config)
     out_dir = Path(out_dir)
     out = out_dir / "identities.jsonl"
     scene = load_scene(scene_dir)

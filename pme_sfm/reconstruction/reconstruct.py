@@ -35,7 +35,8 @@ from pme_sfm import skeleton
 from pme_sfm.alignment import camera_center
 from pme_sfm.atomic import disk_full_hint, staged_outputs, write_colmap_model, write_json
 from pme_sfm.errors import InputError, StageError
-from pme_sfm.options import is_number, merge_options
+from pme_sfm.options import (BOOL, FRACTION, OBJECT, POSITIVE, TEXT, Items, ListOf, Number, OneOf,
+                             merge_options)
 from pme_sfm.reconstruction import database, export, mapping, scale, smoothing
 from pme_sfm.reconstruction.correspondences import (Observations, all_matches, build_observations,
                                                     min_score_per_joint, thinnest_spread_px)
@@ -101,6 +102,48 @@ default_conf = {
 }
 
 
+_PX = Number(0, 1000, low_open=True)  # a pixel threshold (x joint_noise_px)
+option_constraints = {
+    "joints": ListOf(Number(0, skeleton.NUM_JOINTS - 1, integer=True), min_length=1,
+                     max_length=skeleton.NUM_JOINTS),
+    "min_score": (FRACTION, ListOf(FRACTION, length=skeleton.NUM_JOINTS)),
+    "joint_noise_px": Number(0, 100, low_open=True),
+    "two_view_max_error": _PX,
+    "two_view_confidence": Number(0, 1, low_open=True, high_open=True),
+    "min_num_matches": (OneOf(("auto",)), Number(5, 10**9, integer=True)),
+    "min_num_inliers": (OneOf(("auto",)), Number(5, 10**9, integer=True)),
+    "mapper": OneOf(("incremental", "global")),
+    "max_reproj_error": _PX,
+    "min_track_length": Number(2, 1000, integer=True),
+    "triangulation_max_error": _PX,
+    "min_tri_angle_deg": Number(0, 90),
+    "skeleton_min_score": FRACTION,
+    "max_gap_frames": Number(0, 10**6, integer=True),
+    "bone_outlier_rel": Number(0, 10),
+    "median_filter_frames": Number(0, 1000, integer=True),
+    "skeleton_source": OneOf(("model", "dlt")),
+    "fix_left_right": BOOL,
+    "stature_m": Number(0.3, 3.0),
+    "lower_leg_m": (Number(0.05, 1.5), None),
+    "camera_distance": (Items((TEXT, TEXT, Number(0, 10**6, low_open=True))), None),
+    "world_frame": OneOf(("camera", "floor")),
+    "origin_camera": (TEXT, None),
+    "ankle_height_m": Number(0, 0.5),
+    "fixed_cam_from_world": (OBJECT, None),
+    "seed": Number(0, 2**31 - 1, integer=True),
+    "mapper_restarts": Number(1, 100, integer=True),
+    "max_two_view_disagreement_deg": Number(0, 180, low_open=True),
+    "mapper_timeout_s": (POSITIVE, None),
+    "text": BOOL,
+    "fps": (Number(0, 10**4, low_open=True), None),
+    "incremental_options": OBJECT,
+    "global_options": OBJECT,
+    "overwrite": BOOL,
+    "scene_features": (BOOL, OneOf(("auto",))),
+    "scene_feature_options": OBJECT,
+}
+
+
 class ReconstructionError(StageError):
     """No camera pair could be reconstructed; the message says which cameras failed and why."""
 
@@ -119,28 +162,19 @@ class Reconstruction:
 
 
 def merge_conf(config: dict | None) -> dict:
-    conf = merge_options(config, default_conf, "reconstruct")
-    if conf["mapper"] not in ("incremental", "global"):
-        raise InputError(f"reconstruct: mapper must be 'incremental' or 'global', got {conf['mapper']!r}")
-    if conf["skeleton_source"] not in ("model", "dlt"):
-        raise InputError(f"reconstruct: skeleton_source must be 'model' or 'dlt', got {conf['skeleton_source']!r}")
-    if conf["world_frame"] not in ("camera", "floor"):
-        raise InputError(f"reconstruct: world_frame must be 'camera' or 'floor', got {conf['world_frame']!r}")
-    if conf["scene_features"] not in (True, False, "auto"):
-        raise InputError(f"reconstruct: scene_features must be true, false or 'auto', got {conf['scene_features']!r}")
-    if not conf["joint_noise_px"] > 0:
-        raise InputError(f"reconstruct: joint_noise_px must be > 0, got {conf['joint_noise_px']}")
-    limit = conf["max_two_view_disagreement_deg"]
-    if not (is_number(limit) and 0 < limit <= 180):
-        raise InputError("reconstruct: max_two_view_disagreement_deg must be in (0, 180], got "
-                         f"{conf['max_two_view_disagreement_deg']!r}")
-    fps = conf["fps"]
-    if fps is not None and not (is_number(fps) and fps > 0):
-        raise InputError(f"reconstruct: fps must be a number > 0 (or None), got {conf['fps']!r}")
-    try:
-        np.broadcast_to(np.asarray(conf["min_score"], float), (skeleton.NUM_JOINTS,))
-    except ValueError:
-        raise InputError(f"reconstruct: min_score must be a number or {skeleton.NUM_JOINTS} numbers") from None
+    """``default_conf`` updated by ``config``, every value checked against ``option_constraints``
+    and the pycolmap overrides against pycolmap's own options (InputError before any work)."""
+    conf = merge_options(config, default_conf, "reconstruct", option_constraints)
+    from pme_sfm import scene_features
+
+    scene_features.merge_conf(conf["scene_feature_options"])
+    for key in ("incremental_options", "global_options"):
+        if conf[key]:
+            make_options = mapping.incremental_options if key == "incremental_options" else mapping.global_options
+            try:
+                make_options(1.0, 30, 0, conf[key])
+            except (ValueError, TypeError, AttributeError, RuntimeError) as e:
+                raise InputError(f"reconstruct: {key} {conf[key]!r} are not pycolmap options ({e})") from None
     return conf
 
 
@@ -153,13 +187,8 @@ def pair_thresholds(conf: dict, raw_matches: dict) -> dict:
     counts = [len(m) for m in raw_matches.values() if len(m)]
     auto = int(np.clip(round(0.5 * np.median(counts)), 12, 30)) if counts else 30
     out = {}
-    for key in ("min_num_matches", "min_num_inliers"):
-        value = conf[key]
-        if value == "auto":
-            value = auto
-        elif not (isinstance(value, (int, float)) and value >= 5):
-            raise InputError(f"reconstruct: {key} must be 'auto' or a number >= 5, got {value!r}")
-        out[key] = int(value)
+    for key in ("min_num_matches", "min_num_inliers"):  # checked by option_constraints
+        out[key] = auto if conf[key] == "auto" else int(conf[key])
     return out
 
 
