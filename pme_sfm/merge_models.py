@@ -28,7 +28,7 @@ from pathlib import Path
 import numpy as np
 
 from pme_sfm.alignment import Similarity, line_spread
-from pme_sfm.errors import InputError
+from pme_sfm.errors import InputError, StageError
 from pme_sfm.options import BOOL, POSITIVE, Number, merge_options
 from pme_sfm.scene import IMAGE_EXTENSIONS
 
@@ -68,10 +68,37 @@ def read_model(path: str | Path):
         if sub.is_dir():
             return read_model(sub)
         raise InputError(f"{path}: not a COLMAP model folder (no cameras.bin/.txt, images, points3D)")
+    from pme_sfm import child_process
+
+    # A corrupt model can make pycolmap allocate without bound or loop for ever: it is read once
+    # in a child with a memory and time limit, and only a model that read there is read here.
     try:
-        return pycolmap.Reconstruction(str(path))
-    except Exception as e:  # a corrupt model raises a bare RuntimeError/ValueError from C++
-        raise InputError(f"{path}: cannot read the COLMAP model ({e})") from None
+        child_process.call(_probe_model, (str(path),), timeout_s=MODEL_READ_TIMEOUT_S,
+                           what=f"reading the COLMAP model {path}")
+    except StageError as e:
+        raise InputError(f"{path}: cannot read the COLMAP model ({str(e).split(' failed: ')[-1]})") from None
+    return pycolmap.Reconstruction(str(path))
+
+
+MODEL_READ_TIMEOUT_S = 300.0
+
+
+def _probe_model(path: str) -> int:
+    """Read the model at ``path`` under a memory limit (the process's size now + 2 GiB + 32 x the
+    files); returns its number of points. Runs in a child process."""
+    import resource
+
+    import pycolmap
+
+    files = sum(f.stat().st_size for f in Path(path).iterdir() if f.is_file())
+    with open("/proc/self/statm") as f:
+        vsize = int(f.read().split()[0]) * resource.getpagesize()
+    limit = vsize + 2 * 2**30 + 32 * files
+    resource.setrlimit(resource.RLIMIT_AS, (limit, limit))
+    try:
+        return pycolmap.Reconstruction(path).num_points3D()
+    except MemoryError:
+        raise ValueError("it would need more memory than its size allows: corrupt") from None
 
 
 def _pose(img) -> tuple[np.ndarray, np.ndarray]:

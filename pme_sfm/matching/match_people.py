@@ -56,6 +56,9 @@ default_conf = {
     "max_people_per_view": 50,   # per camera and frame at most this many detections (most confident
                                  # joints) are matched, the others stay -1 with a warning: bounds
                                  # the per-frame cost (clustering is cubic in the detections)
+    "min_pair_inlier_ratio": 0.5,  # a camera whose matched joints fit no other camera's essential matrix
+                                 # this well is left unmatched (it shares no one); see
+                                 # unmatch_unsupported_cameras
     "geometric": {},             # options of pme_sfm.matching.geometric (its default_conf keys)
     "overwrite": False,          # replace existing outputs
 }
@@ -76,6 +79,7 @@ option_constraints = {
     "min_joint_score": FRACTION,
     "min_identity_frames": Number(0, 10**6, integer=True),
     "max_people_per_view": Number(1, 1000, integer=True),
+    "min_pair_inlier_ratio": FRACTION,
     "geometric": OBJECT,
     "overwrite": BOOL,
 }
@@ -308,6 +312,12 @@ def match_scene(scene: Scene, conf: dict, progress: bool = True) -> tuple[dict, 
     t_start = time.perf_counter()
     capped, kept = cap_people_per_view(scene, int(conf["max_people_per_view"]), float(conf["min_joint_score"]))
     ids, report = _match_scene(capped, conf, progress)
+    report["pair_support"], unsupported = unmatch_unsupported_cameras(
+        capped, ids, float(conf["min_pair_inlier_ratio"]), float(conf["min_joint_score"]))
+    for cam, ratio in unsupported.items():
+        logger.warning("camera %s: its matches with the other cameras fit no two-view geometry (best inlier ratio "
+                       "%.2f < min_pair_inlier_ratio %g); it is left unmatched: does it see the same people?",
+                       cam, ratio, conf["min_pair_inlier_ratio"])
     if kept:
         dropped = sum(len(scene.poses[c][f]) - len(k) for (c, f), k in kept.items())
         logger.warning("%d view(s) hold more than %d detections; %d of their least confident ones stay "
@@ -324,6 +334,65 @@ def match_scene(scene: Scene, conf: dict, progress: bool = True) -> tuple[dict, 
                         "unmatched": int((all_ids < 0).sum()),
                         "identities": int(len(np.unique(all_ids[all_ids >= 0])))}
     return ids, report
+
+
+def pair_correspondences(scene: Scene, ids: dict[tuple[str, int], np.ndarray], cam_a: str, cam_b: str,
+                         min_score: float) -> tuple[np.ndarray, np.ndarray]:
+    """Joints [M x 2] of cam_a and cam_b that the same id holds in the same frame (both scoring
+    >= ``min_score``)."""
+    xy_a, xy_b = [], []
+    for f, pf_a in scene.poses.get(cam_a, {}).items():
+        pf_b = scene.poses.get(cam_b, {}).get(f)
+        ids_a, ids_b = ids.get((cam_a, f)), ids.get((cam_b, f))
+        if pf_b is None or ids_a is None or ids_b is None:
+            continue
+        for da, pid in enumerate(ids_a):
+            hits = np.flatnonzero(ids_b == pid) if pid >= 0 else ()
+            if len(hits) != 1:
+                continue
+            ka, kb = pf_a.keypoints[da], pf_b.keypoints[hits[0]]
+            ok = (ka[:, 2] >= min_score) & (kb[:, 2] >= min_score)
+            xy_a.append(ka[ok, :2])
+            xy_b.append(kb[ok, :2])
+    if not xy_a:
+        return np.zeros((0, 2)), np.zeros((0, 2))
+    return np.concatenate(xy_a), np.concatenate(xy_b)
+
+
+def unmatch_unsupported_cameras(scene: Scene, ids: dict[tuple[str, int], np.ndarray], min_inlier_ratio: float,
+                                min_score: float, max_points: int = 2000, noise_px: float = 3.0
+                                ) -> tuple[dict[str, float], dict[str, float]]:
+    """Leave unmatched (-1, in place) the cameras whose matches fit no two-view geometry.
+
+    Matching makes clusters of 2..N members whatever the cameras see: two cameras that share no
+    person still get "matches". The joints of true matches fit an essential matrix (inlier
+    ratios 0.64-0.98 on Shelf, pizza and the synthetic scenes); those of unrelated people fit one
+    by chance only (0.31 measured). A camera none of whose pairs reaches ``min_inlier_ratio`` is
+    unmatched. Returns ({"a-b": inlier ratio}, {unmatched camera: its best ratio}).
+    """
+    from pme_sfm.reconstruction.database import estimate_pair_geometry
+
+    cams = [c for c in scene.camera_names if c in scene.poses]
+    ratios: dict[str, float] = {}
+    best = {c: None for c in cams}
+    for i, a in enumerate(cams):
+        for b in cams[i + 1:]:
+            xy_a, xy_b = pair_correspondences(scene, ids, a, b, min_score)
+            if len(xy_a) < 15:
+                continue
+            if len(xy_a) > max_points:  # evenly spread: RANSAC time grows with the points
+                keep = np.linspace(0, len(xy_a) - 1, max_points).astype(int)
+                xy_a, xy_b = xy_a[keep], xy_b[keep]
+            geo = estimate_pair_geometry(scene.cameras[a], scene.cameras[b], xy_a, xy_b, 3.0 * noise_px)
+            ratio = 0.0 if geo is None else float(geo.inliers.mean())
+            ratios[f"{a}-{b}"] = round(ratio, 3)
+            for c in (a, b):
+                best[c] = ratio if best[c] is None else max(best[c], ratio)
+    unsupported = {c: r for c, r in best.items() if r is not None and r < min_inlier_ratio}
+    for (cam, f), v in ids.items():
+        if cam in unsupported:
+            v[:] = -1
+    return ratios, unsupported
 
 
 def cap_people_per_view(scene: Scene, limit: int, min_joint_score: float

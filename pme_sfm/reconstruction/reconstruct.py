@@ -55,6 +55,8 @@ default_conf = {
                                       # pair's matches, clipped to 12..30 (30 on video, lower on one instant)
     "min_num_inliers": "auto",        # two-view inliers for a pair to be used (also the mapper's
                                       # min_num_matches and initial / absolute-pose inliers); auto as above
+    "min_inlier_ratio": 0.5,          # ... and at least this fraction of its matches (true pairs: 0.64-0.98
+                                      # on Shelf, pizza, synthetic; unrelated people: 0.31)
     "mapper": "incremental",          # "incremental" (COLMAP) or "global" (GLOMAP)
     "max_reproj_error": 4.0,          # model points: drop observations beyond this, x joint_noise_px
     "min_track_length": 2,            # model points seen by fewer cameras are dropped; 2 keeps two-view
@@ -112,6 +114,7 @@ option_constraints = {
     "two_view_confidence": Number(0, 1, low_open=True, high_open=True),
     "min_num_matches": (OneOf(("auto",)), Number(5, 10**9, integer=True)),
     "min_num_inliers": (OneOf(("auto",)), Number(5, 10**9, integer=True)),
+    "min_inlier_ratio": FRACTION,
     "mapper": OneOf(("incremental", "global")),
     "max_reproj_error": _PX,
     "min_track_length": Number(2, 1000, integer=True),
@@ -388,7 +391,8 @@ def run_reconstruction(scene: Scene, identities: dict[tuple[str, int], np.ndarra
                                      confidence=conf["two_view_confidence"], seed=conf["seed"])
         n_in = 0 if geo is None else int(geo.inliers.sum())
         logger.debug("pair %s-%s: %d matches, %d inliers", a, b, len(m), n_in)
-        if geo is not None and n_in >= conf["min_num_inliers"]:
+        # unrelated people fit an essential matrix by chance at a ratio near 0.3, true matches at 0.6+
+        if geo is not None and n_in >= conf["min_num_inliers"] and n_in >= conf["min_inlier_ratio"] * len(m):
             geometries[(a, b)] = geo
     lap("two_view_geometry_s")
     if degenerate:
