@@ -23,7 +23,7 @@ from typing import Iterable, Iterator
 from pme_sfm.errors import InputError
 
 MARKER = ".pme_sfm_output"  # in every folder this project writes; its presence allows replacing it
-_TEMP_PREFIXES = (".tmp", ".old")
+_TEMP_PREFIXES = (".tmp", ".old", ".stage")  # .stage-<name>-<pid>: what versions before 0.2 left
 
 
 def _umask() -> int:
@@ -43,7 +43,7 @@ def _pid_alive(pid: int) -> bool:
 
 
 def remove_stale_temporaries(parent: Path, name: str) -> list[Path]:
-    """Remove ``parent/.tmp-<name>-<pid>-*`` (and ``.old-``) entries of processes that are gone:
+    """Remove ``parent/.tmp-<name>-<pid>-*`` (and ``.old-``, ``.stage-``) entries of processes that are gone:
     what a killed run of this output left. Entries of running processes are kept."""
     if not parent.is_dir():
         return []
@@ -160,6 +160,7 @@ def staged_outputs(out_dir: str | Path, overwrite: bool = True, last: tuple[str,
     if not (out_dir / MARKER).is_file():
         _write_marker(out_dir)
     remove_stale_temporaries(out_dir, "stage")
+    remove_stale_temporaries(out_dir.parent, out_dir.name)
     tmp = Path(tempfile.mkdtemp(prefix=f".tmp-stage-{os.getpid()}-", dir=out_dir))
     os.chmod(tmp, 0o777 & ~_umask())
     try:

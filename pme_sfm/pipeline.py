@@ -40,24 +40,33 @@ def _needs_detection(scene_dir: Path) -> bool:
 option_constraints = {"overwrite": BOOL, "detect": OBJECT, "match": OBJECT, "reconstruct": OBJECT, "overlays": BOOL}
 
 
+def merge_conf(config: dict | None) -> dict:
+    """``default_conf`` updated by ``config``, with every stage's options checked (InputError)."""
+    from pme_sfm import detect_people
+    from pme_sfm.matching import match_people
+    from pme_sfm.reconstruction import reconstruct
+
+    conf = merge_options(config, default_conf, "run", option_constraints)
+    detect_people.merge_conf(conf["detect"])
+    match_people.merge_conf({**conf["match"], "overwrite": True})
+    reconstruct.merge_conf({**conf["reconstruct"], "overwrite": True})
+    return conf
+
+
 def main(scene_dir: str | Path, out_dir: str | Path, config: dict | None = None) -> Path:
     """Run every applicable stage on ``scene_dir``; outputs go to ``out_dir``. Returns ``out_dir``."""
-    conf = merge_options(config, default_conf, "run", option_constraints)
-    scene_dir, out_dir = Path(scene_dir), Path(out_dir)
-    if not (scene_dir / "cameras.json").is_file():
-        raise InputError(f"{scene_dir / 'cameras.json'}: missing; a scene needs cameras.json")
-    overwrite = conf["overwrite"]
-    timings = {}
     from pme_sfm import detect_people
     from pme_sfm.atomic import check_output_dir
     from pme_sfm.matching import match_people
     from pme_sfm.reconstruction import reconstruct
 
-    # Every stage's options and the output folder are checked before the long stages run.
-    detect_people.merge_conf(conf["detect"])
-    match_people.merge_conf({**conf["match"], "overwrite": True})
-    reconstruct.merge_conf({**conf["reconstruct"], "overwrite": True})
+    conf = merge_conf(config)  # every stage's options and the output folder before the long stages
+    scene_dir, out_dir = Path(scene_dir), Path(out_dir)
+    if not (scene_dir / "cameras.json").is_file():
+        raise InputError(f"{scene_dir / 'cameras.json'}: missing; a scene needs cameras.json")
     check_output_dir(out_dir, [scene_dir], replace=False)
+    overwrite = conf["overwrite"]
+    timings = {}
 
     if _needs_detection(scene_dir):
         t0 = time.perf_counter()
