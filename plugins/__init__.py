@@ -89,12 +89,14 @@ class Plugin:
     name = "?"
     kind = "?"
     default_conf: dict = {}
+    option_constraints: dict = {}  # per key of default_conf (pme_sfm.options); checked on creation
     # Where a user gets the model file(s) this backend needs (shown when a file is missing).
     model_source = ""
 
     def __init__(self, conf: dict | None = None, models_dir: str | Path | None = None,
                  num_threads: int = 0):
-        self.conf = merge_options(conf, self.default_conf, f"{self.kind} backend {self.name!r}")
+        self.conf = merge_options(conf, self.default_conf, f"{self.kind} backend {self.name!r}",
+                                  self.option_constraints)
         self.models_dir = models_dir
         self.num_threads = int(num_threads)
         self._setup()

@@ -5,6 +5,7 @@ import numpy as np
 
 from plugins import ReID, l2_normalize, register
 from pme_sfm.skeleton import JOINT_INDEX as J
+from pme_sfm.options import FRACTION, ListOf, Number
 
 # Body parts as limbs (joint pairs drawn as thick lines) or polygons (torso).
 PARTS = {
@@ -23,6 +24,8 @@ class ColorHistogram(ReID):
         "min_joint_score": 0.1,  # joints below this do not outline a part
         "limb_width": 0.25,      # limb thickness as a fraction of the shoulder-hip (torso) length
     }
+    option_constraints = {"bins": ListOf(Number(1, 64, integer=True), length=3), "min_joint_score": FRACTION,
+                          "limb_width": Number(0, 5, low_open=True)}
 
     @property
     def dim(self) -> int:

@@ -1,10 +1,13 @@
 """MoveNet SinglePose (ONNX) run on one square crop per detected person."""
 from __future__ import annotations
 
+from pathlib import Path
+
 import numpy as np
 
 from plugins import (PoseEstimator, apply_affine, crop_affine, fixed_hw, invert_affine, onnx_session,
                      register, resolve_model, run_batched)
+from pme_sfm.options import TEXT, Kind, Number
 
 
 def crop_people(image: np.ndarray, boxes: np.ndarray, out_wh: tuple[int, int], scale: float):
@@ -45,6 +48,8 @@ class MoveNet(PoseEstimator):
         # views 0.1 removes the wrong joints but changes which fragment the matcher picks.
         "max_outside_box_frac": None,
     }
+    option_constraints = {"model": (TEXT, Kind(Path)), "crop_scale": Number(0.5, 5),
+                          "max_outside_box_frac": (Number(0, 10), None)}
     model_source = ("MoveNet SinglePose Lightning (TF Hub google/movenet/singlepose/lightning, Apache-2.0) "
                     "converted to ONNX with tf2onnx; input uint8 [1,192,192,3] RGB, output [1,1,17,3]")
 

@@ -15,6 +15,7 @@ import numpy as np
 from plugins import PoseEstimator, register
 from pme_sfm.errors import InputError
 from pme_sfm.scene import frame_index_from_name, read_openpose_json
+from pme_sfm.options import Kind, TEXT
 
 
 def read_coco_keypoints(path: Path) -> dict[int, np.ndarray]:
@@ -54,6 +55,7 @@ class Precomputed(PoseEstimator):
     default_conf = {
         "path": None,  # folder with <camera>/*.json (OpenPose) or <camera>.json (COCO keypoints)
     }
+    option_constraints = {"path": (TEXT, Kind(Path), None)}
 
     def _setup(self):
         if not self.conf["path"]:

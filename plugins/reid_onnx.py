@@ -1,10 +1,13 @@
 """Person re-identification embeddings from an ONNX model (Intel OMZ person-reidentification, OSNet, ...)."""
 from __future__ import annotations
 
+from pathlib import Path
+
 import numpy as np
 
 from plugins import ReID, fixed_hw, l2_normalize, onnx_session, register, resolve_model, run_batched
 from pme_sfm.errors import InputError
+from pme_sfm.options import Kind, ListOf, Number, OBJECT, TEXT
 
 # Input conventions per model family: channel order and per-channel (mean, std) on 0..255 values.
 PREPROCESSING = {
@@ -35,6 +38,8 @@ class ONNXReID(ReID):
         "preprocessing": "omz",  # one of PREPROCESSING ("omz", "imagenet") or a dict {rgb, mean, std}
         "input_hw": [256, 128],  # used only when the model's input size is dynamic
     }
+    option_constraints = {"model": (TEXT, Kind(Path)), "preprocessing": (TEXT, OBJECT),
+                          "input_hw": ListOf(Number(8, 4096, integer=True), length=2)}
     model_source = ("Intel Open Model Zoo person-reidentification-retail-0287 (or -0277/-0286/-0288), "
                     "https://github.com/openvinotoolkit/open_model_zoo (models/intel/"
                     "person-reidentification-retail-0287), converted to ONNX; or an OSNet ONNX export from "

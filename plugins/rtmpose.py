@@ -1,11 +1,14 @@
 """RTMPose top-down pose (ONNX export from MMPose/rtmlib; SimCC outputs ``simcc_x``, ``simcc_y``)."""
 from __future__ import annotations
 
+from pathlib import Path
+
 import numpy as np
 
 from plugins import PoseEstimator, fixed_hw, onnx_session, register, resolve_model
 from plugins.movenet import crop_people, crop_to_image
 from pme_sfm.errors import InputError
+from pme_sfm.options import Kind, ListOf, Number, TEXT
 
 IMAGENET_MEAN_RGB = np.array([123.675, 116.28, 103.53], np.float32)
 IMAGENET_STD_RGB = np.array([58.395, 57.12, 57.375], np.float32)
@@ -35,6 +38,8 @@ class RTMPose(PoseEstimator):
         "split_ratio": 2.0,   # SimCC bins per input pixel
         "input_hw": [256, 192],  # used only when the model's input size is dynamic
     }
+    option_constraints = {"model": (TEXT, Kind(Path)), "crop_scale": Number(0.5, 5),
+                          "split_ratio": Number(0.5, 16), "input_hw": ListOf(Number(8, 4096, integer=True), length=2)}
     model_source = ("an RTMPose body model exported to ONNX (COCO-17 keypoints, SimCC outputs), e.g. "
                     "rtmpose-m 256x192 from https://github.com/open-mmlab/mmpose/tree/main/projects/rtmpose "
                     "(the 'onnx' SDK zips) or the rtmlib model links")

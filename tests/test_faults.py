@@ -406,3 +406,31 @@ def test_detect_on_a_real_video_with_empty_frames(shared_dir, tmp_path):
         frames = load_scene(scene).poses["cam01"]
         assert [len(frames[f]) for f in range(3)] == [0, 0, 0]
         assert len(frames[3]) >= 1 and frames[3].features is not None
+
+
+def _stage_tables():
+    import plugins
+    from pme_sfm import detect_people, merge_models, pipeline, scene_features
+    from pme_sfm.datasets import panoptic, pizza, pose2sim, shelf
+    from pme_sfm.matching import geometric, match_people
+
+    tables = {"run": pipeline, "detect": detect_people, "match": match_people, "geometric": geometric,
+              "reconstruct": reconstruct, "merge": merge_models, "scene_features": scene_features,
+              **{f"convert {m.__name__}": m for m in (panoptic, pizza, pose2sim, shelf)}}
+    out = {name: (m.default_conf, m.option_constraints) for name, m in tables.items()}
+    for kind in plugins.KINDS:
+        for name in plugins.available(kind):
+            cls = plugins.get(kind, name)
+            out[f"{kind} {name}"] = (cls.default_conf, cls.option_constraints)
+    return out
+
+
+@pytest.mark.parametrize("stage", sorted(_stage_tables()))
+def test_every_option_of_every_stage_is_checked(stage):
+    """Each key of a stage's default_conf has a declared constraint, which its default meets."""
+    from pme_sfm.options import accepts
+
+    defaults, constraints = _stage_tables()[stage]
+    assert set(constraints) == set(defaults), f"{stage}: options without a constraint"
+    for key, value in defaults.items():
+        assert accepts(constraints[key], value), f"{stage}: default {key}={value!r} breaks its own constraint"

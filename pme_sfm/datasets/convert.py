@@ -14,6 +14,7 @@ from __future__ import annotations
 
 import argparse
 import logging
+import sys
 from pathlib import Path
 from typing import Callable
 
@@ -54,7 +55,8 @@ def main(dataset: str, src: str | Path, out_dir: str | Path, config: dict | None
     if dataset not in CONVERTERS:
         raise InputError(f"unknown dataset {dataset!r}; known: {list(CONVERTERS)}")
     convert, dataset_conf = CONVERTERS[dataset]
-    merge_options(config, dataset_conf, f"convert {dataset}")  # options first, before any output check
+    module = sys.modules[convert.__module__]
+    merge_options(config, dataset_conf, f"convert {dataset}", module.option_constraints)  # before any output check
     check_output_dir(out_dir, [src])
     return convert(Path(src), Path(out_dir), config, overwrite=overwrite)
 

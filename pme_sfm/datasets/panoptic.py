@@ -25,7 +25,7 @@ from pme_sfm import skeleton
 from pme_sfm.alignment import camera_center
 from pme_sfm.datasets import project_world, write_scene_folder
 from pme_sfm.errors import InputError
-from pme_sfm.options import merge_options
+from pme_sfm.options import FRACTION, ListOf, Number, OneOf, TEXT, merge_options
 from pme_sfm.scene import Camera, GroundTruth, PoseFrame, frame_index_from_name, load_json
 
 logger = logging.getLogger(__name__)
@@ -43,6 +43,10 @@ default_conf = {
     # observations are projected with the model written, so the scene is consistent either way.
     "camera_model": "OPENCV",
 }
+option_constraints = {
+    "cameras": (ListOf(TEXT, min_length=2), None), "num_cameras": Number(2, 31, integer=True),
+    "noise_px": Number(0, 1000), "seed": Number(0, 2**31 - 1, integer=True), "min_confidence": FRACTION,
+    "min_visible_joints": Number(1, 17, integer=True), "camera_model": OneOf(("OPENCV", "FULL_OPENCV"))}
 
 
 @dataclass
@@ -153,7 +157,7 @@ def observe(camera: Camera, R: np.ndarray, t: np.ndarray, joints_world: np.ndarr
 def convert(src: str | Path, out_dir: str | Path, conf: dict | None = None,
             overwrite: bool = False) -> Path:
     """Panoptic sequence folder -> scene folder of projected GT people (module docstring)."""
-    conf = merge_options(conf, default_conf, "convert panoptic")
+    conf = merge_options(conf, default_conf, "convert panoptic", option_constraints)
     src = Path(src)
     if not src.is_dir():
         raise InputError(f"{src}: Panoptic sequence folder not found")

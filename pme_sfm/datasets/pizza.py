@@ -22,7 +22,7 @@ import numpy as np
 
 from pme_sfm.datasets import check_file, write_scene_folder
 from pme_sfm.errors import InputError
-from pme_sfm.options import merge_options
+from pme_sfm.options import OneOf, merge_options
 from pme_sfm.scene import Camera, GroundTruth, load_json
 
 logger = logging.getLogger(__name__)
@@ -36,6 +36,7 @@ default_conf = {
     # 13-25 px in views 0-2 (0.1 px halfway out), so the default keeps it.
     "camera_model": "FULL_OPENCV",
 }
+option_constraints = {"camera_model": OneOf(("OPENCV", "FULL_OPENCV"))}
 
 
 def image_from_original_px(xy: np.ndarray) -> np.ndarray:
@@ -91,7 +92,7 @@ def read_calibration(path: str | Path, camera_model: str = "FULL_OPENCV"
 def convert(src: str | Path, out_dir: str | Path, conf: dict | None = None,
             overwrite: bool = False) -> Path:
     """Pizza folder -> scene folder with images and gt/cameras.json (module docstring)."""
-    conf = merge_options(conf, default_conf, "convert pizza")
+    conf = merge_options(conf, default_conf, "convert pizza", option_constraints)
     if conf["camera_model"] not in ("OPENCV", "FULL_OPENCV"):
         raise InputError(f"convert pizza: camera_model must be OPENCV or FULL_OPENCV, "
                          f"got {conf['camera_model']!r}")

@@ -28,7 +28,7 @@ import numpy as np
 
 from pme_sfm.datasets import check_file, write_scene_folder
 from pme_sfm.errors import InputError
-from pme_sfm.options import merge_options
+from pme_sfm.options import Number, OneOf, merge_options
 from pme_sfm.scene import VIDEO_EXTENSIONS, Camera, GroundTruth
 
 logger = logging.getLogger(__name__)
@@ -42,6 +42,7 @@ default_conf = {
     "binning_factor": 1,   # as Pose2Sim's: 2 when the videos were filmed binned (e.g. 540p)
     "media": "copy",       # "copy" the videos into the scene, or "symlink" to the source files
 }
+option_constraints = {"binning_factor": Number(1, 16, integer=True), "media": OneOf(("copy", "symlink"))}
 
 
 def _attr(tag: ET.Element, key: str, path: Path, camera: str) -> float:
@@ -106,7 +107,7 @@ def video_size(path: Path) -> tuple[int, int]:
 def convert(src: str | Path, out_dir: str | Path, conf: dict | None = None,
             overwrite: bool = False) -> Path:
     """Pose2Sim demo folder -> scene folder with videos and gt/cameras.json (module docstring)."""
-    conf = merge_options(conf, default_conf, "convert pose2sim")
+    conf = merge_options(conf, default_conf, "convert pose2sim", option_constraints)
     if conf["media"] not in ("copy", "symlink"):
         raise InputError(f"convert pose2sim: media must be 'copy' or 'symlink', got {conf['media']!r}")
     src = Path(src)

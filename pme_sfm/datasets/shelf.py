@@ -26,7 +26,7 @@ from tqdm import tqdm
 from pme_sfm import skeleton
 from pme_sfm.datasets import check_file, project_world, write_scene_folder
 from pme_sfm.errors import InputError
-from pme_sfm.options import merge_options
+from pme_sfm.options import Number, merge_options
 from pme_sfm.scene import Camera, GroundTruth, frame_index_from_name, load_json
 
 logger = logging.getLogger(__name__)
@@ -42,6 +42,8 @@ default_conf = {
     # ... and they share at least this many joints (detected with score > 0, GT valid).
     "min_common_joints": 4,
 }
+option_constraints = {"max_median_error_frac": Number(0, 10, low_open=True),
+                      "min_common_joints": Number(1, 17, integer=True)}
 
 def camera_name(index: str | int) -> str:
     """Scene name of calibration camera ``index`` (the detection folder's name)."""
@@ -187,7 +189,7 @@ def _in_image(px: np.ndarray, camera: Camera) -> np.ndarray:
 def convert(src: str | Path, out_dir: str | Path, conf: dict | None = None,
             overwrite: bool = False) -> Path:
     """Shelf source folder -> scene folder with gt/ (see the module docstring)."""
-    conf = merge_options(conf, default_conf, "convert shelf")
+    conf = merge_options(conf, default_conf, "convert shelf", option_constraints)
     src = Path(src)
     if not src.is_dir():
         raise InputError(f"{src}: Shelf folder not found")
