@@ -220,12 +220,13 @@ def check_camera_name(name, source) -> str:
     """A camera name becomes file and folder names: refuse what could leave a folder or hide."""
     if not isinstance(name, str) or not name.strip():
         raise InputError(f"{source}: camera name {name!r} is empty")
-    if name != name.strip() or name in (".", "..") or name.startswith("."):
-        raise InputError(f"{source}: camera name {name!r} must not start with '.' or with/end in spaces")
     bad = [c for c in name if c in '/\\:' or unicodedata.category(c) in ("Cc", "Cf", "Cs", "Co", "Cn")]
     if bad:
         raise InputError(f"{source}: camera name {name!r} contains {sorted(set(bad))!r}; camera names become "
                          "file names: use letters, digits, '_' or '-'")
+    if name != name.strip() or name.startswith("."):
+        raise InputError(f"{source}: camera name {name!r} must not start with '.' nor start or end with spaces "
+                         "(camera names become file names)")
     if len(name.encode("utf-8")) > 200:
         raise InputError(f"{source}: camera name {name[:20]!r}... is longer than 200 bytes")
     return name

@@ -56,7 +56,7 @@ default_conf = {
     "max_people_per_view": 50,   # per camera and frame at most this many detections (most confident
                                  # joints) are matched, the others stay -1 with a warning: bounds
                                  # the per-frame cost (clustering is cubic in the detections)
-    "min_pair_inlier_ratio": 0.5,  # a camera whose matched joints fit no other camera's essential matrix
+    "min_pair_inlier_ratio": 0.35,  # a camera whose matched joints fit no other camera's essential matrix
                                  # this well is left unmatched (it shares no one); see
                                  # unmatch_unsupported_cameras
     "geometric": {},             # options of pme_sfm.matching.geometric (its default_conf keys)

@@ -55,7 +55,7 @@ default_conf = {
                                       # pair's matches, clipped to 12..30 (30 on video, lower on one instant)
     "min_num_inliers": "auto",        # two-view inliers for a pair to be used (also the mapper's
                                       # min_num_matches and initial / absolute-pose inliers); auto as above
-    "min_inlier_ratio": 0.5,          # ... and at least this fraction of its matches (true pairs: 0.64-0.98
+    "min_inlier_ratio": 0.35,         # ... and at least this fraction of its matches (true pairs: 0.43-0.98
                                       # on Shelf, pizza, synthetic; unrelated people: 0.31)
     "mapper": "incremental",          # "incremental" (COLMAP) or "global" (GLOMAP)
     "max_reproj_error": 4.0,          # model points: drop observations beyond this, x joint_noise_px
