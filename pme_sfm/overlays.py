@@ -1,27 +1,18 @@
 """Pictures for people to look at: each view with its people drawn in one colour per identity."""
 from __future__ import annotations
 
-import colorsys
 import logging
 from pathlib import Path
 
 import numpy as np
 
 from pme_sfm.errors import InputError
+from pme_sfm.palette import identity_bgr
 from pme_sfm.scene import load_scene
 from pme_sfm.skeleton import COCO17_BONES
 
 logger = logging.getLogger(__name__)
 
-UNMATCHED_BGR = (160, 160, 160)
-
-
-def identity_color(identity: int) -> tuple[int, int, int]:
-    """A distinct, saturated BGR colour per identity (golden-ratio hues); grey for -1 (unmatched)."""
-    if identity < 0:
-        return UNMATCHED_BGR
-    r, g, b = colorsys.hsv_to_rgb((identity * 0.618034) % 1.0, 0.85, 1.0)
-    return int(255 * b), int(255 * g), int(255 * r)
 
 
 def draw_people(image: np.ndarray, keypoints: np.ndarray, ids: np.ndarray | None = None,
@@ -33,7 +24,7 @@ def draw_people(image: np.ndarray, keypoints: np.ndarray, ids: np.ndarray | None
     thick = max(2, int(round(max(image.shape[:2]) / 400)))
     ids = np.full(len(keypoints), -1) if ids is None else np.asarray(ids)
     for kp, pid in zip(keypoints, ids):
-        color = identity_color(int(pid))
+        color = identity_bgr(int(pid))
         ok = kp[:, 2] >= min_score
         if not ok.any():
             continue

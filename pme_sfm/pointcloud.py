@@ -1,8 +1,8 @@
 """One PLY of the scene points and the people's joints, and camera frustums as a mesh (Open3D, trimesh).
 
 Colours: scene points keep their own (RGB, e.g. from the COLMAP model); joints get one colour per
-person id from ``PERSON_PALETTE`` (``person_color``). Outlier removal and down-sampling apply to
-the scene points only: joints are few and each one matters.
+person id from ``pme_sfm.palette.identity_rgb`` (as in the overlays and the viewer). Outlier removal and
+down-sampling apply to the scene points only: joints are few and each one matters.
 """
 from __future__ import annotations
 
@@ -12,23 +12,10 @@ from pathlib import Path
 
 import numpy as np
 
+from pme_sfm.palette import identity_rgb
 from pme_sfm.scene import Camera
 
 logger = logging.getLogger(__name__)
-
-# Distinct, saturated colours (RGB 0..255) for person ids; repeats after its length.
-PERSON_PALETTE = np.array([
-    (230, 25, 75), (60, 180, 75), (255, 225, 25), (0, 130, 200), (245, 130, 48), (145, 30, 180),
-    (70, 240, 240), (240, 50, 230), (210, 245, 60), (250, 190, 212), (0, 128, 128), (220, 190, 255),
-    (170, 110, 40), (128, 0, 0), (170, 255, 195), (128, 128, 0), (0, 0, 128), (255, 215, 180),
-], dtype=np.uint8)
-
-
-def person_color(person_id: int) -> np.ndarray:
-    """RGB uint8 [3] of a person id (negative ids: grey)."""
-    if person_id < 0:
-        return np.array([128, 128, 128], np.uint8)
-    return PERSON_PALETTE[int(person_id) % len(PERSON_PALETTE)]
 
 
 def _as_rgb_uint8(colors, n: int) -> np.ndarray:
@@ -80,7 +67,7 @@ def write_point_cloud(out_ply: str | Path, scene_points: np.ndarray, scene_color
         j = np.asarray(joints, float).reshape(-1, 3)
         j = j[np.isfinite(j).all(axis=1)]
         parts.append(j)
-        colparts.append(np.tile(person_color(int(pid)), (len(j), 1)))
+        colparts.append(np.tile(identity_rgb(int(pid)), (len(j), 1)))
     all_pts, all_cols = np.vstack(parts), np.vstack(colparts)
     pcd = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(all_pts))
     pcd.colors = o3d.utility.Vector3dVector(all_cols / 255.0)
@@ -222,7 +209,7 @@ def write_reconstruction_views(out_dir: str | Path, model, skeletons: dict[int, 
         pts, cols = clean_points(pts, cols, voxel_size, outlier_std)
     else:
         pts = np.vstack([j for j in joints.values()]) if joints else np.zeros((0, 3))
-        cols = np.vstack([np.tile(person_color(p), (len(j), 1)) for p, j in joints.items()]) if joints \
+        cols = np.vstack([np.tile(identity_rgb(p), (len(j), 1)) for p, j in joints.items()]) if joints \
             else np.zeros((0, 3), np.uint8)
     written.append(render_preview(out_dir / "preview.png", pts, cols, cams, sample_skeletons(skeletons),
                                   frustum_size_m=frustum_size_m))

@@ -118,7 +118,8 @@ def render_preview(out_png: str | Path, points: np.ndarray, colors=None,
     import cv2
 
     from pme_sfm.atomic import atomic_file
-    from pme_sfm.pointcloud import _as_rgb_uint8, frustum_corners, person_color
+    from pme_sfm.palette import identity_bgr
+    from pme_sfm.pointcloud import _as_rgb_uint8, frustum_corners
     from pme_sfm.skeleton import COCO17_BONES
 
     w, h = int(size[0]), int(size[1])
@@ -194,7 +195,7 @@ def render_preview(out_png: str | Path, points: np.ndarray, colors=None,
 
     # people
     for pid, frames in sorted(skel.items()):
-        bgr = tuple(int(v) for v in person_color(pid)[::-1])
+        bgr = identity_bgr(pid)
         thick = 2 if len(frames) <= 3 else 1
         for joints in frames:
             uv, z = _project(joints, Rv, tv, Kv)

@@ -80,7 +80,8 @@ def test_detect_videos_writes_poses_the_scene_reader_accepts(video_scene, models
 
 
 def test_detect_image_sequences_with_color_histogram_and_overlays(pizza_scene, models_dir, tmp_path):
-    from pme_sfm.overlays import draw_overlays, identity_color
+    from pme_sfm.overlays import draw_overlays
+    from pme_sfm.palette import identity_bgr
 
     detect_people.main(pizza_scene, {"models_dir": models_dir, "reid": "color_histogram", "progress": False})
     scene = load_scene(pizza_scene)
@@ -96,7 +97,7 @@ def test_detect_image_sequences_with_color_histogram_and_overlays(pizza_scene, m
     image = cv2.imread(str(written[0]))
     assert image.shape == (512, 960, 3)
     # Identity 0's colour is on the picture; the plain view does not have it.
-    color = np.array(identity_color(0))
+    color = np.array(identity_bgr(0))
     plain = cv2.imread(str(pizza_scene / "images" / "view_0" / "000000.jpg"))
     count = lambda im: int((np.abs(im.astype(int) - color).sum(-1) < 40).sum())
     assert count(image) > count(plain) + 50

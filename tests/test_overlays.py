@@ -7,7 +7,8 @@ import pytest
 
 from pme_sfm.cli import main
 from pme_sfm.errors import InputError
-from pme_sfm.overlays import BLANK_BGR, draw_overlays, identity_color
+from pme_sfm.overlays import BLANK_BGR, draw_overlays
+from pme_sfm.palette import identity_bgr
 from pme_sfm.scene import load_scene, read_gt
 
 
@@ -24,7 +25,7 @@ def test_keypoint_only_scene_is_drawn_on_a_blank_canvas_per_identity(synth_scene
     assert image.shape == (camera.height, camera.width, 3)
     # each GT person seen in that view appears in its colour; background stays the blank grey
     for pid in set(gt.identities[(cam, 1)]) - {-1}:
-        color = np.array(identity_color(int(pid)))
+        color = np.array(identity_bgr(int(pid)))
         assert (np.abs(image.astype(int) - color).sum(-1) < 40).sum() > 50, pid
     assert np.median(image.reshape(-1, 3), axis=0).tolist() == pytest.approx(list(BLANK_BGR), abs=3)
     sheet = cv2.imread(str(tmp_path / "ov" / "all_views.jpg"))

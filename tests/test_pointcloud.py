@@ -26,7 +26,8 @@ def _scene_points(rng, n=2000):
 
 
 def test_point_cloud_colours_counts_and_outliers(tmp_path):
-    from pme_sfm.pointcloud import person_color, write_point_cloud
+    from pme_sfm.palette import identity_rgb
+    from pme_sfm.pointcloud import write_point_cloud
 
     rng = np.random.default_rng(0)
     pts, cols = _scene_points(rng)
@@ -40,9 +41,9 @@ def test_point_cloud_colours_counts_and_outliers(tmp_path):
     n_scene = len(xyz) - 33
     assert 0.9 * len(pts) <= n_scene <= len(pts)           # outliers gone, the floor kept
     assert np.abs(xyz[:n_scene]).max() < 10
-    np.testing.assert_array_equal(rgb[n_scene:n_scene + 17], np.tile(person_color(0), (17, 1)))
-    np.testing.assert_array_equal(rgb[n_scene + 17:], np.tile(person_color(5), (16, 1)))
-    assert not np.array_equal(person_color(0), person_color(5))
+    np.testing.assert_array_equal(rgb[n_scene:n_scene + 17], np.tile(identity_rgb(0), (17, 1)))
+    np.testing.assert_array_equal(rgb[n_scene + 17:], np.tile(identity_rgb(5), (16, 1)))
+    assert not np.array_equal(identity_rgb(0), identity_rgb(5))
     np.testing.assert_allclose(xyz[n_scene:n_scene + 17], joints[0], atol=1e-6)
     # scene colours kept
     assert np.abs(rgb[:n_scene].mean(axis=0) - [90, 140, 200]).max() < 5
@@ -71,7 +72,7 @@ def test_camera_frustums_mesh(tmp_path):
 
 
 def test_preview_png(tmp_path):
-    from pme_sfm.pointcloud import person_color
+    from pme_sfm.palette import identity_bgr
     from pme_sfm.preview import render_preview
 
     rng = np.random.default_rng(1)
@@ -84,7 +85,7 @@ def test_preview_png(tmp_path):
     floor_like = np.all(np.abs(img.astype(int) - [200, 140, 90]) < 60, axis=2)  # BGR of the points
     assert floor_like.mean() > 0.05
     assert (img.min(axis=2) > 200).sum() > 50
-    pc = person_color(2)[::-1].astype(int)
+    pc = np.array(identity_bgr(2))
     assert np.all(np.abs(img.astype(int) - pc) < 20, axis=2).sum() > 30
     # empty input still gives a picture (just the background)
     empty = render_preview(tmp_path / "empty.png", np.zeros((0, 3)), None, {}, size=(320, 200))
@@ -95,7 +96,8 @@ def test_reconstruction_views_split_scene_points_from_joints(tmp_path):
     """A model whose images hold SIFT rows first: scene points go to scene_points.ply in the image
     colour, joints in their person's colour, and a preview is written; joints only: preview only."""
     pycolmap = pytest.importorskip("pycolmap")
-    from pme_sfm.pointcloud import model_scene_points, person_color, write_reconstruction_views
+    from pme_sfm.palette import identity_rgb
+    from pme_sfm.pointcloud import model_scene_points, write_reconstruction_views
     from pme_sfm.reconstruction.database import SceneRows
     from pme_sfm.scene_features import SceneFeatures
 
@@ -134,7 +136,7 @@ def test_reconstruction_views_split_scene_points_from_joints(tmp_path):
     cloud = o3d.io.read_point_cloud(str(tmp_path / "a" / "scene_points.ply"))
     c = np.round(np.asarray(cloud.colors) * 255).astype(int)
     assert len(c) == n_sift + n_joint
-    assert (c[:n_sift] == [200, 20, 10]).all() and (c[n_sift:] == person_color(7)).all()
+    assert (c[:n_sift] == [200, 20, 10]).all() and (c[n_sift:] == identity_rgb(7)).all()
     assert cv2.imread(str(tmp_path / "a" / "preview.png")).shape == (720, 1280, 3)
     written = write_reconstruction_views(tmp_path / "b", rec, skeletons, cameras, poses, None)
     assert [p.name for p in written] == ["preview.png"]

@@ -11,19 +11,10 @@ from pathlib import Path
 
 import numpy as np
 
+from pme_sfm.palette import PALETTE, identity_rgb
 from pme_sfm.scene import Camera
 
 logger = logging.getLogger(__name__)
-
-# Tableau-like colours, one per person id (cycled).
-PALETTE = np.array([[31, 119, 180], [255, 127, 14], [44, 160, 44], [214, 39, 40], [148, 103, 189],
-                    [140, 86, 75], [227, 119, 194], [127, 127, 127], [188, 189, 34], [23, 190, 207]],
-                   dtype=np.uint8)
-
-
-def person_colour(pid: int) -> np.ndarray:
-    return PALETTE[int(pid) % len(PALETTE)]
-
 
 def rotation_to_quat_wxyz(R: np.ndarray) -> list[float]:
     from scipy.spatial.transform import Rotation
@@ -41,7 +32,7 @@ def write_joints_ply(path: Path, skeletons: dict[int, dict[int, np.ndarray]]) ->
         for pid, joints in people.items():
             ok = np.isfinite(joints).all(1)
             pts.append(joints[ok])
-            cols.append(np.repeat(person_colour(pid)[None], ok.sum(), axis=0))
+            cols.append(np.tile(np.array(identity_rgb(pid), np.uint8), (int(ok.sum()), 1)))
     vertices = np.concatenate(pts) if pts else np.zeros((0, 3))
     colours = np.concatenate(cols) if cols else np.zeros((0, 3), np.uint8)
     rgba = np.c_[colours, np.full(len(colours), 255, np.uint8)]
