@@ -23,6 +23,7 @@ default_conf = {
     "match": {},             # options of pme_sfm.matching.match_people
     "reconstruct": {},       # options of pme_sfm.reconstruction.reconstruct
     "overlays": True,        # draw matched people on the first frame of each view (blank canvas without media)
+    "view": False,           # write the Rerun recording OUT/recording.rrd at the end (pme_sfm.viewer, rerun-sdk)
 }
 
 
@@ -49,6 +50,10 @@ def main(scene_dir: str | Path, out_dir: str | Path, config: dict | None = None)
 
     # The last stage's options are checked before the long ones run.
     reconstruct.merge_conf({**conf["reconstruct"], "overwrite": True})
+    if conf["view"]:
+        from pme_sfm.viewer import require_rerun
+
+        require_rerun()  # --view without rerun-sdk: say so now, not after the reconstruction
 
     if _needs_detection(scene_dir):
         from pme_sfm import detect_people
@@ -77,6 +82,12 @@ def main(scene_dir: str | Path, out_dir: str | Path, config: dict | None = None)
 
     if conf["overlays"] and (overwrite or not (out_dir / "overlays").is_dir()):
         _draw_overlays(scene_dir, identities, out_dir / "overlays")
+    if conf["view"]:
+        from pme_sfm import viewer
+
+        t0 = time.perf_counter()
+        viewer.main(out_dir, scene_dir)
+        timings["view_s"] = time.perf_counter() - t0
     logger.info("pipeline timings: %s", {k: round(v, 2) for k, v in timings.items()})
     return out_dir
 
@@ -139,6 +150,9 @@ def add_run_arguments(parser: argparse.ArgumentParser) -> None:
                              '"reconstruct": {"joint_noise_px": 4}} (keys: each stage\'s default_conf); '
                              "the flags above win")
     parser.add_argument("--overwrite", action="store_true", help="re-run stages whose outputs exist")
+    parser.add_argument("--view", action="store_true",
+                        help="also write the Rerun recording OUT/recording.rrd (as `pme-sfm view OUT --scene "
+                             "SCENE`; needs rerun-sdk: pip install -e \".[viewer]\")")
 
 
 def read_run_config(path: Path) -> dict:
@@ -159,6 +173,8 @@ def read_run_config(path: Path) -> dict:
 def _run_config(args: argparse.Namespace) -> dict:
     file_conf = read_run_config(args.config) if args.config is not None else {}
     conf: dict = {"overwrite": args.overwrite, **{k: v for k, v in file_conf.items() if k == "overlays"}}
+    if args.view:
+        conf["view"] = True
     for stage in ("detect", "match", "reconstruct"):
         conf[stage] = dict(file_conf.get(stage, {}))
     if args.num_people is not None:
