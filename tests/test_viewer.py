@@ -237,11 +237,13 @@ def test_frames_option_is_checked(bad):
 
 def test_without_rerun_view_says_how_to_install_it(tmp_path, monkeypatch, caplog):
     monkeypatch.setitem(sys.modules, "rerun", None)   # `import rerun` now raises ImportError
+    (tmp_path / "cameras.json").write_text("{}")       # `run` checks for rerun before reading the scene
     with caplog.at_level(logging.ERROR):
         assert cli_main(["view", str(tmp_path)]) == 1
-        assert cli_main(["run", str(tmp_path), "-o", str(tmp_path / "out"), "--view"]) != 0
+        assert cli_main(["run", str(tmp_path), "-o", str(tmp_path / "out"), "--view"]) == 1
     errors = [r.getMessage() for r in caplog.records if r.levelno >= logging.ERROR]
-    assert errors and "pip install" in errors[0] and ".[viewer]" in errors[0] and "\n" not in errors[0]
+    assert len(errors) == 2 and all("pip install" in e and ".[viewer]" in e and "\n" not in e for e in errors)
+    assert not (tmp_path / "out").exists()
 
 
 @pytest.mark.slow
