@@ -293,3 +293,19 @@ def test_serve_prints_the_address_of_the_web_viewer(synthetic_run, tmp_path):
         proc.terminate()
         proc.wait(timeout=20)
     assert (tmp_path / "s.rrd").is_file()
+
+
+@pytest.mark.slow
+def test_floor_world_frame_gets_z_up_and_a_floor_grid(synthetic_run, tmp_path):
+    from pme_sfm import pipeline, viewer
+
+    scene_dir, out = synthetic_run
+    camera_frame = read_recording(viewer.main(out, None, {"output": str(tmp_path / "cam.rrd")}))
+    assert "/world/floor" not in camera_frame
+    assert camera_frame["/world"][0]["ViewCoordinates:xyz"] == [[3, 2, 5]]   # RDF: the origin camera's axes
+    floor_out = pipeline.main(scene_dir, tmp_path / "floor", {"overlays": False, "view": True,
+                                                              "reconstruct": {"world_frame": "floor"}})
+    rows = read_recording(floor_out / "recording.rrd")
+    assert rows["/world"][0]["ViewCoordinates:xyz"] == [[3, 5, 1]]          # right, forward, up: z up
+    lines = np.array(rows["/world/floor"][0]["LineStrips3D:strips"])
+    assert lines.shape[1:] == (2, 3) and len(lines) > 4 and np.all(lines[..., 2] == 0)
