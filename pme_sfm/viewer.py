@@ -150,8 +150,9 @@ def _model_cameras(out_dir: Path) -> dict[str, tuple[object, tuple[np.ndarray, n
 
 def _scene_points(out_dir: Path, rec, scene) -> tuple[np.ndarray, np.ndarray] | None:
     """Background SIFT points of the model (rows marked (-1, -1, -1) in keypoints_index.npz),
-    coloured from each camera's first media frame when the scene has media, else the model's colours."""
-    from pme_sfm.pointcloud import model_scene_points
+    coloured from each camera's first media frame when the scene has media, else the model's colours;
+    statistical outliers removed as in scene_points.ply."""
+    from pme_sfm.pointcloud import clean_points, model_scene_points
 
     index = out_dir / "keypoints_index.npz"
     if not index.is_file():
@@ -175,7 +176,7 @@ def _scene_points(out_dir: Path, rec, scene) -> tuple[np.ndarray, np.ndarray] | 
         return None
     if not images and not np.asarray(cols).any():
         cols = np.full((len(pts), 3), 200, np.uint8)  # the model has no colours: light grey
-    return pts, cols
+    return clean_points(pts, cols, outlier_std=2.0)
 
 
 def _first_frame(media: Path) -> np.ndarray | None:
@@ -289,16 +290,17 @@ def summary_markdown(data: ViewData) -> str:
                       f"3D points: {r.get('num_points3D')}; mapper: {r.get('mapper')}"]
     scale = r.get("scale", {})
     if "scale_factor" in r:
-        how = scale.get("method", "?")
-        lines += ["", f"**Metric scale** x{r['scale_factor']:.4g}, found by: {how}"]
-        detail = {k: v for k, v in scale.items() if k != "method" and not isinstance(v, (dict, list))}
+        factor = float(r["scale_factor"])
+        lines += ["", f"**Metric scale** x{factor:.4g}, found by: {scale.get('method', '?')}"]
+        detail = {k: v for k, v in scale.items()
+                  if k != "method" and not k.endswith("model_units") and not isinstance(v, dict)}
         if detail:
             lines.append("- " + ", ".join(f"{k}: {v:.4g}" if isinstance(v, float) else f"{k}: {v}"
                                           for k, v in detail.items()))
-        statures = scale.get("statures_m") or scale.get("per_person")
-        if isinstance(statures, dict):
-            lines.append("- per person: " + ", ".join(f"{k}: {v:.3g}" if isinstance(v, float) else f"{k}: {v}"
-                                                     for k, v in statures.items()))
+        statures = scale.get("person_statures_model_units")
+        if isinstance(statures, dict) and statures:
+            lines.append("- statures from the legs: " + ", ".join(
+                f"person {k} {float(v) * factor:.2f} m" for k, v in statures.items()))
     frame = r.get("frame", {})
     lines += ["", f"World frame: {data.world_frame}" + (f" (origin camera {frame['origin_camera']})"
                                                          if frame.get("origin_camera") else "")]
