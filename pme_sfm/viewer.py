@@ -625,9 +625,15 @@ def serve(path: str | Path, web_port: int = 9090, grpc_port: int = 9876, bluepri
     from rerun.chunk import RrdReader
 
     rec = rr.RecordingStream("pme_sfm")
-    sink = rr.GrpcServerSink(bind_ip="127.0.0.1", port=int(grpc_port))
-    rec.set_sinks(sink, default_blueprint=blueprint_)
-    rr.serve_web_viewer(web_port=int(web_port), open_browser=False, connect_to=sink.uri)
+    try:
+        sink = rr.GrpcServerSink(bind_ip="127.0.0.1", port=int(grpc_port))
+        rec.set_sinks(sink, default_blueprint=blueprint_)
+        # Rerun's SDK has no bind address for the web viewer's HTTP server (it serves only the viewer's
+        # files); the recording itself is served on 127.0.0.1 only.
+        rr.serve_web_viewer(web_port=int(web_port), open_browser=False, connect_to=sink.uri)
+    except RuntimeError as e:  # a port in use
+        rec.disconnect()
+        raise StageError(f"--serve: {e}; pick free ports with --port / --grpc-port ({path} is written)") from None
     rec.send_chunks(RrdReader(str(path)).stream())
     rec.flush()
     return f"http://localhost:{int(web_port)}/?url={quote(sink.uri, safe='')}", rec
