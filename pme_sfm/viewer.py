@@ -26,7 +26,6 @@ everything else in pme_sfm works without it.
 from __future__ import annotations
 
 import argparse
-import json
 import logging
 import os
 import sys
@@ -116,8 +115,9 @@ def parse_frames(text: str | None) -> list | None:
     return out
 
 
-def _model_cameras(out_dir: Path) -> dict[str, tuple[object, tuple[np.ndarray, np.ndarray]]]:
-    """{camera: (pme_sfm Camera in OpenCV pixels, (R, t) cam_from_world)} of OUT/sparse/0's registered images."""
+def _model_cameras(out_dir: Path) -> tuple[dict[str, tuple[object, tuple[np.ndarray, np.ndarray]]], object]:
+    """({camera: (pme_sfm Camera in OpenCV pixels, (R, t) cam_from_world)} of OUT/sparse/0's registered
+    images, the pycolmap Reconstruction)."""
     import pycolmap
 
     from pme_sfm.scene import CAMERA_MODELS, Camera
@@ -128,7 +128,8 @@ def _model_cameras(out_dir: Path) -> dict[str, tuple[object, tuple[np.ndarray, n
     try:
         rec = pycolmap.Reconstruction(str(sparse))
     except Exception as e:  # pycolmap raises its own error types for unreadable models
-        raise InputError(f"{sparse}: unreadable COLMAP model ({e})") from None
+        reason = (str(e).strip().splitlines() or [type(e).__name__])[0]
+        raise InputError(f"{sparse}: unreadable COLMAP model ({reason})") from None
     out = {}
     for image_id in sorted(rec.reg_image_ids()):
         image = rec.image(image_id)
@@ -222,7 +223,7 @@ def load_view_data(out_dir: str | Path, scene_dir: str | Path | None = None, con
     Raises InputError naming the file: no model in OUT, a scene whose cameras do not match it,
     a frame range with no frame of the output.
     """
-    from pme_sfm.scene import load_scene, read_identities, read_skeletons
+    from pme_sfm.scene import load_json, load_scene, read_identities, read_skeletons
 
     conf = merge_conf(conf)
     out_dir = Path(out_dir)
@@ -232,9 +233,11 @@ def load_view_data(out_dir: str | Path, scene_dir: str | Path | None = None, con
     skeletons_path = out_dir / "skeletons.jsonl"
     skeletons = read_skeletons(skeletons_path) if skeletons_path.is_file() else {}
     report_path = out_dir / "report.json"
-    report = json.loads(report_path.read_text()) if report_path.is_file() else {}
+    report = load_json(report_path, "the report of `pme-sfm run`") if report_path.is_file() else {}
     matching_path = out_dir / "matching.json"
-    matching = json.loads(matching_path.read_text()) if matching_path.is_file() else {}
+    matching = load_json(matching_path, "the report of `pme-sfm match`") if matching_path.is_file() else {}
+    if not isinstance(report, dict) or not isinstance(matching, dict):
+        raise InputError(f"{report_path if not isinstance(report, dict) else matching_path}: expected a JSON object")
 
     scene = None
     identities = {}
@@ -445,19 +448,22 @@ def log_recording(rec, data: ViewData, conf: dict) -> dict:
         if data.fps:
             rec.set_time("time", duration=float(f) / data.fps)
 
+    from tqdm import tqdm
+
     # media first, one camera at a time (each video is decoded once, in order)
     if data.scene is not None and conf["media"]:
         for name, vc in data.cameras.items():
             if vc.media is None or not data.frames:
                 continue
-            for f, image in _media_frames(vc, data.frames, int(conf["media_every"])):
+            span = (data.frames[-1] - data.frames[0]) // int(conf["media_every"]) + 1
+            for f, image in tqdm(_media_frames(vc, data.frames, int(conf["media_every"])), total=span,
+                                 desc=f"{name} images", unit="frame", leave=False,
+                                 disable=not conf["progress"] or span < 100):
                 set_time(f)
                 rec.log(f"world/cameras/{name}/image",
                         rr.EncodedImage(contents=_jpeg(image, vc.view_scale, conf["jpeg_quality"]),
                                         media_type="image/jpeg"))
                 counts["images"] += 1
-
-    from tqdm import tqdm
 
     radius_2d = {n: max(1.5, max(vc.camera.width, vc.camera.height) * vc.view_scale / 250)
                  for n, vc in data.cameras.items()}
