@@ -650,8 +650,13 @@ def spawn(path: str | Path, blueprint_=None) -> None:
     rr = require_rerun()
     from rerun.chunk import RrdReader
 
+    import shutil
+
+    # the `rerun` command of rerun-sdk sits beside this Python (PATH may not hold the venv's bin/)
+    beside = Path(sys.executable).parent / "rerun"
+    exe = shutil.which("rerun") or (str(beside) if beside.is_file() else None)
     rec = rr.RecordingStream("pme_sfm")
-    rec.spawn(default_blueprint=blueprint_)
+    rr.spawn(executable_path=exe, default_blueprint=blueprint_, recording=rec)
     rec.send_chunks(RrdReader(str(path)).stream())
     rec.flush()
     rec.disconnect()
