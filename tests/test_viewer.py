@@ -100,6 +100,7 @@ def test_recording_holds_cameras_frames_people_and_views(synthetic_run, tmp_path
     # frames: every frame of the scene and the skeletons, each 3D joint where skeletons.jsonl has it
     frames = {r["frame"] for e, rs in rows.items() if e.startswith("/world/people/") for r in rs}
     assert frames == set(skeletons) == set(range(20))
+    assert not any("time" in r for rs in rows.values() for r in rs)   # no videos, no --fps: no seconds timeline
     det_frames = {r["frame"] for r in rows[f"/world/cameras/{scene.camera_names[0]}/detections"]}
     assert det_frames <= set(scene.frames) and len(det_frames) >= 15
     num_points = 0
