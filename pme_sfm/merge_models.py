@@ -28,8 +28,8 @@ from pathlib import Path
 import numpy as np
 
 from pme_sfm.alignment import Similarity, line_spread
-from pme_sfm.errors import InputError
-from pme_sfm.options import merge_options
+from pme_sfm.errors import InputError, StageError
+from pme_sfm.options import BOOL, POSITIVE, Number, merge_options
 from pme_sfm.scene import IMAGE_EXTENSIONS
 
 logger = logging.getLogger(__name__)
@@ -39,7 +39,14 @@ default_conf = {
     "min_shared_images": 2,        # fewer shared registered images: InputError
     "ply_voxel_size": None,        # voxel down-sampling of OUT/points.ply (model units); None = off
     "ply_outlier_std": 2.0,        # statistical outlier removal of OUT/points.ply; None = off
-    "overwrite": True,
+    "overwrite": False,            # replace an existing OUT (only one that pme_sfm wrote)
+}
+option_constraints = {
+    "max_center_error_rel": Number(0, 10, low_open=True),
+    "min_shared_images": Number(2, 10**6, integer=True),
+    "ply_voxel_size": (POSITIVE, None),
+    "ply_outlier_std": (POSITIVE, None),
+    "overwrite": BOOL,
 }
 
 
@@ -61,10 +68,37 @@ def read_model(path: str | Path):
         if sub.is_dir():
             return read_model(sub)
         raise InputError(f"{path}: not a COLMAP model folder (no cameras.bin/.txt, images, points3D)")
+    from pme_sfm import child_process
+
+    # A corrupt model can make pycolmap allocate without bound or loop for ever: it is read once
+    # in a child with a memory and time limit, and only a model that read there is read here.
     try:
-        return pycolmap.Reconstruction(str(path))
-    except Exception as e:  # a corrupt model raises a bare RuntimeError/ValueError from C++
-        raise InputError(f"{path}: cannot read the COLMAP model ({e})") from None
+        child_process.call(_probe_model, (str(path),), timeout_s=MODEL_READ_TIMEOUT_S,
+                           what=f"reading the COLMAP model {path}")
+    except StageError as e:
+        raise InputError(f"{path}: cannot read the COLMAP model ({str(e).split(' failed: ')[-1]})") from None
+    return pycolmap.Reconstruction(str(path))
+
+
+MODEL_READ_TIMEOUT_S = 300.0
+
+
+def _probe_model(path: str) -> int:
+    """Read the model at ``path`` under a memory limit (the process's size now + 2 GiB + 32 x the
+    files); returns its number of points. Runs in a child process."""
+    import resource
+
+    import pycolmap
+
+    files = sum(f.stat().st_size for f in Path(path).iterdir() if f.is_file())
+    with open("/proc/self/statm") as f:
+        vsize = int(f.read().split()[0]) * resource.getpagesize()
+    limit = vsize + 2 * 2**30 + 32 * files
+    resource.setrlimit(resource.RLIMIT_AS, (limit, limit))
+    try:
+        return pycolmap.Reconstruction(path).num_points3D()
+    except MemoryError:
+        raise ValueError("it would need more memory than its size allows: corrupt") from None
 
 
 def _pose(img) -> tuple[np.ndarray, np.ndarray]:
@@ -211,10 +245,10 @@ def main(human_model: str | Path, scene_model: str | Path, out_dir: str | Path,
          config: dict | None = None) -> Path:
     """Merge ``scene_model`` into ``human_model``'s frame; writes OUT/sparse/0, OUT/points.ply,
     OUT/merge.json. Returns ``out_dir``."""
-    from pme_sfm.atomic import atomic_dir, write_json
+    from pme_sfm.atomic import atomic_dir, write_colmap_model, write_json
     from pme_sfm.pointcloud import write_point_cloud
 
-    conf = merge_options(config, default_conf, "merge")
+    conf = merge_options(config, default_conf, "merge", option_constraints)
     human_model, scene_model, out_dir = Path(human_model), Path(scene_model), Path(out_dir)
     human, scene = read_model(human_model), read_model(scene_model)
     shared = shared_images(human, scene)
@@ -236,10 +270,8 @@ def main(human_model: str | Path, scene_model: str | Path, out_dir: str | Path,
     logger.info("merge: %d shared images, %s, scale %.4f, centre residual max %.3g", len(shared), method,
                 sim.scale, max(residuals.values()))
     merged, info = merge_reconstructions(human, scene, sim)
-    with atomic_dir(out_dir, overwrite=bool(conf["overwrite"])) as tmp:
-        model_dir = tmp / "sparse" / "0"
-        model_dir.mkdir(parents=True)
-        merged.write(str(model_dir))
+    with atomic_dir(out_dir, overwrite=bool(conf["overwrite"]), inputs=[human_model, scene_model]) as tmp:
+        write_colmap_model(merged, tmp / "sparse" / "0")
         pts = np.array([p.xyz for p in merged.points3D.values()], float).reshape(-1, 3)
         cols = np.array([p.color for p in merged.points3D.values()], np.uint8).reshape(-1, 3)
         if len(pts):
@@ -264,10 +296,13 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                         help="RANSAC threshold on camera centres, fraction of the camera extent")
     parser.add_argument("--voxel-size", type=float, default=None,
                         help="voxel down-sampling of points.ply (model units)")
+    parser.add_argument("--overwrite", action="store_true",
+                        help="replace OUT if it exists (only a folder pme_sfm wrote)")
 
 
 def cli(args: argparse.Namespace) -> int:
     out = main(args.human_model, args.scene_model, args.output,
-               {"max_center_error_rel": args.max_center_error_rel, "ply_voxel_size": args.voxel_size})
+               {"max_center_error_rel": args.max_center_error_rel, "ply_voxel_size": args.voxel_size,
+                "overwrite": args.overwrite})
     logger.info("merged model: %s", out / "sparse" / "0")
     return 0

@@ -60,8 +60,10 @@ BACKGROUNDS = ("media", "blank")
 default_conf = {
     "frame": None,         # frame to draw; None = the first frame that has poses
     "background": "media",  # "media": the camera's image (blank canvas without media); "blank": always blank
+    "overwrite": False,    # replace an existing output folder (only one that pme_sfm wrote)
 }
 BLANK_BGR = (48, 48, 48)
+MAX_VIEW_SIDE_PX = 4096
 
 
 def contact_sheet(images: list[np.ndarray], labels: list[str], tile_height: int = 360,
@@ -113,9 +115,18 @@ def render_views(scene_dir: str | Path, identities: dict[tuple[str, int], np.nda
         image = _read_frame(media, frame) if media is not None else None
         if media is not None and image is None:
             logger.warning("%s: no frame %d; camera %r drawn on a blank canvas", media, frame, cam)
+        # views beyond MAX_VIEW_SIDE_PX are drawn scaled down: a picture to look at, not a canvas
+        # of whatever size cameras.json claims
+        scale = min(1.0, MAX_VIEW_SIDE_PX / max(camera.width, camera.height))
+        size_wh = (max(1, round(camera.width * scale)), max(1, round(camera.height * scale)))
         if image is None:
-            image = np.full((camera.height, camera.width, 3), BLANK_BGR, np.uint8)
-        kps = pf.keypoints if pf is not None else np.zeros((0, 17, 3))
+            image = np.full((size_wh[1], size_wh[0], 3), BLANK_BGR, np.uint8)
+        elif scale < 1:
+            import cv2
+
+            image = cv2.resize(image, size_wh, interpolation=cv2.INTER_AREA)
+        kps = pf.keypoints.copy() if pf is not None else np.zeros((0, 17, 3))
+        kps[..., :2] *= scale
         ids = identities.get((cam, frame))
         if ids is not None and len(ids) != len(kps):
             raise InputError(f"identities of ({cam!r}, frame {frame}) list {len(ids)} ids for {len(kps)} people")
@@ -129,34 +140,43 @@ def views_sheet(frame: int, views: dict[str, np.ndarray]) -> np.ndarray:
 
 
 def draw_overlays(scene_dir: str | Path, identities: dict[tuple[str, int], np.ndarray] | None,
-                  out_dir: str | Path, frame: int | None = None, background: str = "media") -> list[Path]:
+                  out_dir: str | Path, frame: int | None = None, background: str = "media",
+                  overwrite: bool = False) -> list[Path]:
     """One image per view ``out_dir/<camera>_<frame:06d>.jpg`` with people coloured by identity
     (``render_views``), and all views tiled in ``out_dir/all_views.jpg``. ``out_dir`` appears
     complete or not at all. Returns the written files, all_views.jpg last."""
     import cv2
 
-    from pme_sfm.atomic import atomic_dir
+    from pme_sfm.atomic import atomic_dir, disk_full_hint
 
     frame, views = render_views(scene_dir, identities, frame, background)
     out_dir = Path(out_dir)
     images = {f"{cam}_{frame:06d}.jpg": view for cam, view in views.items()}
     images["all_views.jpg"] = views_sheet(frame, views)
-    with atomic_dir(out_dir) as tmp:
+    with atomic_dir(out_dir, overwrite=overwrite, inputs=[scene_dir]) as tmp:
         for name, image in images.items():
             if not cv2.imwrite(str(tmp / name), image):
-                raise OSError(f"{out_dir / name}: could not write the image")
+                import errno
+
+                raise OSError(errno.EIO, f"could not write the image{disk_full_hint(out_dir.parent)}",
+                              str(out_dir / name))
     return [out_dir / name for name in images]
 
 
 def main(scene_dir, identities_path, out_dir, config: dict | None = None) -> Path:
     """Draw ``out_dir`` (one image per view and all_views.jpg) from a scene and its
     identities.jsonl (None: everyone grey). config: frame, background. Returns ``out_dir``."""
-    from pme_sfm.options import merge_options
-    from pme_sfm.scene import read_identities
+    from pme_sfm.options import BOOL, Number, OneOf, merge_options
+    from pme_sfm.scene import check_identities, read_identities
 
-    conf = merge_options(config, default_conf, "overlays")
-    identities = read_identities(identities_path) if identities_path is not None else None
-    draw_overlays(scene_dir, identities, out_dir, frame=conf["frame"], background=conf["background"])
+    conf = merge_options(config, default_conf, "overlays", {
+        "frame": (Number(0, 10**9, integer=True), None), "background": OneOf(BACKGROUNDS), "overwrite": BOOL})
+    identities = None
+    if identities_path is not None:
+        identities = read_identities(identities_path)
+        check_identities(Path(identities_path), identities, load_scene(scene_dir))
+    draw_overlays(scene_dir, identities, out_dir, frame=conf["frame"], background=conf["background"],
+                  overwrite=conf["overwrite"])
     return Path(out_dir)
 
 
@@ -168,9 +188,12 @@ def add_arguments(parser) -> None:
     parser.add_argument("--frame", type=int, default=None, help="frame to draw (default: the first with poses)")
     parser.add_argument("--background", choices=BACKGROUNDS, default="media",
                         help="'media': the camera's image (blank without media); 'blank': always blank")
+    parser.add_argument("--overwrite", action="store_true",
+                        help="replace OUT if it exists (only a folder pme_sfm wrote)")
 
 
 def cli(args) -> int:
-    out = main(args.scene, args.identities, args.output, {"frame": args.frame, "background": args.background})
+    out = main(args.scene, args.identities, args.output, {"frame": args.frame, "background": args.background,
+                                                            "overwrite": args.overwrite})
     logger.info("overlays: %s (all views: %s)", out, out / "all_views.jpg")
     return 0

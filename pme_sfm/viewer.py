@@ -36,6 +36,7 @@ from pathlib import Path
 import numpy as np
 
 from pme_sfm.errors import InputError, StageError
+from pme_sfm.options import BOOL, COUNT, TEXT, Items, Number, merge_options
 from pme_sfm.palette import identity_rgb
 from pme_sfm.skeleton import COCO17_BONES
 
@@ -575,26 +576,28 @@ def write_recording(data: ViewData, path: str | Path, conf: dict) -> Path:
     return path
 
 
+FRAME = (Number(integer=True), None)
+option_constraints = {
+    "output": (TEXT, None), "frames": (Items((FRAME, FRAME)), TEXT, None), "media": BOOL,
+    "media_max_side_px": Number(16, None), "jpeg_quality": Number(1, 100, integer=True), "media_every": COUNT,
+    "reprojection": BOOL, "min_score": Number(), "scene_points": BOOL, "progress": BOOL,
+}
+
+
 def merge_conf(config: dict | None) -> dict:
     """``config`` over ``default_conf``, checked (InputError for unknown keys or bad values)."""
-    from pme_sfm.options import is_number, merge_options
-
-    conf = merge_options(config, default_conf, "view")
-    if not (isinstance(conf["jpeg_quality"], int) and 1 <= conf["jpeg_quality"] <= 100):
-        raise InputError(f"view: jpeg_quality must be an integer in 1..100, got {conf['jpeg_quality']!r}")
-    if not (isinstance(conf["media_every"], int) and conf["media_every"] >= 1):
-        raise InputError(f"view: media_every must be a positive integer, got {conf['media_every']!r}")
-    if not (is_number(conf["media_max_side_px"]) and conf["media_max_side_px"] >= 16):
-        raise InputError(f"view: media_max_side_px must be a number >= 16, got {conf['media_max_side_px']!r}")
-    if not (is_number(conf["min_score"])):
-        raise InputError(f"view: min_score must be a number, got {conf['min_score']!r}")
-    if conf["frames"] is not None:
-        frames = conf["frames"]
-        if isinstance(frames, str):
-            conf["frames"] = parse_frames(frames)
-        elif not (isinstance(frames, (list, tuple)) and len(frames) == 2
-                  and all(v is None or isinstance(v, int) for v in frames)):
-            raise InputError(f"view: frames must be [first, end] (ints or null) or 'FIRST:END', got {frames!r}")
+    config = dict(config or {})
+    if isinstance(config.get("output"), Path):
+        config["output"] = str(config["output"])
+    conf = merge_options(config, default_conf, "view", option_constraints)
+    if isinstance(conf["frames"], str):
+        conf["frames"] = parse_frames(conf["frames"])
+    elif conf["frames"] is not None:
+        conf["frames"] = [None if v is None else int(v) for v in conf["frames"]]
+    if conf["output"] is not None and Path(conf["output"]).suffix != ".rrd":
+        raise InputError(f"{conf['output']}: a recording file's name must end in .rrd")
+    for key in ("jpeg_quality", "media_every"):
+        conf[key] = int(conf[key])
     return conf
 
 

@@ -73,13 +73,13 @@ def test_features_are_read(tmp_path):
     (lambda root: (root / "poses" / "left" / "clip_000007_keypoints.json").write_text(
         json.dumps({"people": [{"pose_keypoints_2d": [1.0] * 30}]})), "30 values"),
     (lambda root: (root / "poses" / "left" / "clip_000007_keypoints.json").write_text(
-        '{"people": [{"pose_keypoints_2d": [' + ",".join(["NaN"] * 51) + "]}]}"), "NaN"),
+        '{"people": [{"pose_keypoints_2d": [' + ",".join(["NaN"] * 51) + "]}]}"), "not finite numbers"),
     (lambda root: (root / "cameras.json").write_text(json.dumps(
         {"cameras": {"left": {"model": "FISHY", "width": 1, "height": 1, "params": []}}})),
      "unknown camera model 'FISHY'"),
     (lambda root: (root / "cameras.json").write_text(json.dumps(
         {"cameras": {"left": {"model": "PINHOLE", "width": 640, "height": 480, "params": [1, 2]}}})),
-     "needs 4 numeric params"),
+     "needs 4 finite numbers"),
     (lambda root: (root / "poses" / "left" / "clip_000007_keypoints.json").write_text(
         json.dumps({"people": [person(17, feature=[1.0]), person(17)]})), "some people carry a feature"),
 ])
@@ -186,8 +186,8 @@ def test_staged_outputs_keep_other_stages_files(tmp_path):
     from pme_sfm.atomic import staged_outputs, write_json
 
     out = tmp_path / "out"
-    out.mkdir()
-    (out / "identities.jsonl").write_text("{}\n")
+    with staged_outputs(out) as tmp:  # the matching stage
+        (tmp / "identities.jsonl").write_text("{}\n")
     with staged_outputs(out) as tmp:
         (tmp / "sparse").mkdir()
         write_json(tmp / "report.json", {"ok": True})
@@ -202,6 +202,7 @@ def test_staged_outputs_keep_other_stages_files(tmp_path):
         with staged_outputs(out, overwrite=False) as tmp:
             write_json(tmp / "report.json", {})
     assert sorted(p.name for p in tmp_path.iterdir()) == ["out"], "no temporary folders left"
+    assert not [p for p in out.iterdir() if p.name.startswith(".tmp")], "no temporary folders left"
 
 
 def test_compressed_writes_survive_pycolmap():

@@ -238,10 +238,11 @@ def test_frames_option_is_checked(bad):
 
 def test_without_rerun_view_says_how_to_install_it(tmp_path, monkeypatch, caplog):
     monkeypatch.setitem(sys.modules, "rerun", None)   # `import rerun` now raises ImportError
-    (tmp_path / "cameras.json").write_text("{}")       # `run` checks for rerun before reading the scene
+    (tmp_path / "scene").mkdir()
+    (tmp_path / "scene" / "cameras.json").write_text("{}")   # `run` checks for rerun before reading the scene
     with caplog.at_level(logging.ERROR):
         assert cli_main(["view", str(tmp_path)]) == 1
-        assert cli_main(["run", str(tmp_path), "-o", str(tmp_path / "out"), "--view"]) == 1
+        assert cli_main(["run", str(tmp_path / "scene"), "-o", str(tmp_path / "out"), "--view"]) == 1
     errors = [r.getMessage() for r in caplog.records if r.levelno >= logging.ERROR]
     assert len(errors) == 2 and all("pip install" in e and ".[viewer]" in e and "\n" not in e for e in errors)
     assert not (tmp_path / "out").exists()
@@ -310,3 +311,13 @@ def test_floor_world_frame_gets_z_up_and_a_floor_grid(synthetic_run, tmp_path):
     assert rows["/world"][0]["ViewCoordinates:xyz"] == [[3, 5, 1]]          # right, forward, up: z up
     lines = np.array(rows["/world/floor"][0]["LineStrips3D:strips"])
     assert lines.shape[1:] == (2, 3) and len(lines) > 4 and np.all(lines[..., 2] == 0)
+
+
+@pytest.mark.parametrize("config, named", [({"jpeg_quality": 0}, "jpeg_quality"), ({"frames": [1]}, "frames"),
+                                           ({"media_every": 0}, "media_every"), ({"output": "x.json"}, "x.json"),
+                                           ({"colour": "red"}, "colour")])
+def test_bad_options_are_refused_before_any_work(config, named, tmp_path):
+    from pme_sfm import viewer
+
+    with pytest.raises(InputError, match=named):
+        viewer.main(tmp_path / "missing", None, config)

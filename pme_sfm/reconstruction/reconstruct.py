@@ -33,14 +33,15 @@ import numpy as np
 
 from pme_sfm import skeleton
 from pme_sfm.alignment import camera_center
-from pme_sfm.atomic import staged_outputs, write_json
+from pme_sfm.atomic import disk_full_hint, staged_outputs, write_colmap_model, write_json
 from pme_sfm.errors import InputError, StageError
-from pme_sfm.options import is_number, merge_options
+from pme_sfm.options import (BOOL, FRACTION, OBJECT, POSITIVE, TEXT, Items, ListOf, Number, OneOf,
+                             merge_options)
 from pme_sfm.reconstruction import database, export, mapping, scale, smoothing
 from pme_sfm.reconstruction.correspondences import (Observations, all_matches, build_observations,
-                                                    min_score_per_joint)
+                                                    min_score_per_joint, thinnest_spread_px)
 from pme_sfm.reconstruction.database import estimate_pair_geometry, write_database
-from pme_sfm.scene import Scene, load_scene, read_identities, write_skeletons
+from pme_sfm.scene import Scene, check_identities, load_scene, read_identities, write_skeletons
 
 logger = logging.getLogger(__name__)
 
@@ -54,6 +55,8 @@ default_conf = {
                                       # pair's matches, clipped to 12..30 (30 on video, lower on one instant)
     "min_num_inliers": "auto",        # two-view inliers for a pair to be used (also the mapper's
                                       # min_num_matches and initial / absolute-pose inliers); auto as above
+    "min_inlier_ratio": 0.5,          # ... and at least this fraction of its matches (true pairs: 0.64-0.98
+                                      # on Shelf, pizza, synthetic; unrelated people: 0.31)
     "mapper": "incremental",          # "incremental" (COLMAP) or "global" (GLOMAP)
     "max_reproj_error": 4.0,          # model points: drop observations beyond this, x joint_noise_px
     "min_track_length": 2,            # model points seen by fewer cameras are dropped; 2 keeps two-view
@@ -90,6 +93,7 @@ default_conf = {
     "max_two_view_disagreement_deg": 30.0,  # a model agrees with the two-view geometries when its relative
                                       # rotations are this close to theirs (median over pairs; right models
                                       # 3-8 deg on the scenes here, depth-reversed ones about 95)
+    "mapper_timeout_s": 3600.0,       # one mapper run is stopped after this long (None = no limit)
     "text": False,                    # also write the model as COLMAP text
     "fps": None,                      # frame rate of the TRC files; None = the videos' rate, else 30
     "incremental_options": {},        # overrides for pycolmap.IncrementalPipelineOptions (nested dict)
@@ -97,6 +101,49 @@ default_conf = {
     "overwrite": True,                # replace an existing output folder
     "scene_features": "auto",         # background SIFT in the same images: True, False, "auto" (= when media exist)
     "scene_feature_options": {},      # options of pme_sfm.scene_features (frames, num_frames, max_error_px, ...)
+}
+
+
+_PX = Number(0, 1000, low_open=True)  # a pixel threshold (x joint_noise_px)
+option_constraints = {
+    "joints": ListOf(Number(0, skeleton.NUM_JOINTS - 1, integer=True), min_length=1,
+                     max_length=skeleton.NUM_JOINTS),
+    "min_score": (FRACTION, ListOf(FRACTION, length=skeleton.NUM_JOINTS)),
+    "joint_noise_px": Number(0, 100, low_open=True),
+    "two_view_max_error": _PX,
+    "two_view_confidence": Number(0, 1, low_open=True, high_open=True),
+    "min_num_matches": (OneOf(("auto",)), Number(5, 10**9, integer=True)),
+    "min_num_inliers": (OneOf(("auto",)), Number(5, 10**9, integer=True)),
+    "min_inlier_ratio": FRACTION,
+    "mapper": OneOf(("incremental", "global")),
+    "max_reproj_error": _PX,
+    "min_track_length": Number(2, 1000, integer=True),
+    "triangulation_max_error": _PX,
+    "min_tri_angle_deg": Number(0, 90),
+    "skeleton_min_score": FRACTION,
+    "max_gap_frames": Number(0, 10**6, integer=True),
+    "bone_outlier_rel": Number(0, 10),
+    "median_filter_frames": Number(0, 1000, integer=True),
+    "skeleton_source": OneOf(("model", "dlt")),
+    "fix_left_right": BOOL,
+    "stature_m": Number(0.3, 3.0),
+    "lower_leg_m": (Number(0.05, 1.5), None),
+    "camera_distance": (Items((TEXT, TEXT, Number(0, 10**6, low_open=True))), None),
+    "world_frame": OneOf(("camera", "floor")),
+    "origin_camera": (TEXT, None),
+    "ankle_height_m": Number(0, 0.5),
+    "fixed_cam_from_world": (OBJECT, None),
+    "seed": Number(0, 2**31 - 1, integer=True),
+    "mapper_restarts": Number(1, 100, integer=True),
+    "max_two_view_disagreement_deg": Number(0, 180, low_open=True),
+    "mapper_timeout_s": (POSITIVE, None),
+    "text": BOOL,
+    "fps": (Number(0, 10**4, low_open=True), None),
+    "incremental_options": OBJECT,
+    "global_options": OBJECT,
+    "overwrite": BOOL,
+    "scene_features": (BOOL, OneOf(("auto",))),
+    "scene_feature_options": OBJECT,
 }
 
 
@@ -118,28 +165,19 @@ class Reconstruction:
 
 
 def merge_conf(config: dict | None) -> dict:
-    conf = merge_options(config, default_conf, "reconstruct")
-    if conf["mapper"] not in ("incremental", "global"):
-        raise InputError(f"reconstruct: mapper must be 'incremental' or 'global', got {conf['mapper']!r}")
-    if conf["skeleton_source"] not in ("model", "dlt"):
-        raise InputError(f"reconstruct: skeleton_source must be 'model' or 'dlt', got {conf['skeleton_source']!r}")
-    if conf["world_frame"] not in ("camera", "floor"):
-        raise InputError(f"reconstruct: world_frame must be 'camera' or 'floor', got {conf['world_frame']!r}")
-    if conf["scene_features"] not in (True, False, "auto"):
-        raise InputError(f"reconstruct: scene_features must be true, false or 'auto', got {conf['scene_features']!r}")
-    if not conf["joint_noise_px"] > 0:
-        raise InputError(f"reconstruct: joint_noise_px must be > 0, got {conf['joint_noise_px']}")
-    limit = conf["max_two_view_disagreement_deg"]
-    if not (is_number(limit) and 0 < limit <= 180):
-        raise InputError("reconstruct: max_two_view_disagreement_deg must be in (0, 180], got "
-                         f"{conf['max_two_view_disagreement_deg']!r}")
-    fps = conf["fps"]
-    if fps is not None and not (is_number(fps) and fps > 0):
-        raise InputError(f"reconstruct: fps must be a number > 0 (or None), got {conf['fps']!r}")
-    try:
-        np.broadcast_to(np.asarray(conf["min_score"], float), (skeleton.NUM_JOINTS,))
-    except ValueError:
-        raise InputError(f"reconstruct: min_score must be a number or {skeleton.NUM_JOINTS} numbers") from None
+    """``default_conf`` updated by ``config``, every value checked against ``option_constraints``
+    and the pycolmap overrides against pycolmap's own options (InputError before any work)."""
+    conf = merge_options(config, default_conf, "reconstruct", option_constraints)
+    from pme_sfm import scene_features
+
+    scene_features.merge_conf(conf["scene_feature_options"])
+    for key in ("incremental_options", "global_options"):
+        if conf[key]:
+            make_options = mapping.incremental_options if key == "incremental_options" else mapping.global_options
+            try:
+                make_options(1.0, 30, 0, conf[key])
+            except (ValueError, TypeError, AttributeError, RuntimeError) as e:
+                raise InputError(f"reconstruct: {key} {conf[key]!r} are not pycolmap options ({e})") from None
     return conf
 
 
@@ -152,13 +190,8 @@ def pair_thresholds(conf: dict, raw_matches: dict) -> dict:
     counts = [len(m) for m in raw_matches.values() if len(m)]
     auto = int(np.clip(round(0.5 * np.median(counts)), 12, 30)) if counts else 30
     out = {}
-    for key in ("min_num_matches", "min_num_inliers"):
-        value = conf[key]
-        if value == "auto":
-            value = auto
-        elif not (isinstance(value, (int, float)) and value >= 5):
-            raise InputError(f"reconstruct: {key} must be 'auto' or a number >= 5, got {value!r}")
-        out[key] = int(value)
+    for key in ("min_num_matches", "min_num_inliers"):  # checked by option_constraints
+        out[key] = auto if conf[key] == "auto" else int(conf[key])
     return out
 
 
@@ -275,15 +308,24 @@ def interpolate_gaps(skeletons: dict[int, dict[int, np.ndarray]], max_gap_frames
 
 
 def _map(db_path: Path, work_dir: Path, conf: dict, noise: float, seed: int) -> list:
-    """One mapper run with ``seed``; its models, largest first."""
+    """One mapper run with ``seed``; its models, largest first. The mapper runs in a child process
+    that Ctrl-C and ``mapper_timeout_s`` end (COLMAP's C++ loop does not return to Python)."""
     import pycolmap
 
-    if conf["mapper"] == "incremental":
-        options = mapping.incremental_options(noise, conf["min_num_inliers"], seed, conf["incremental_options"])
-    else:
-        options = mapping.global_options(noise, conf["min_num_inliers"], seed, conf["global_options"])
-    pycolmap.set_random_seed(seed)
-    return mapping.run_mapper(db_path, work_dir, conf["mapper"], options)
+    from pme_sfm import child_process
+
+    overrides = conf["incremental_options"] if conf["mapper"] == "incremental" else conf["global_options"]
+    args = (db_path, work_dir, conf["mapper"], noise, conf["min_num_inliers"], seed, overrides,
+            int(pycolmap.logging.minloglevel))
+    try:
+        folders = child_process.call(mapping.map_to_disk, args, timeout_s=conf["mapper_timeout_s"],
+                                     what=f"COLMAP's {conf['mapper']} mapper (seed {seed})")
+    except child_process.ChildTimeout as e:
+        raise ReconstructionError(f"{e}; raise mapper_timeout_s, or check the joints for degenerate input "
+                                  "(e.g. every joint at one pixel)") from None
+    except StageError as e:
+        raise StageError(f"{e}{disk_full_hint(work_dir.parent)}") from None
+    return [pycolmap.Reconstruction(folder) for folder in folders]
 
 
 def _model_size(model, image_ids: dict[str, int], geometries: dict, max_disagreement_deg: float) -> dict:
@@ -338,16 +380,28 @@ def run_reconstruction(scene: Scene, identities: dict[tuple[str, int], np.ndarra
     matches = {p: m for p, m in raw_counts.items() if len(m) >= conf["min_num_matches"]}
     lap("correspondences_s")
 
-    geometries = {}
+    geometries, degenerate = {}, {}
     for (a, b), m in matches.items():
+        spread = min(thinnest_spread_px(obs.xy[a][m[:, 0]]), thinnest_spread_px(obs.xy[b][m[:, 1]]))
+        if spread < noise:
+            degenerate[f"{a}-{b}"] = round(spread, 3)
+            continue
         geo = estimate_pair_geometry(scene.cameras[a], scene.cameras[b], obs.xy[a][m[:, 0]], obs.xy[b][m[:, 1]],
                                      max_error_px=conf["two_view_max_error"] * noise,
                                      confidence=conf["two_view_confidence"], seed=conf["seed"])
         n_in = 0 if geo is None else int(geo.inliers.sum())
         logger.debug("pair %s-%s: %d matches, %d inliers", a, b, len(m), n_in)
-        if geo is not None and n_in >= conf["min_num_inliers"]:
+        # unrelated people fit an essential matrix by chance at a ratio near 0.3, true matches at 0.6+
+        if geo is not None and n_in >= conf["min_num_inliers"] and n_in >= conf["min_inlier_ratio"] * len(m):
             geometries[(a, b)] = geo
     lap("two_view_geometry_s")
+    if degenerate:
+        logger.warning("camera pairs whose matched joints lie on one point or line (spread in px below "
+                       "joint_noise_px %g), not used: %s", noise, degenerate)
+        if not geometries:
+            raise ReconstructionError(f"degenerate input: in every camera pair the matched joints lie on one "
+                                      f"point or one line (thinnest spread in px: {degenerate}); check the "
+                                      f"pose files in {scene.root / 'poses'}")
     diag = _camera_diagnostics(obs, matches, geometries, conf)
 
     db_path = work_dir / "database.db"
@@ -521,13 +575,9 @@ def trc_settings(scene: Scene, fps: float | None, world_frame: str) -> dict:
 def write_outputs(res: Reconstruction, cameras, out: Path, text: bool = False) -> None:
     """Every output file of the stage into ``out`` (a temporary folder)."""
     tic = time.perf_counter()
-    sparse = out / "sparse" / "0"
-    sparse.mkdir(parents=True)
-    res.model.write_binary(str(sparse))
+    write_colmap_model(res.model, out / "sparse" / "0")
     if text:
-        text_dir = out / "sparse" / "0_text"
-        text_dir.mkdir(parents=True)
-        res.model.write_text(str(text_dir))
+        write_colmap_model(res.model, out / "sparse" / "0_text", text=True)
     export.write_keypoints_index(out / "keypoints_index.npz", database.index_keys(res.observations.keys,
                                                                                    res.scene_rows))
     write_skeletons(out / "skeletons.jsonl", res.skeletons)
@@ -557,12 +607,11 @@ def main(scene_dir, identities_path, out_dir, config: dict | None = None) -> Pat
     scene = load_scene(scene_dir)
     identities = read_identities(identities_path)
     check_camera_names(conf, scene)
-    unknown = sorted({c for c, _ in identities} - set(scene.camera_names))
-    if unknown:
-        raise InputError(f"{identities_path}: camera(s) {unknown} are not in the scene {scene_dir}")
+    check_identities(Path(identities_path), identities, scene)
     out_dir = Path(out_dir)
     t0 = time.perf_counter()
-    with staged_outputs(out_dir, overwrite=conf["overwrite"]) as tmp:
+    with staged_outputs(out_dir, overwrite=conf["overwrite"], inputs=[scene_dir, identities_path],
+                        expected=["sparse", "skeletons.jsonl", "report.json"]) as tmp:
         res = run_reconstruction(scene, identities, tmp, conf)
         shutil.rmtree(tmp / ".work", ignore_errors=True)
         write_outputs(res, scene.cameras, tmp, text=conf["text"])
