@@ -38,7 +38,7 @@ import numpy as np
 from pme_sfm.errors import InputError, StageError
 from pme_sfm.options import BOOL, COUNT, TEXT, Items, Number, merge_options
 from pme_sfm.palette import identity_rgb
-from pme_sfm.skeleton import COCO17_BONES
+from pme_sfm.skeleton import COCO17_BONES, NUM_JOINTS
 
 logger = logging.getLogger(__name__)
 
@@ -159,11 +159,15 @@ def _scene_points(out_dir: Path, rec, scene) -> tuple[np.ndarray, np.ndarray] | 
     index = out_dir / "keypoints_index.npz"
     if not index.is_file():
         return None
-    with np.load(index) as data:
-        offsets = {}
-        for cam in [str(c) for c in data["cameras"]]:
-            keys = data[f"keys_{cam}"]
-            offsets[cam] = int(np.argmax((keys >= 0).any(axis=1))) if (keys >= 0).any() else len(keys)
+    try:
+        with np.load(index) as data:
+            offsets = {}
+            for cam in [str(c) for c in data["cameras"]]:
+                keys = np.asarray(data[f"keys_{cam}"]).reshape(-1, 3)
+                offsets[cam] = int(np.argmax((keys >= 0).any(axis=1))) if (keys >= 0).any() else len(keys)
+    except Exception as e:  # not an npz, a missing array, a wrong shape: numpy and zipfile raise many types
+        raise InputError(f"{index}: expected `cameras` and `keys_<camera>` [N x 3] arrays "
+                         f"({type(e).__name__}: {str(e).splitlines()[0] if str(e) else ''})") from None
     if not any(offsets.values()):
         return None
     images = {}
@@ -233,6 +237,12 @@ def load_view_data(out_dir: str | Path, scene_dir: str | Path | None = None, con
     model_cams, rec = _model_cameras(out_dir)
     skeletons_path = out_dir / "skeletons.jsonl"
     skeletons = read_skeletons(skeletons_path) if skeletons_path.is_file() else {}
+    for f, people in skeletons.items():
+        for pid, joints in people.items():
+            if joints.shape != (NUM_JOINTS, 3):
+                raise InputError(f"{skeletons_path}: frame {f}, person {pid}: {joints.shape[0]} joints of "
+                                 f"{joints.shape[-1] if joints.ndim == 2 else '?'} coordinates, expected "
+                                 f"{NUM_JOINTS} COCO-17 joints of 3")
     report_path = out_dir / "report.json"
     report = load_json(report_path, "the report of `pme-sfm run`") if report_path.is_file() else {}
     matching_path = out_dir / "matching.json"

@@ -214,8 +214,29 @@ def _bad_frames(tmp_path, synthetic_run):
             "skeletons.jsonl", tmp_path)
 
 
+def _copied_out(tmp_path, synthetic_run, name: str, content: str):
+    out = tmp_path / "out_copy"
+    shutil.copytree(synthetic_run[1], out, ignore=shutil.ignore_patterns("*.rrd"))
+    (out / name).write_text(content)
+    return [str(out), "--save", str(tmp_path / "r.rrd")], name, tmp_path
+
+
+def _bad_index(tmp_path, synthetic_run):
+    return _copied_out(tmp_path, synthetic_run, "keypoints_index.npz", "not an npz")
+
+
+def _bad_report(tmp_path, synthetic_run):
+    return _copied_out(tmp_path, synthetic_run, "report.json", "{cameras_registered")
+
+
+def _short_skeleton(tmp_path, synthetic_run):
+    row = {"frame": 0, "people": [{"id": 0, "joints": [[0.0, 0.0, 1.0]] * 16}]}
+    return _copied_out(tmp_path, synthetic_run, "skeletons.jsonl", json.dumps(row) + "\n")
+
+
 @pytest.mark.slow
-@pytest.mark.parametrize("make", [_bad_out, _bad_scene, _bad_frames], ids=["no_model", "other_scene", "frames"])
+@pytest.mark.parametrize("make", [_bad_out, _bad_scene, _bad_frames, _bad_index, _bad_report, _short_skeleton],
+                         ids=["no_model", "other_scene", "frames", "index", "report", "skeleton"])
 def test_bad_input_is_one_line_naming_the_file_and_writes_nothing(make, synthetic_run, tmp_path, caplog):
     args, named, folder = make(tmp_path, synthetic_run)
     before = sorted(p.name for p in folder.iterdir())
