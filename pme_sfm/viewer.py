@@ -565,9 +565,12 @@ def _log_views(rec, rr, data: ViewData, vc: ViewCamera, f: int, conf: dict, radi
 def write_recording(data: ViewData, path: str | Path, conf: dict) -> Path:
     """Write the recording to ``path`` atomically (a temporary sibling, then os.replace)."""
     rr = require_rerun()
+    from pme_sfm.atomic import remove_stale_temporaries
+
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
-    tmp = path.with_name(f".tmp-{path.name}-{os.getpid()}")
+    remove_stale_temporaries(path.parent, path.name)   # what a killed `view` left
+    tmp = path.with_name(f".tmp-{path.name}-{os.getpid()}-rrd")   # atomic.py's naming: removable once we are gone
     rec = rr.RecordingStream("pme_sfm", recording_id=f"pme_sfm:{data.out_dir.resolve()}")
     try:
         rec.set_sinks(rr.FileSink(str(tmp)), default_blueprint=blueprint(data))

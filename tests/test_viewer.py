@@ -342,3 +342,15 @@ def test_bad_options_are_refused_before_any_work(config, named, tmp_path):
 
     with pytest.raises(InputError, match=named):
         viewer.main(tmp_path / "missing", None, config)
+
+
+@pytest.mark.slow
+def test_a_killed_view_leaves_a_temporary_that_the_next_one_removes(synthetic_run, tmp_path):
+    from pme_sfm import viewer
+
+    dead = subprocess.run([sys.executable, "-c", "import os; print(os.getpid())"], capture_output=True,
+                          text=True).stdout.strip()
+    stale = tmp_path / f".tmp-rec.rrd-{dead}-rrd"
+    stale.write_bytes(b"half a recording")
+    viewer.main(synthetic_run[1], None, {"output": str(tmp_path / "rec.rrd"), "frames": "0:2"})
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["rec.rrd"]
