@@ -182,6 +182,10 @@ def read_run_config(path: Path) -> dict:
     for stage in stages:
         if not isinstance(data.get(stage, {}), dict):
             raise InputError(f"{path}: {stage!r} must be an object of {stage} options")
+    try:
+        merge_conf(data)  # every option checked now, and the error names the file
+    except InputError as e:
+        raise InputError(f"{path}: {e}") from None
     return data
 
 

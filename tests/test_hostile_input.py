@@ -51,8 +51,17 @@ def _dump(obj) -> str:
     return json.dumps(obj, allow_nan=True, default=str)
 
 
-def _is_one_line_naming(err: InputError, path: Path) -> bool:
-    return str(path) in str(err) and "\n" not in str(err).replace(repr("\n")[1:-1], "")
+def accepted(read, *args, names: Path):
+    """``read(*args)``, or None when it raised an InputError whose one line names ``names``
+    (any other exception fails the test); counts both outcomes in hypothesis' statistics."""
+    try:
+        result = read(*args)
+    except InputError as e:
+        assert str(names) in str(e) and "\n" not in str(e), str(e)
+        event("refused with InputError")
+        return None
+    event("accepted")
+    return result
 
 
 def _fresh(tmp_path: Path, name: str) -> Path:
@@ -89,14 +98,8 @@ cameras_files = st.one_of(
 @given(content=cameras_files)
 def test_cameras_json_gives_cameras_or_one_line(tmp_path, content):
     path = _write(_fresh(tmp_path, "cam") / "cameras.json", content)
-    try:
-        cameras = read_cameras(path)
-    except InputError as e:
-        assert _is_one_line_naming(e, path), str(e)
-        event("refused with InputError")
-        return
-    event("accepted")
-    for name, cam in cameras.items():
+    cameras = accepted(read_cameras, path, names=path)
+    for name, cam in (cameras or {}).items():
         # a camera name stays a plain file name inside any folder
         assert (path.parent / name).resolve().parent == path.parent.resolve() and "/" not in name
         assert np.isfinite(cam.params).all() and 1 <= cam.width <= MAX_IMAGE_SIDE_PX
@@ -125,13 +128,9 @@ pose_files = st.one_of(st.binary(max_size=64), json_values.map(_dump),
 @given(content=pose_files)
 def test_pose_file_gives_people_or_one_line(tmp_path, content):
     path = _write(_fresh(tmp_path, "pose") / "frame_000003.json", content)
-    try:
-        frame = read_openpose_json(path)
-    except InputError as e:
-        assert _is_one_line_naming(e, path), str(e)
-        event("refused with InputError")
+    frame = accepted(read_openpose_json, path, names=path)
+    if frame is None:
         return
-    event("accepted")
     assert frame.keypoints.shape == (len(frame), skeleton.NUM_JOINTS, 3)
     assert np.isfinite(frame.keypoints).all() and (frame.keypoints[..., 2] >= 0).all()
     assert frame.features is None or (np.isfinite(frame.features).all() and len(frame.features) == len(frame))
@@ -152,14 +151,8 @@ def test_scene_folder_gives_a_scene_or_one_line(tmp_path, files):
     _write(root / "cameras.json", json.dumps(SCENE_CAMERAS))
     for cam, name, content in files:
         _write(root / "poses" / cam / name, content)
-    try:
-        scene = load_scene(root)
-    except InputError as e:
-        assert str(root) in str(e) and "\n" not in str(e), str(e)
-        event("refused with InputError")
-        return
-    event("accepted")
-    for per_cam in scene.poses.values():
+    scene = accepted(load_scene, root, names=root)
+    for per_cam in (scene.poses.values() if scene else ()):
         for pf in per_cam.values():
             assert np.isfinite(pf.keypoints).all()
 
@@ -179,15 +172,9 @@ def test_identities_file_gives_ids_or_one_line(tmp_path, rows):
     _write(root / "poses" / "cam0" / "000001.json", json.dumps(
         {"people": [{"pose_keypoints_2d": [100.0, 100.0, 0.9] * 17}]}))
     path = _write(root / "identities.jsonl", "\n".join(rows))
-    try:
-        ids = read_identities(path)
-        check_identities(path, ids, load_scene(root))
-    except InputError as e:
-        assert _is_one_line_naming(e, path), str(e)
-        event("refused with InputError")
-        return
-    event("accepted")
-    assert all(v.dtype.kind == "i" and (v >= -1).all() for v in ids.values())
+    ids = accepted(lambda: check_identities(path, read_identities(path), load_scene(root)) or read_identities(path),
+                   names=path)
+    assert ids is None or all(v.dtype.kind == "i" and (v >= -1).all() for v in ids.values())
 
 
 # ----------------------------------------------------------------------------- --config files
@@ -206,18 +193,9 @@ config_files = st.one_of(st.binary(max_size=40), json_values.map(_dump), st.fixe
 @given(content=config_files)
 def test_config_file_gives_options_or_one_line(tmp_path, content):
     path = _write(_fresh(tmp_path, "config") / "run.json", content)
-    try:
-        conf = pipeline.merge_conf(pipeline.read_run_config(path))
-    except InputError as e:
-        assert str(path) in str(e) or str(e).split(":")[0] in ("run", "match", "reconstruct", "detect",
-                                                               "geometric matching", "scene features",
-                                                               "geometric matching tracking"), str(e)
-        assert "\n" not in str(e)
-        event("refused with InputError")
-        return
-    event("accepted")
+    conf = accepted(lambda: pipeline.merge_conf(pipeline.read_run_config(path)), names=path)
     # what is accepted is finite wherever it is a number
-    for stage in ("match", "reconstruct"):
+    for stage in (("match", "reconstruct") if conf else ()):
         for value in conf[stage].values():
             if isinstance(value, float):
                 assert math.isfinite(value)
@@ -254,11 +232,7 @@ def test_colmap_model_for_merge_gives_a_model_or_one_line(tmp_path, small_model,
                 if pos < len(data):
                     data[pos] = value
         _write(folder / name, bytes(data))
-    try:
-        model = read_model(folder)
-    except InputError as e:
-        assert _is_one_line_naming(e, folder), str(e)
-        event("refused with InputError")
-        return
-    event("accepted")
-    assert model.num_cameras() >= 0
+    import pycolmap
+
+    model = accepted(read_model, folder, names=folder)
+    assert model is None or isinstance(model, pycolmap.Reconstruction)
