@@ -6,10 +6,13 @@ interrupted or the time limit passes, and the parent cleans up as on any other e
 """
 from __future__ import annotations
 
+import contextlib
 import logging
 import multiprocessing as mp
 import signal
+import sys
 import time
+import types
 from typing import Any, Callable
 
 from pme_sfm.errors import StageError
@@ -28,6 +31,19 @@ def _context():
     ctx = mp.get_context("forkserver")
     ctx.set_forkserver_preload(["pme_sfm", "pycolmap"])
     return ctx
+
+
+@contextlib.contextmanager
+def _without_main_module():
+    """The child needs nothing from the parent's ``__main__`` (the called function lives in
+    pme_sfm); without this, multiprocessing imports the user's script again in the child, and a
+    script with no ``if __name__ == "__main__"`` guard would run again there."""
+    main = sys.modules.get("__main__")
+    sys.modules["__main__"] = types.ModuleType("__main__")
+    try:
+        yield
+    finally:
+        sys.modules["__main__"] = main
 
 
 def _child_main(conn, fn: Callable, args: tuple) -> None:
@@ -51,7 +67,8 @@ def call(fn: Callable, args: tuple = (), timeout_s: float | None = None, what: s
     parent_conn, child_conn = ctx.Pipe(duplex=False)
     proc = ctx.Process(target=_child_main, args=(child_conn, fn, args), daemon=True)
     start = time.monotonic()
-    proc.start()
+    with _without_main_module():
+        proc.start()
     child_conn.close()
     try:
         while True:

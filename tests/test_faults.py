@@ -272,6 +272,26 @@ def test_cameras_that_share_no_person_are_not_matched_or_registered(tmp_path, ca
     assert not (tmp_path / "out" / "report.json").exists()
 
 
+def test_people_who_are_not_rigid_are_not_reported_as_a_reconstruction(tmp_path, caplog):
+    """Two cameras from different scenes whose joints happen to fit an essential matrix (inlier
+    ratio 0.79, so matching keeps them): the 'people' they give change their bone lengths by more
+    than 100% over time, and reconstruct refuses the model."""
+    from pme_sfm.synth.synthesize import main as synthesize
+
+    a = synthesize(tmp_path / "a", overrides={"num_cameras": 2, "num_people": 1, "num_frames": 60, "seed": 103})
+    b = synthesize(tmp_path / "b", overrides={"num_cameras": 2, "num_people": 2, "num_frames": 60, "seed": 203})
+    scene = tmp_path / "scene"
+    shutil.copytree(a / "poses" / "cam0", scene / "poses" / "cam0")
+    shutil.copytree(b / "poses" / "cam1", scene / "poses" / "cam1")
+    cams = {"cam0": json.loads((a / "cameras.json").read_text())["cameras"]["cam0"],
+            "cam1": json.loads((b / "cameras.json").read_text())["cameras"]["cam1"]}
+    (scene / "cameras.json").write_text(json.dumps({"cameras": cams}))
+    code, errors = run_cli(["run", scene, "-o", tmp_path / "out"], caplog)
+    assert code == 1 and "not rigid" in errors[0]
+    assert json.loads((tmp_path / "out" / "matching.json").read_text())["pair_support"]["cam0-cam1"] > 0.35
+    assert not (tmp_path / "out" / "report.json").exists() and not (tmp_path / "out" / "sparse").exists()
+
+
 def test_crowded_views_are_capped(small_scene, tmp_path):
     """A view with more people than max_people_per_view: its least confident stay unmatched."""
     from pme_sfm.matching import match_people

@@ -70,6 +70,9 @@ default_conf = {
                                       # fraction (and > 3 robust sigma) from the person's median; 0 = off
     "median_filter_frames": 5,        # skeletons: centred running median over this many frames (exact on
                                       # monotone motion, removes <= 2-frame jumps); 0/1 = off
+    "max_bone_length_cv": 0.08,       # a model whose people's bones vary more than this over time (median
+                                      # coefficient of variation) is refused: real people 0.02-0.05, cameras
+                                      # that share no person 0.10-1.76 (smoothing.bone_length_cv); None = off
     "skeleton_source": "model",       # "model": COLMAP's points where it has them, robust DLT for the rest;
                                       # "dlt": robust DLT (two-view RANSAC, score-weighted) for every joint
     "fix_left_right": True,           # skeletons: relabel joints whose left/right label is swapped in a view
@@ -124,6 +127,7 @@ option_constraints = {
     "max_gap_frames": Number(0, 10**6, integer=True),
     "bone_outlier_rel": Number(0, 10),
     "median_filter_frames": Number(0, 1000, integer=True),
+    "max_bone_length_cv": (POSITIVE, None),
     "skeleton_source": OneOf(("model", "dlt")),
     "fix_left_right": BOOL,
     "stature_m": Number(0.3, 3.0),
@@ -472,6 +476,12 @@ def run_reconstruction(scene: Scene, identities: dict[tuple[str, int], np.ndarra
     skel_stats["joints_bone_outliers"] = smoothing.reject_bone_outliers(skeletons, conf["bone_outlier_rel"])
     skel_stats["joints_interpolated"] = interpolate_gaps(skeletons, conf["max_gap_frames"])
     skel_stats["joints_median_filtered"] = smoothing.median_filter(skeletons, conf["median_filter_frames"])
+    skel_stats["bone_length_cv"] = cv = smoothing.bone_length_cv(skeletons)
+    if cv is not None and conf["max_bone_length_cv"] is not None and cv > conf["max_bone_length_cv"] and not fixed:
+        raise ReconstructionError(
+            f"the reconstructed people are not rigid: their bones change length by {100 * cv:.0f}% over time "
+            f"(median; real people {100 * 0.05:.0f}% or less, max_bone_length_cv {conf['max_bone_length_cv']}): the "
+            f"cameras {sorted(poses)} probably do not see the same people, or the matching failed")
     lap("triangulation_s")
 
     # metric scale and world frame (the fixed poses are already metric, in their own world)

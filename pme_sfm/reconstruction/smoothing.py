@@ -98,6 +98,25 @@ def reject_bone_outliers(skeletons: dict[int, dict[int, np.ndarray]], max_rel_de
     return removed
 
 
+def bone_length_cv(skeletons: dict[int, dict[int, np.ndarray]], bones=BODY_BONES, min_samples: int = 5
+                   ) -> float | None:
+    """Median over people and bones of the coefficient of variation of the bone's length over
+    frames (None when no bone has ``min_samples`` lengths, e.g. a single instant).
+
+    Real people are rigid: 0.017 (synthetic), 0.037 (pose2sim), 0.048 (Shelf). A two-view
+    reconstruction of people who are not the same in both views is not: 0.10-1.76 on 8
+    synthetic pairs of cameras from different scenes (tools/eval_pair_support.py).
+    """
+    cvs = []
+    for _, J in person_tracks(skeletons).values():
+        for a, b in bones:
+            lengths = np.linalg.norm(J[:, a] - J[:, b], axis=-1)
+            lengths = lengths[np.isfinite(lengths)]
+            if len(lengths) >= min_samples and lengths.mean() > 0:
+                cvs.append(lengths.std() / lengths.mean())
+    return float(np.median(cvs)) if cvs else None
+
+
 def _running_median(frames: np.ndarray, X: np.ndarray, half: int) -> np.ndarray:
     """Centred running median of the rows of X [F x D] at ``frames`` (ascending, all rows finite)."""
     out = X.copy()
