@@ -131,7 +131,7 @@ class Models:
 def detect_camera(camera: str, media_path: Path, conf: dict, models: Models | None = None,
                   position: int = 0, size_wh: tuple[int, int] | None = None) -> dict[int, PoseFrame]:
     """All processed frames of one camera -> {frame: PoseFrame}. Decodes each frame once."""
-    from tqdm import tqdm
+    from pme_sfm.progress import bar
 
     from pme_sfm.media import open_media
 
@@ -145,9 +145,9 @@ def detect_camera(camera: str, media_path: Path, conf: dict, models: Models | No
     if conf["max_frames"]:
         total = min(total, conf["max_frames"])
     out: dict[int, PoseFrame] = {}
-    bar = tqdm(media.frames(conf["every"], conf["max_frames"]), total=total, desc=camera, unit="frame",
-               position=position, leave=True, disable=not conf["progress"])
-    for frame, image in bar:
+    frames = bar(media.frames(conf["every"], conf["max_frames"]), conf["progress"], total=total, desc=camera,
+                 unit="frame", position=position, leave=True)
+    for frame, image in frames:
         out[frame] = models.people(camera, frame, image)
     return out
 

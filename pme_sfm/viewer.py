@@ -459,7 +459,7 @@ def log_recording(rec, data: ViewData, conf: dict) -> dict:
         if data.fps:
             rec.set_time("time", duration=float(f) / data.fps)
 
-    from tqdm import tqdm
+    from pme_sfm.progress import bar
 
     # media first, one camera at a time (each video is decoded once, in order)
     if data.scene is not None and conf["media"]:
@@ -467,9 +467,9 @@ def log_recording(rec, data: ViewData, conf: dict) -> dict:
             if vc.media is None or not data.frames:
                 continue
             span = (data.frames[-1] - data.frames[0]) // int(conf["media_every"]) + 1
-            for f, image in tqdm(_media_frames(vc, data.frames, int(conf["media_every"])), total=span,
-                                 desc=f"{name} images", unit="frame", leave=False,
-                                 disable=not conf["progress"] or span < 100):
+            for f, image in bar(_media_frames(vc, data.frames, int(conf["media_every"])),
+                                conf["progress"] and span >= 100, total=span, desc=f"{name} images",
+                                unit="frame", leave=False):
                 set_time(f)
                 rec.log(f"world/cameras/{name}/image",
                         rr.EncodedImage(contents=_jpeg(image, vc.view_scale, conf["jpeg_quality"]),
@@ -479,9 +479,8 @@ def log_recording(rec, data: ViewData, conf: dict) -> dict:
     radius_2d = {n: max(1.5, max(vc.camera.width, vc.camera.height) * vc.view_scale / 250)
                  for n, vc in data.cameras.items()}
     shown: set[str] = set()   # entities with data at the previous frame: cleared when their person is gone
-    bar = tqdm(data.frames, desc="recording", unit="frame", leave=False,
-               disable=not conf["progress"] or len(data.frames) < 100)
-    for f in bar:
+    for f in bar(data.frames, conf["progress"] and len(data.frames) >= 100, desc="recording", unit="frame",
+                 leave=False):
         set_time(f)
         now: set[str] = set()
         for pid, joints in sorted(data.skeletons.get(f, {}).items()):

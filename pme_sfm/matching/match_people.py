@@ -31,6 +31,7 @@ from pme_sfm.atomic import staged_outputs, write_json
 from pme_sfm.errors import InputError
 from pme_sfm.matching.track_features import TRACK_FEATURE_METHODS
 from pme_sfm.options import BOOL, FRACTION, OBJECT, POSITIVE, Number, OneOf, merge_options
+from pme_sfm.progress import bar
 from pme_sfm.scene import PoseFrame, Scene, load_scene, write_identities
 
 logger = logging.getLogger(__name__)
@@ -418,8 +419,6 @@ def cap_people_per_view(scene: Scene, limit: int, min_joint_score: float
 
 
 def _match_scene(scene: Scene, conf: dict, progress: bool = True) -> tuple[dict, dict]:
-    from tqdm import tqdm
-
     from pme_sfm.matching.identities import link_identities
     from pme_sfm.matching.track_features import detection_track_features
 
@@ -467,7 +466,7 @@ def _match_scene(scene: Scene, conf: dict, progress: bool = True) -> tuple[dict,
         t0 = time.perf_counter()
         per_frame_ms = []
         labels = {}
-        for s in tqdm(samples, desc="matching frames", unit="frame", disable=not progress):
+        for s in bar(samples, progress, desc="matching frames", unit="frame"):
             t1 = time.perf_counter()
             labels[s.frame] = cluster_frame(s, k, conf)
             per_frame_ms.append(1e3 * (time.perf_counter() - t1))
@@ -485,8 +484,7 @@ def _match_scene(scene: Scene, conf: dict, progress: bool = True) -> tuple[dict,
                                                                 config=conf["geometric"], labels=ids)
                 changed = 0
                 new_labels = {}
-                for s in tqdm(samples, desc=f"re-matching with geometry ({rounds})", unit="frame",
-                              disable=not progress):
+                for s in bar(samples, progress, desc=f"re-matching with geometry ({rounds})", unit="frame"):
                     pc = epipolar_pair_cost(scene, s, geometries, conf)
                     new_labels[s.frame] = cluster_frame(s, k, conf, pair_cost=pc)
                     changed += _partition(new_labels[s.frame]) != _partition(labels[s.frame])
