@@ -366,10 +366,11 @@ def unmatch_unsupported_cameras(scene: Scene, ids: dict[tuple[str, int], np.ndar
     """Leave unmatched (-1, in place) the cameras whose matches fit no two-view geometry.
 
     Matching makes clusters of 2..N members whatever the cameras see: two cameras that share no
-    person still get "matches". The joints of true matches fit an essential matrix (inlier
-    ratios 0.64-0.98 on Shelf, pizza and the synthetic scenes); those of unrelated people fit one
-    by chance only (0.31 measured). A camera none of whose pairs reaches ``min_inlier_ratio`` is
-    unmatched. Returns ({"a-b": inlier ratio}, {unmatched camera: its best ratio}).
+    person still get "matches". The joints of true matches fit an essential matrix (inlier ratios
+    0.43-0.99 on pose2sim, Shelf, pizza and the synthetic scenes); those of people who are not the
+    same fit one at 0.18-0.79, so this catches only some such cameras (the reconstruction's rigidity
+    check catches the rest, docs/reliability.md). A camera none of whose pairs reaches
+    ``min_inlier_ratio`` is unmatched. Returns ({"a-b": inlier ratio}, {unmatched camera: its best ratio}).
     """
     from pme_sfm.reconstruction.database import estimate_pair_geometry
 

@@ -55,8 +55,9 @@ default_conf = {
                                       # pair's matches, clipped to 12..30 (30 on video, lower on one instant)
     "min_num_inliers": "auto",        # two-view inliers for a pair to be used (also the mapper's
                                       # min_num_matches and initial / absolute-pose inliers); auto as above
-    "min_inlier_ratio": 0.35,         # ... and at least this fraction of its matches (true pairs: 0.43-0.98
-                                      # on Shelf, pizza, synthetic; unrelated people: 0.31)
+    "min_inlier_ratio": 0.35,         # ... and at least this fraction of its matches (true pairs 0.43-0.99 on
+                                      # pose2sim, Shelf, pizza, synthetic; people who are not the same in both
+                                      # views 0.18-0.79: a partial check, see docs/reliability.md)
     "mapper": "incremental",          # "incremental" (COLMAP) or "global" (GLOMAP)
     "max_reproj_error": 4.0,          # model points: drop observations beyond this, x joint_noise_px
     "min_track_length": 2,            # model points seen by fewer cameras are dropped; 2 keeps two-view
@@ -71,8 +72,8 @@ default_conf = {
     "median_filter_frames": 5,        # skeletons: centred running median over this many frames (exact on
                                       # monotone motion, removes <= 2-frame jumps); 0/1 = off
     "max_bone_length_cv": 0.08,       # a model whose people's bones vary more than this over time (median
-                                      # coefficient of variation) is refused: real people 0.02-0.05, cameras
-                                      # that share no person 0.10-1.76 (smoothing.bone_length_cv); None = off
+                                      # coefficient of variation) is refused: real people 0.016-0.054, cameras
+                                      # that share no person 0.086-1.78 (smoothing.bone_length_cv); None = off
     "skeleton_source": "model",       # "model": COLMAP's points where it has them, robust DLT for the rest;
                                       # "dlt": robust DLT (two-view RANSAC, score-weighted) for every joint
     "fix_left_right": True,           # skeletons: relabel joints whose left/right label is swapped in a view

@@ -103,8 +103,8 @@ def bone_length_cv(skeletons: dict[int, dict[int, np.ndarray]], bones=BODY_BONES
     """Median over people and bones of the coefficient of variation of the bone's length over
     frames (None when no bone has ``min_samples`` lengths, e.g. a single instant).
 
-    Real people are rigid: 0.017 (synthetic), 0.037 (pose2sim), 0.048 (Shelf). A two-view
-    reconstruction of people who are not the same in both views is not: 0.10-1.76 on 8
+    Real people are rigid: 0.016 (synthetic), 0.054 (pose2sim), 0.048 (Shelf). A two-view
+    reconstruction of people who are not the same in both views is not: 0.086-1.78 on 8
     synthetic pairs of cameras from different scenes (tools/eval_pair_support.py).
     """
     cvs = []
