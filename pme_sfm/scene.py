@@ -183,6 +183,7 @@ class Scene:
 MAX_IMAGE_SIDE_PX = 65536          # width and height (JPEG's limit)
 MAX_FRAME_INDEX = 10**9            # frame numbers in file names and identities.jsonl
 MAX_PEOPLE_PER_FILE = 1000         # person entries in one pose file
+MAX_PERSON_ID = 2**21 - 1          # ids in identities.jsonl (packed into the COLMAP keypoint keys)
 MAX_FOCAL_PER_SIDE = 100.0         # focal length at most this many times the larger image side
 MAX_DISTORTION_COEFF = 100.0       # |k|, |p| of the distortion models
 
@@ -496,8 +497,8 @@ def read_identities(path: str | Path) -> dict[tuple[str, int], np.ndarray]:
         frame, ids = whole_number(row.get("frame")), [whole_number(i) for i in row["ids"]]
         if frame is None or not 0 <= frame <= MAX_FRAME_INDEX:
             raise InputError(f"{path}:{n}: frame must be a whole number in 0..{MAX_FRAME_INDEX}, got {row.get('frame')!r}")
-        if None in ids or any(not -1 <= i < 2**31 for i in ids):
-            raise InputError(f"{path}:{n}: ids must be whole numbers >= -1 (-1 = unmatched)")
+        if None in ids or any(not -1 <= i <= MAX_PERSON_ID for i in ids):
+            raise InputError(f"{path}:{n}: ids must be whole numbers in -1..{MAX_PERSON_ID} (-1 = unmatched)")
         if (row["camera"], frame) in out:
             raise InputError(f"{path}:{n}: camera {row['camera']!r} frame {frame} is listed twice")
         out[(row["camera"], frame)] = np.array(ids, dtype=int)

@@ -400,3 +400,20 @@ def test_evaluation_of_two_registered_cameras_says_so_instead_of_failing(out, sc
     assert figures["registered"] == "2/5" and len(figures["missing"]) == 3
     assert "rotation_deg_max" not in figures
     assert format_table({"two": figures}).splitlines()[2].startswith("| two | 2/5 | - |")
+
+
+@pytest.mark.slow
+def test_mapping_on_a_subset_of_frames_keeps_cameras_and_covers_every_frame(scene, tmp_path):
+    """max_mapping_frames: the mapper sees an evenly spread subset; the skeletons still cover every
+    frame, the cameras stay where the full run puts them."""
+    ids = scene / "gt" / "identities.jsonl"
+    full = reconstruct.main(scene, ids, tmp_path / "full", {"max_mapping_frames": None})
+    part = reconstruct.main(scene, ids, tmp_path / "part", {"max_mapping_frames": 15})
+    report = json.loads((part / "report.json").read_text())
+    assert len(report["mapping_frames"]["frames"]) == 15
+    assert json.loads((full / "report.json").read_text())["mapping_frames"]["frames"] is None
+    assert read_skeletons(part / "skeletons.jsonl").keys() == read_skeletons(full / "skeletons.jsonl").keys()
+    gt = read_gt(scene)
+    errors = {name: camera_errors(read_poses(out), gt.cam_from_world) for name, out in
+              (("full", full), ("part", part))}
+    assert errors["part"]["rotation_deg_max"] < errors["full"]["rotation_deg_max"] + 0.2

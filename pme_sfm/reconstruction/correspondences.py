@@ -56,13 +56,32 @@ class Observations:
 
     def subset(self, joints) -> "Observations":
         """Only the rows of the given COCO-17 joints (same row order)."""
-        joints = np.asarray(list(joints), dtype=int)
+        return self._rows(2, np.asarray(list(joints), dtype=int))
+
+    def frames_subset(self, frames) -> "Observations":
+        """Only the rows of the given frames (same row order)."""
+        return self._rows(0, np.asarray(list(frames), dtype=np.int64))
+
+    def _rows(self, column: int, values: np.ndarray) -> "Observations":
         out = Observations(duplicate_ids=dict(self.duplicate_ids))
         for cam in self.keys:
-            keep = np.isin(self.keys[cam][:, 2], joints)
+            keep = np.isin(self.keys[cam][:, column], values)
             out.keys[cam], out.xy[cam], out.score[cam] = (self.keys[cam][keep], self.xy[cam][keep],
                                                           self.score[cam][keep])
         return out
+
+
+def mapping_frames(obs: Observations, max_frames: int | None) -> np.ndarray | None:
+    """The frames whose joints go into the COLMAP database: None (all) when at most ``max_frames``
+    frames have matched people in two or more cameras, else ``max_frames`` of those, evenly spread
+    over the recording. The cameras are static, so a spread subset constrains them as well as
+    every frame does, while the mapper's cost grows with every frame's joints (new 3D points)."""
+    frames, counts = np.unique(np.concatenate([np.unique(k[:, 0]) for k in obs.keys.values()] or
+                                              [np.zeros(0, np.int64)]), return_counts=True)
+    shared = frames[counts >= 2]
+    if max_frames is None or len(shared) <= max_frames:
+        return None
+    return shared[np.unique(np.linspace(0, len(shared) - 1, int(max_frames)).round().astype(int))]
 
 
 def min_score_per_joint(min_score) -> np.ndarray:

@@ -38,7 +38,7 @@ from pme_sfm.errors import InputError, StageError
 from pme_sfm.options import (BOOL, FRACTION, OBJECT, POSITIVE, TEXT, Items, ListOf, Number, OneOf,
                              merge_options)
 from pme_sfm.reconstruction import database, export, mapping, scale, smoothing
-from pme_sfm.reconstruction.correspondences import (Observations, all_matches, build_observations,
+from pme_sfm.reconstruction.correspondences import (Observations, all_matches, build_observations, mapping_frames,
                                                     min_score_per_joint, thinnest_spread_px)
 from pme_sfm.reconstruction.database import estimate_pair_geometry, write_database
 from pme_sfm.scene import Scene, check_identities, load_scene, read_identities, write_skeletons
@@ -58,6 +58,10 @@ default_conf = {
     "min_inlier_ratio": 0.35,         # ... and at least this fraction of its matches (true pairs 0.43-0.99 on
                                       # pose2sim, Shelf, pizza, synthetic; people who are not the same in both
                                       # views 0.18-0.79: a partial check, see docs/reliability.md)
+    "max_mapping_frames": 500,        # the COLMAP database holds the joints of at most this many frames, evenly
+                                      # spread (correspondences.mapping_frames); skeletons cover every frame.
+                                      # None = every frame. 1000 synthetic frames: mapping 49.8 -> 12.7 s,
+                                      # rotation 0.009 -> 0.013 deg (docs/scale.md)
     "mapper": "incremental",          # "incremental" (COLMAP) or "global" (GLOMAP)
     "max_reproj_error": 4.0,          # model points: drop observations beyond this, x joint_noise_px
     "min_track_length": 2,            # model points seen by fewer cameras are dropped; 2 keeps two-view
@@ -119,6 +123,7 @@ option_constraints = {
     "min_num_matches": (OneOf(("auto",)), Number(5, 10**9, integer=True)),
     "min_num_inliers": (OneOf(("auto",)), Number(5, 10**9, integer=True)),
     "min_inlier_ratio": FRACTION,
+    "max_mapping_frames": (Number(2, 10**9, integer=True), None),
     "mapper": OneOf(("incremental", "global")),
     "max_reproj_error": _PX,
     "min_track_length": Number(2, 1000, integer=True),
@@ -379,6 +384,11 @@ def run_reconstruction(scene: Scene, identities: dict[tuple[str, int], np.ndarra
 
     obs_all = build_observations(scene, identities, joints=range(skeleton.NUM_JOINTS), min_score=conf["min_score"])
     obs = obs_all.subset(conf["joints"])
+    subset = mapping_frames(obs, conf["max_mapping_frames"])
+    if subset is not None:
+        logger.info("mapping on %d of the recording's frames (max_mapping_frames), evenly spread; the skeletons "
+                    "cover every frame", len(subset))
+        obs = obs.frames_subset(subset)
     raw_counts = all_matches(obs, min_num_matches=1)
     shared = {c: max([len(m) for p, m in raw_counts.items() if c in p], default=0) for c in obs.cameras}
     conf = {**conf, **pair_thresholds(conf, raw_counts)}
@@ -533,6 +543,9 @@ def run_reconstruction(scene: Scene, identities: dict[tuple[str, int], np.ndarra
         "num_points3D": int(model.num_points3D()),
         "mean_track_length": float(model.compute_mean_track_length()) if model.num_points3D() else 0.0,
         "num_keypoints": {c: int(len(obs.keys[c])) for c in obs.cameras},
+        "mapping_frames": {"rule": "every frame" if subset is None else
+                           f"{len(subset)} frames evenly spread (max_mapping_frames)",
+                           "frames": None if subset is None else [int(f) for f in subset]},
         "pairs": {f"{a}-{b}": {"matches": int(len(m)),
                                "inliers": int(geometries[(a, b)].inliers.sum()) if (a, b) in geometries else 0}
                   for (a, b), m in raw_counts.items()},
