@@ -310,9 +310,14 @@ def match_scene(scene: Scene, conf: dict, progress: bool = True) -> tuple[dict, 
 
     Views with more than ``max_people_per_view`` detections are matched on their most confident
     ones; the others stay -1 (a warning says how many)."""
+    from threadpoolctl import threadpool_limits
+
     t_start = time.perf_counter()
     capped, kept = cap_people_per_view(scene, int(conf["max_people_per_view"]), float(conf["min_joint_score"]))
-    ids, report = _match_scene(capped, conf, progress)
+    # one BLAS thread: matching is many small matrix problems, which OpenBLAS threads slow down
+    # (an SVD of 2000 x 6: 0.5 ms on one thread, 3-40 ms on two shared cores)
+    with threadpool_limits(1, user_api="blas"):
+        ids, report = _match_scene(capped, conf, progress)
     report["pair_support"], unsupported = unmatch_unsupported_cameras(
         capped, ids, float(conf["min_pair_inlier_ratio"]), float(conf["min_joint_score"]))
     for cam, ratio in unsupported.items():
