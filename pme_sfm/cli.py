@@ -26,6 +26,7 @@ COMMANDS = {
     "reconstruct": ("pme_sfm.reconstruction.reconstruct", "cameras and 3D people with COLMAP"),
     "overlays": ("pme_sfm.overlays", "draw each view's people in one colour per identity (a picture to check)"),
     "merge": ("pme_sfm.merge_models", "align a scene (e.g. SIFT) model to the people's model and merge them"),
+    "models": ("pme_sfm.models", "check the ONNX model files detect can use (found, signature, sha256, sources)"),
     "view": ("pme_sfm.viewer", "a Rerun recording of cameras, views and people over time (OUT/recording.rrd)"),
 }
 
