@@ -70,6 +70,7 @@ def read_model(path: str | Path):
         raise InputError(f"{path}: not a COLMAP model folder (no cameras.bin/.txt, images, points3D)")
     from pme_sfm import child_process
 
+    check_binary_counts(path)
     # A corrupt model can make pycolmap allocate without bound or loop for ever: it is read once
     # in a child with a memory and time limit, and only a model that read there is read here.
     try:
@@ -81,11 +82,32 @@ def read_model(path: str | Path):
 
 
 MODEL_READ_TIMEOUT_S = 300.0
+# The fewest bytes one record of each binary model file takes (fewer than COLMAP writes: the check
+# can only miss a corrupt file, never refuse a good one).
+_MIN_RECORD_BYTES = {"cameras.bin": 40, "images.bin": 64, "points3D.bin": 43, "rigs.bin": 8, "frames.bin": 16}
+
+
+def check_binary_counts(path: Path) -> None:
+    """InputError when a binary model file claims more records than its size can hold: pycolmap
+    would loop for minutes over a count like 10^18 read from a corrupt header."""
+    for name, min_bytes in _MIN_RECORD_BYTES.items():
+        file = path / name
+        if not file.is_file():
+            continue
+        size = file.stat().st_size
+        with open(file, "rb") as f:
+            head = f.read(8)
+        if len(head) < 8:
+            raise InputError(f"{file}: truncated ({size} bytes, not even a record count)")
+        count = int.from_bytes(head, "little")
+        if count * min_bytes > size - 8:
+            raise InputError(f"{file}: claims {count} records but holds {size} bytes: corrupt or truncated")
 
 
 def _probe_model(path: str) -> int:
-    """Read the model at ``path`` under a memory limit (the process's size now + 2 GiB + 32 x the
-    files); returns its number of points. Runs in a child process."""
+    """Read the model at ``path`` under a memory limit (the process's size now + 256 MiB + 64 x the
+    files: a real model needs a few times its files' size); returns its number of points. Runs in
+    a child process."""
     import resource
 
     import pycolmap
@@ -93,7 +115,7 @@ def _probe_model(path: str) -> int:
     files = sum(f.stat().st_size for f in Path(path).iterdir() if f.is_file())
     with open("/proc/self/statm") as f:
         vsize = int(f.read().split()[0]) * resource.getpagesize()
-    limit = vsize + 2 * 2**30 + 32 * files
+    limit = vsize + 256 * 2**20 + 64 * files
     resource.setrlimit(resource.RLIMIT_AS, (limit, limit))
     try:
         return pycolmap.Reconstruction(path).num_points3D()
