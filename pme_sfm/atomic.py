@@ -86,7 +86,10 @@ def check_output_dir(out_dir: str | Path, inputs: Iterable[str | Path] = (), rep
         if replace and _is_within(src, resolved):
             raise InputError(f"{out}: the output folder holds the input {item}, which writing it would "
                              "replace; choose another output folder")
-    if out.is_symlink() or (out.exists() and not out.is_dir()):
+    if out.is_symlink():
+        raise InputError(f"{out}: is a symbolic link (to {os.readlink(out)}); give the folder itself, which is "
+                         "never replaced through a link")
+    if out.exists() and not out.is_dir():
         raise InputError(f"{out}: exists and is not a folder; choose another output folder")
     if out.is_dir() and not (out / MARKER).is_file():
         try:
