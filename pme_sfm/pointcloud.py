@@ -98,40 +98,6 @@ def frustum_corners(camera: Camera, R: np.ndarray, t: np.ndarray, size_m: float)
     return np.vstack([center, corners_cam @ R + center])   # R^T x + C, written row-wise
 
 
-def camera_frustums_mesh(cameras: dict[str, tuple[Camera, np.ndarray, np.ndarray]], size_m: float = 0.3,
-                         color=(40, 40, 40)):
-    """trimesh.Trimesh of one pyramid per camera {name: (Camera, R, t)} (world->camera), apex at the
-    centre, base = image rectangle at depth ``size_m``; the top edge's face is red so "up" is visible."""
-    import trimesh
-
-    verts, faces, fcols = [], [], []
-    for cam, R, t in cameras.values():
-        base = len(verts) * 5
-        verts.append(frustum_corners(cam, R, t, size_m))
-        # sides (0 = apex; 1 tl, 2 tr, 3 br, 4 bl) and the base, both windings so both sides render
-        tri = [(0, 1, 2), (0, 2, 3), (0, 3, 4), (0, 4, 1), (1, 3, 2), (1, 4, 3)]
-        tri += [(a, c, b) for a, b, c in tri]
-        faces += [(base + a, base + b, base + c) for a, b, c in tri]
-        side_colors = [(220, 40, 40)] + [color] * 5
-        fcols += [(*c, 255) for c in side_colors * 2]
-    if not verts:
-        return trimesh.Trimesh()
-    mesh = trimesh.Trimesh(vertices=np.vstack(verts), faces=np.array(faces), process=False)
-    mesh.visual.face_colors = np.array(fcols, np.uint8)
-    return mesh
-
-
-def write_frustums(out_ply: str | Path, cameras: dict[str, tuple[Camera, np.ndarray, np.ndarray]],
-                   size_m: float = 0.3) -> Path:
-    """Write ``camera_frustums_mesh`` as a PLY mesh. Returns the path."""
-    from pme_sfm.atomic import atomic_file
-
-    data = camera_frustums_mesh(cameras, size_m).export(file_type="ply")
-    with atomic_file(out_ply, "wb") as f:
-        f.write(data)
-    return Path(out_ply)
-
-
 # ----------------------------------------------------------------------------- reconstruction outputs
 
 def model_scene_points(model, offsets: dict[str, int], images: dict[str, np.ndarray] | None = None

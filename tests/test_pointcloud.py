@@ -53,24 +53,6 @@ def test_point_cloud_colours_counts_and_outliers(tmp_path):
     assert n_down < len(pts) / 4 and n_down <= 12 * 12 + 30
 
 
-def test_camera_frustums_mesh(tmp_path):
-    import trimesh
-
-    from pme_sfm.pointcloud import camera_frustums_mesh, write_frustums
-
-    cams = _cameras()
-    mesh = camera_frustums_mesh(cams, size_m=0.4)
-    assert len(mesh.vertices) == 5 * len(cams)
-    for k, (cam, R, t) in enumerate(cams.values()):
-        apex = mesh.vertices[5 * k]
-        np.testing.assert_allclose(apex, -R.T @ t, atol=1e-9)
-        corners = mesh.vertices[5 * k + 1:5 * k + 5]
-        depth = (corners - apex) @ R[2]
-        np.testing.assert_allclose(depth, 0.4, atol=1e-9)   # base at the frustum depth, in front
-    loaded = trimesh.load(write_frustums(tmp_path / "cams.ply", cams, 0.4), process=False)
-    assert len(loaded.vertices) == 15 and len(loaded.faces) == len(mesh.faces)
-
-
 def test_preview_png(tmp_path):
     from pme_sfm.palette import identity_bgr
     from pme_sfm.preview import render_preview

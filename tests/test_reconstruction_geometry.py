@@ -68,9 +68,12 @@ def test_scale_and_origin_frame():
     R = np.array([[0, -1, 0], [1, 0, 0], [0, 0, 1.0]])
     t = np.array([1.0, 2, 3])
     sim = scale.camera_origin_frame(R, t, 2.0)
-    R_new, t_new = sim.cam_from_new(R, t)
-    np.testing.assert_allclose(R_new, np.eye(3), atol=1e-12)
-    np.testing.assert_allclose(t_new, 0, atol=1e-12)
+    # the origin camera's centre goes to the world origin and its axes to the world's: a point at
+    # depth d on its optical axis lands at (0, 0, 2 d) (metric factor 2)
+    centre = -R.T @ t
+    np.testing.assert_allclose(sim.apply(centre), 0, atol=1e-12)
+    np.testing.assert_allclose(sim.apply(centre + R.T @ [0, 0, 1.5]), [0, 0, 3.0], atol=1e-12)
+    np.testing.assert_allclose(sim.apply(centre + R.T @ [1.0, 0, 0]), [2.0, 0, 0], atol=1e-12)
     with pytest.raises(ValueError, match="lower legs"):
         scale.scale_from_lower_legs({0: {0: np.full((17, 3), np.nan)}})
 

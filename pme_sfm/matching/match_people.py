@@ -260,15 +260,8 @@ def epipolar_pair_cost(scene: Scene, samples: FrameSamples, geometries: dict, co
     return cost
 
 
-def _geometric_module():
-    try:
-        from pme_sfm.matching import geometric
-    except ImportError:
-        return None
-    return geometric
-
-
-def resolve_cues(requested: str, has_features: bool, has_geometry: bool) -> list[str]:
+def resolve_cues(requested: str, has_features: bool) -> list[str]:
+    """The cues to match with: appearance needs the pose files' features, geometry is always there."""
     if requested not in CUES:
         raise InputError(f"cues={requested!r} but expected one of {CUES}")
     want = {"auto": ["appearance", "geometry"], "appearance": ["appearance"],
@@ -279,13 +272,6 @@ def resolve_cues(requested: str, has_features: bool, has_geometry: bool) -> list
                              "'feature' (run `pme-sfm detect` with a re-ID model, or use "
                              "--cues geometry)")
         want.remove("appearance")
-    if "geometry" in want and not has_geometry:
-        if requested in ("geometry", "both"):
-            raise InputError(f"cues={requested!r} but pme_sfm.matching.geometric is not available")
-        want.remove("geometry")
-    if not want:
-        raise InputError("no cue available: the scene has no features and geometry matching "
-                         "is not available")
     return want
 
 
@@ -428,8 +414,9 @@ def _match_scene(scene: Scene, conf: dict, progress: bool = True) -> tuple[dict,
     from pme_sfm.matching.identities import link_identities
     from pme_sfm.matching.track_features import detection_track_features
 
-    geometric = _geometric_module()
-    cues = resolve_cues(conf["cues"], scene.has_features, geometric is not None)
+    from pme_sfm.matching import geometric
+
+    cues = resolve_cues(conf["cues"], scene.has_features)
     report: dict = {"cues": cues}
 
     if conf["num_people"] is not None:

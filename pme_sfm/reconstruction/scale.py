@@ -36,13 +36,6 @@ class Similarity3:
         return Similarity3(self.scale * first.scale, self.R @ first.R,
                            self.scale * self.R @ first.t + self.t)
 
-    def cam_from_new(self, R_cam: np.ndarray, t_cam: np.ndarray):
-        """A cam_from_old pose (R, t) re-expressed as cam_from_new, metric when scale is."""
-        # x_cam = R X_old + t, X_old = R_s^T (X_new - t_s) / s; camera units scale with s
-        R_new = R_cam @ self.R.T
-        t_new = self.scale * t_cam - R_new @ self.t
-        return R_new, t_new
-
     def to_pycolmap(self):
         import pycolmap
 
