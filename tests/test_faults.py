@@ -254,17 +254,23 @@ def test_degenerate_joints_end_with_a_clear_error(small_scene, tmp_path, caplog)
     assert not (tmp_path / "out" / "sparse").exists()
 
 
-def test_cameras_that_share_no_person_are_not_matched_or_registered(tmp_path, caplog):
+def cameras_of_two_scenes(tmp_path: Path, a: tuple[int, int], b: tuple[int, int], frames: int) -> Path:
+    """A 2-camera scene whose cam0 comes from one synthetic scene and cam1 from another (people,
+    seed each): two cameras that share no person."""
     from pme_sfm.synth.synthesize import main as synthesize
 
-    a = synthesize(tmp_path / "a", overrides={"num_cameras": 2, "num_people": 2, "num_frames": 40, "seed": 1})
-    b = synthesize(tmp_path / "b", overrides={"num_cameras": 2, "num_people": 2, "num_frames": 40, "seed": 7})
-    scene = tmp_path / "scene"
-    shutil.copytree(a / "poses" / "cam0", scene / "poses" / "cam0")
-    shutil.copytree(b / "poses" / "cam1", scene / "poses" / "cam1")
-    cams = {"cam0": json.loads((a / "cameras.json").read_text())["cameras"]["cam0"],
-            "cam1": json.loads((b / "cameras.json").read_text())["cameras"]["cam1"]}
+    cams, scene = {}, tmp_path / "scene"
+    for cam, (people, seed) in (("cam0", a), ("cam1", b)):
+        src = synthesize(tmp_path / f"src_{cam}", overrides={"num_cameras": 2, "num_people": people,
+                                                              "num_frames": frames, "seed": seed})
+        shutil.copytree(src / "poses" / cam, scene / "poses" / cam)
+        cams[cam] = json.loads((src / "cameras.json").read_text())["cameras"][cam]
     (scene / "cameras.json").write_text(json.dumps({"cameras": cams}))
+    return scene
+
+
+def test_cameras_that_share_no_person_are_not_matched_or_registered(tmp_path, caplog):
+    scene = cameras_of_two_scenes(tmp_path, (2, 1), (2, 7), frames=40)
     code, errors = run_cli(["run", scene, "-o", tmp_path / "out"], caplog)
     assert code == 1 and "no camera pair could be reconstructed" in errors[0]
     matching = json.loads((tmp_path / "out" / "matching.json").read_text())
@@ -276,16 +282,7 @@ def test_people_who_are_not_rigid_are_not_reported_as_a_reconstruction(tmp_path,
     """Two cameras from different scenes whose joints happen to fit an essential matrix (inlier
     ratio 0.79, so matching keeps them): the 'people' they give change their bone lengths by more
     than 100% over time, and reconstruct refuses the model."""
-    from pme_sfm.synth.synthesize import main as synthesize
-
-    a = synthesize(tmp_path / "a", overrides={"num_cameras": 2, "num_people": 1, "num_frames": 60, "seed": 103})
-    b = synthesize(tmp_path / "b", overrides={"num_cameras": 2, "num_people": 2, "num_frames": 60, "seed": 203})
-    scene = tmp_path / "scene"
-    shutil.copytree(a / "poses" / "cam0", scene / "poses" / "cam0")
-    shutil.copytree(b / "poses" / "cam1", scene / "poses" / "cam1")
-    cams = {"cam0": json.loads((a / "cameras.json").read_text())["cameras"]["cam0"],
-            "cam1": json.loads((b / "cameras.json").read_text())["cameras"]["cam1"]}
-    (scene / "cameras.json").write_text(json.dumps({"cameras": cams}))
+    scene = cameras_of_two_scenes(tmp_path, (1, 103), (2, 203), frames=60)
     code, errors = run_cli(["run", scene, "-o", tmp_path / "out"], caplog)
     assert code == 1 and "not rigid" in errors[0]
     assert json.loads((tmp_path / "out" / "matching.json").read_text())["pair_support"]["cam0-cam1"] > 0.35
