@@ -21,7 +21,7 @@ import pme_sfm
 from pme_sfm.errors import InputError
 from pme_sfm.options import check_options, is_number, parse_key_values
 from pme_sfm.scene import GroundTruth, PoseFrame, write_scene
-from pme_sfm.synth import appearance, observe, people, rig
+from pme_sfm.synth import appearance, observe, people, rig, timing
 
 logger = logging.getLogger(__name__)
 
@@ -82,6 +82,9 @@ DEFAULT_CONFIG = {
     "occlusion_mixing": 0.8,
     # --- media: a rendered textured background (floor + walls, pme_sfm.synth.render), no people drawn
     "background_images": False,         # write SCENE/images/<camera>/000000.png; planes in gt/info.json
+    # --- unsynchronised cameras (pme_sfm.synth.timing): camera c's frame f is world time f / fps_c + offset_c
+    "camera_time_offsets_s": None,      # per camera (list, {camera: s} or one number); the first camera is 0
+    "camera_fps": None,                 # per camera frame rates (same forms); None = all at fps
 }
 
 
@@ -217,20 +220,25 @@ def generate_scene(config: dict):
         fov_coverage=cfg["fov_coverage"], focal_jitter=cfg["focal_jitter"], max_k1=cfg["max_k1"], names=names)
 
     bodies = people.sample_bodies(P, cfg["stature_m"], rng_people)
+    clocks = timing.camera_clocks(cfg, names)
+    world_first, world_count = timing.world_frames(clocks, cfg["fps"], F) if clocks else (0, F)
     motion = people.simulate_motion(
-        P, F, cfg["fps"], cfg["area_size_m"], rng_people, bodies, walk_speed_mps=cfg["walk_speed_mps"],
+        P, world_count, cfg["fps"], cfg["area_size_m"], rng_people, bodies, walk_speed_mps=cfg["walk_speed_mps"],
         standing_fraction=cfg["standing_fraction"], pause_prob=cfg["pause_prob"], meet_prob=cfg["meet_prob"],
         personal_space_m=cfg["personal_space_m"], min_separation_m=cfg["min_separation_m"],
         gesture_prob=cfg["gesture_prob"])
     joints = people.pose_joints(motion, bodies)                        # [F x P x 17 x 3]
     statures = np.array([b.stature_m for b in bodies])
     capsules = people.body_capsules(joints, statures)
+    views = timing.camera_views(clocks, names, joints, motion, statures, world_first, cfg["fps"], capsules)
+    if clocks:
+        joints = joints[-world_first:-world_first + F]   # GT: world frames 0..F-1 (the reference's)
 
     model = None
     if cfg["features"]:
         pairs = [(2 * i, 2 * i + 1) for i in range(cfg["similar_pairs"])]
         model = appearance.AppearanceModel(
-            P, names, F, rng_app, dim=cfg["feature_dim"], weights=cfg["feature_weights"], similar_pairs=pairs,
+            P, names, max(v.num_frames for v in views.values()), rng_app, dim=cfg["feature_dim"], weights=cfg["feature_weights"], similar_pairs=pairs,
             similar_cosine=cfg["similar_cosine"], track_correlation=cfg["track_correlation"],
             sign_flip_prob=cfg["sign_flip_prob"], flip_quantile=cfg["flip_quantile"],
             occlusion_mixing=cfg["occlusion_mixing"], view_harmonics=cfg["view_harmonics"])
@@ -241,8 +249,9 @@ def generate_scene(config: dict):
     n_spurious = 0
     for name in names:
         R, t = cam_from_world[name]
+        view = views[name]
         obs = observe.observe_camera(
-            cameras[name], R, t, joints, motion.heading_rad, motion.head_yaw_rad, capsules, rng_obs,
+            cameras[name], R, t, view.joints, view.heading_rad, view.head_yaw_rad, view.capsules, rng_obs,
             noise_px=cfg["noise_px"], noise_size_exponent=cfg["noise_size_exponent"],
             occluded_drop_prob=cfg["occluded_drop_prob"], dropout_rate=cfg["dropout_rate"],
             low_score_rate=cfg["low_score_rate"], outlier_rate=cfg["outlier_rate"],
@@ -257,10 +266,10 @@ def generate_scene(config: dict):
         feats = None
         if model is not None:
             q = obs.occluder[ff, pp]
-            feats = model.features(name, ff, pp, obs.view_angle_rad[ff, pp], motion.gait_phase_rad[ff, pp],
+            feats = model.features(name, ff, pp, obs.view_angle_rad[ff, pp], view.gait_phase_rad[ff, pp],
                                    obs.occluded_fraction[ff, pp], q,
                                    obs.view_angle_rad[ff, np.where(q >= 0, q, 0)])
-        per_frame: dict[int, list] = {f: [] for f in range(F)}
+        per_frame: dict[int, list] = {f: [] for f in range(view.num_frames)}
         for i, (f, p) in enumerate(zip(ff, pp)):
             per_frame[f].append((obs.keypoints[f, p], int(p), None if feats is None else feats[i]))
         if spurious:
@@ -312,6 +321,8 @@ def generate_scene(config: dict):
               "area_size_m": list(cfg["area_size_m"]),
               "stats": stats,
               "config": {k: v for k, v in cfg.items() if k != "preset"}})
+    if clocks:
+        gt.info["time"] = timing.gt_time_info(clocks, names[0])
     if cfg["background_images"]:
         from dataclasses import asdict
 
@@ -348,6 +359,8 @@ def main(out_dir: str | Path, preset: str = "default", overrides: dict | None = 
     cameras, poses, gt = generate_scene(cfg)
     t1 = time.perf_counter()
     out = write_scene(out_dir, cameras, poses, gt, overwrite=overwrite)
+    if "time" in gt.info:
+        timing.write_camera_fps(out / "cameras.json", gt.info["time"]["fps"])
     if cfg["background_images"]:
         write_background_images(out, cameras, gt)
     s = gt.info["stats"]

@@ -1,0 +1,558 @@
+"""Time offsets between unsynchronised static cameras, from the people's own motion (no I/O).
+
+Model: camera c's frame f shows the instant ``t = f / fps_c + offset_s[c]`` of the reference
+camera's time axis (the reference camera has offset 0). ``offset_frames[c] = offset_s[c] * fps_c``
+is the same offset in the camera's own frames: a camera that started 7 frames after the
+reference has offset +7 (its frame 0 is the reference's frame 7).
+
+How the offsets are found:
+1. **Tracklets** per camera (``matching.tracking.track_camera`` without a length limit): the
+   12 body joints over time, undistorted to normalised image coordinates ([L x 12 x 2]).
+2. **Pair score against offset**: for a camera pair (A, B), a tracklet pair (a, b) and a
+   candidate offset, b's track is sampled at the instants of a's frames (a Gaussian-weighted
+   interpolation in time, sigma = 1 frame, applied to both sides alike so the noise reduction
+   does not depend on the fractional part of the offset), an essential matrix is fitted to all
+   joint pairs of the overlap (linear 8-point, projected onto the essential manifold, three
+   Cauchy-reweighted iterations), and the score is the truncated-quadratic (MSAC-like) count of
+   joints within ``threshold_px`` of their epipolar line. A rigid camera pair explains the two
+   tracks only at the right offset once people move; the scores of all tracklet pairs are
+   summed after subtracting each one's median over the offsets (static people and wrong person
+   pairings then add nothing).
+3. **Consistency over the camera graph**: each pair's best integer offset and its confidence
+   (how far the peak stands above the best offset more than 2 frames away) enter a robust
+   (Huber-reweighted) least squares for the per-camera offsets; then each camera's offset is
+   re-chosen on its summed evidence (all its pair curves shifted by the other cameras' offsets).
+4. **Sub-frame**: each usable pair's score is evaluated on a 0.1-frame grid around the chosen
+   integer offset, the peak refined by a parabola, and the same least squares gives the
+   continuous offsets.
+"""
+from __future__ import annotations
+
+import logging
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from pme_sfm.scene import Camera, PoseFrame
+
+logger = logging.getLogger(__name__)
+
+BODY_JOINTS = np.arange(5, 17)   # COCO-17 shoulders .. ankles: the joints detectors place best
+
+default_conf = {
+    "reference_camera": None,    # the camera whose time axis is kept; None = the first in cameras.json
+    "max_offset_s": 4.0,         # search offsets within +- this many seconds
+    "min_score": 0.3,            # joints scoring below this are not used
+    "min_tracklet_frames": 15,   # shorter tracklets carry too little motion
+    "max_tracklets": 4,          # per camera, the longest moving tracklets are used
+    "min_overlap_frames": 15,    # an offset is scored only where two tracklets overlap this long
+    "threshold_px": 4.0,         # epipolar distance of an inlier joint (truncated quadratic score)
+    "smoothing_frames": 1.0,     # sigma of the Gaussian interpolation in time
+    "min_motion_px": 0.5,        # median joint speed (px / frame) below which a tracklet is still
+    "min_confidence": 0.05,      # pair curves whose peak stands out less than this are ignored
+    "subframe": True,            # refine the integer offsets to 0.1 frame and below
+    "max_hypotheses": 8,         # per camera pair, candidate geometries verified over all tracklets
+}
+
+
+@dataclass
+class Tracklet:
+    """One person followed in one camera: normalised joints over consecutive frames.
+
+    xy: [L x J x 2] normalised image coordinates (NaN = joint missing), frames start..start+L-1.
+    """
+
+    camera: str
+    start: int
+    xy: np.ndarray
+    motion_px: float          # median joint speed in pixels per frame
+    num_joints: int           # joints observed
+    smooth: np.ndarray | None = None   # xy smoothed in time (``smooth_track``)
+
+    @property
+    def length(self) -> int:
+        return len(self.xy)
+
+
+@dataclass
+class PairEvidence:
+    """Score against offset for one camera pair (B relative to A), offsets in B's frames."""
+
+    camera_a: str
+    camera_b: str
+    offsets_b_frames: np.ndarray     # [D] candidate offsets of B relative to A, in B's frames
+    score: np.ndarray                # [D] summed score under the pair's best essential matrix
+    tracklet_pairs: int
+    E: np.ndarray | None = None      # that essential matrix (normalised coordinates, xb^T E xa = 0)
+    best: float = float("nan")       # best offset (B frames), integer search
+    confidence: float = 0.0
+    subframe: float = float("nan")   # refined best offset (B frames)
+
+
+@dataclass
+class SyncResult:
+    reference: str
+    fps: dict[str, float]
+    offset_frames: dict[str, float]              # continuous (sub-frame) offsets, camera frames
+    offset_frames_integer: dict[str, int]
+    confidence: dict[str, float]
+    evidence: dict[str, tuple[np.ndarray, np.ndarray]]   # camera -> (offsets in its frames, score)
+    pairs: list[PairEvidence] = field(default_factory=list)
+    warnings: list[str] = field(default_factory=list)
+    usable: bool = True
+
+    def offset_s(self, camera: str) -> float:
+        return self.offset_frames[camera] / self.fps[camera]
+
+
+# ----------------------------------------------------------------------------- tracklets
+
+def make_tracklets(camera: Camera, frames: dict[int, PoseFrame], conf: dict) -> list[Tracklet]:
+    """Long single-view tracklets of ``camera`` with their normalised body joints."""
+    from pme_sfm.matching.tracking import track_camera
+
+    diag = float(np.hypot(camera.width, camera.height))
+    tracks = track_camera(frames, camera.name, diag, max_length=None, max_gap_frames=2)
+    focal = 0.5 * (camera.K[0, 0] + camera.K[1, 1])
+    out = []
+    for tr in tracks:
+        if len(tr) < conf["min_tracklet_frames"]:
+            continue
+        start, stop = tr.frames[0], tr.frames[-1] + 1
+        xy = np.full((stop - start, len(BODY_JOINTS), 2), np.nan)
+        px = np.full_like(xy, np.nan)
+        for f, d in zip(tr.frames, tr.detections):
+            kp = frames[f].keypoints[d][BODY_JOINTS]
+            seen = kp[:, 2] >= conf["min_score"]
+            px[f - start, seen] = kp[seen, :2]
+        seen = np.isfinite(px[..., 0])
+        if seen.sum() < 8:
+            continue
+        xy[seen] = camera.undistort_to_normalized(px[seen])
+        speed = np.linalg.norm(np.diff(px, axis=0), axis=-1)
+        speed = speed[np.isfinite(speed)]
+        motion = float(np.median(speed)) if len(speed) else 0.0
+        out.append(Tracklet(camera.name, start, xy, motion, int(seen.sum()),
+                            smooth_track(xy, conf["smoothing_frames"])))
+    moving = [t for t in out if t.motion_px >= conf["min_motion_px"]]
+    moving.sort(key=lambda t: -t.num_joints * t.motion_px)
+    logger.debug("camera %s: %d tracklets, %d long, %d moving", camera.name, len(tracks), len(out),
+                 len(moving))
+    return moving[: conf["max_tracklets"]]
+
+
+def smooth_track(xy: np.ndarray, sigma: float) -> np.ndarray:
+    """[L x J x 2] Gaussian-smoothed in time (NaN-aware; NaN where < 70% of the kernel is observed)."""
+    reach = max(1, int(np.ceil(3 * sigma)))
+    taps = np.arange(-reach, reach + 1)
+    k = np.exp(-0.5 * (taps / sigma) ** 2)
+    L = len(xy)
+    ok = np.isfinite(xy[..., 0])
+    num = np.zeros_like(xy)
+    wsum = np.zeros(xy.shape[:2])
+    vals = np.where(ok[..., None], xy, 0.0)
+    for tap, w in zip(taps, k):
+        lo, hi = max(0, -tap), min(L, L - tap)
+        num[lo:hi] += w * vals[lo + tap:hi + tap]
+        wsum[lo:hi] += w * ok[lo + tap:hi + tap]
+    out = num / np.maximum(wsum, 1e-12)[..., None]
+    out[wsum < 0.7 * k.sum()] = np.nan
+    return out
+
+
+def sample_track(tr: Tracklet, s: np.ndarray) -> np.ndarray:
+    """The smoothed tracklet at fractional frames ``s`` [...] (linear between frames) -> [... x J x 2];
+    NaN outside the tracklet or where a joint is missing."""
+    pos = s - tr.start
+    i0 = np.floor(pos).astype(int)
+    a = (pos - i0)[..., None, None]
+    inside = (i0 >= 0) & (i0 <= tr.length - 1)
+    i1 = np.where(a[..., 0, 0] > 1e-9, i0 + 1, i0)
+    inside &= i1 <= tr.length - 1
+    i0c, i1c = np.clip(i0, 0, tr.length - 1), np.clip(i1, 0, tr.length - 1)
+    out = (1 - a) * tr.smooth[i0c] + a * tr.smooth[i1c]
+    out[~inside] = np.nan
+    return out
+
+
+# ----------------------------------------------------------------------------- pair scores
+
+def _homogeneous(x: np.ndarray, valid: np.ndarray) -> np.ndarray:
+    return np.concatenate([np.where(valid[..., None], x, 0.0), valid[..., None] * 1.0], -1)
+
+
+def _sampson2(E: np.ndarray, ha: np.ndarray, hb: np.ndarray) -> np.ndarray:
+    """Squared Sampson distances [D x M] of correspondences ha, hb [D x M x 3] to E [D x 3 x 3]."""
+    Ea = ha @ np.swapaxes(E, -1, -2)                  # rows: E xa
+    Eb = hb @ E                                       # rows: E^T xb
+    num = np.einsum("...mi,...mi->...m", hb, Ea) ** 2
+    den = Ea[..., 0] ** 2 + Ea[..., 1] ** 2 + Eb[..., 0] ** 2 + Eb[..., 1] ** 2
+    return num / np.maximum(den, 1e-30)
+
+
+def fit_essential(xa: np.ndarray, xb: np.ndarray, tau: float, essential: bool = True,
+                  iterations: int = 3) -> tuple[np.ndarray, np.ndarray]:
+    """Per candidate offset the best rigid epipolar geometry of correspondences xa, xb [D x M x 2]
+    (normalised, NaN = none): linear 8-point with Cauchy reweighting, projected onto the essential
+    manifold. Returns (E [D x 3 x 3], MSAC-like scores [D])."""
+    valid = np.isfinite(xa).all(-1) & np.isfinite(xb).all(-1)
+    ha, hb = _homogeneous(xa, valid), _homogeneous(xb, valid)
+    rows = (hb[..., :, None] * ha[..., None, :]).reshape(*valid.shape, 9)   # xb^T E xa = rows . vec(E)
+    w = valid.astype(float)
+    for _ in range(iterations):
+        M = np.swapaxes(rows * w[..., None], -1, -2) @ rows
+        _, vecs = np.linalg.eigh(M)
+        E = vecs[..., 0].reshape(-1, 3, 3)
+        if essential:
+            U, _, Vt = np.linalg.svd(E)
+            E = U @ np.diag([1.0, 1.0, 0.0]) @ Vt
+        err2 = np.where(valid, _sampson2(E, ha, hb), np.inf)
+        w = valid / (1.0 + err2 / tau ** 2)
+    return E, np.where(valid, np.clip(1.0 - err2 / tau ** 2, 0.0, None), 0.0).sum(-1)
+
+
+def score_with(E: np.ndarray, xa: np.ndarray, xb: np.ndarray, tau: float) -> np.ndarray:
+    """MSAC-like scores [D] of correspondences [D x M x 2] under one fixed E [3 x 3]."""
+    valid = np.isfinite(xa).all(-1) & np.isfinite(xb).all(-1)
+    err2 = _sampson2(E, _homogeneous(xa, valid), _homogeneous(xb, valid))
+    return np.where(valid, np.clip(1.0 - err2 / tau ** 2, 0.0, None), 0.0).sum(-1)
+
+
+def _correspondences(a: Tracklet, b: Tracklet, fps_a: float, fps_b: float, offsets_b_frames: np.ndarray,
+                     conf: dict, step: int = 1):
+    """Joint pairs of tracklets a and b for each offset of B relative to A (in B's frames):
+    (xa, xb [D' x M x 2], the offsets used [D'] mask) or None when they never overlap enough."""
+    fa = np.arange(a.start, a.start + a.length, step, dtype=float)
+    sb = fa[None, :] * (fps_b / fps_a) - offsets_b_frames[:, None]      # [D x N]
+    overlap = ((sb >= b.start) & (sb <= b.start + b.length - 1)).sum(1) * step
+    use = overlap >= conf["min_overlap_frames"]
+    if not use.any():
+        return None
+    # the same kernel on both sides: a sampled at its own frames, b at the matching instants
+    xa = sample_track(a, fa)                                             # [N x J x 2]
+    xb = sample_track(b, sb[use])                                        # [D' x N x J x 2]
+    D = int(use.sum())
+    xa_d = np.broadcast_to(xa.reshape(1, -1, 2), (D, xa.shape[0] * xa.shape[1], 2))
+    return xa_d, xb.reshape(D, -1, 2), use
+
+
+def _focal(cam_a: Camera, cam_b: Camera) -> float:
+    return 0.25 * (cam_a.K[0, 0] + cam_a.K[1, 1] + cam_b.K[0, 0] + cam_b.K[1, 1])
+
+
+def pair_evidence(cam_a: Camera, cam_b: Camera, tracks_a: list[Tracklet], tracks_b: list[Tracklet],
+                  fps_a: float, fps_b: float, offsets_b_frames: np.ndarray, conf: dict
+                  ) -> tuple[np.ndarray, int, np.ndarray | None]:
+    """Score against offset [D] of a camera pair, and the essential matrix behind it.
+
+    1. Hypotheses: every tracklet pair fitted with its own geometry at every other candidate
+       offset (frames subsampled by 2); the peaks that stand highest above that pair's median
+       give candidate essential matrices.
+    2. Verification: each candidate E scores every offset over all tracklet pairs with E fixed;
+       one rigid camera pair must explain all people at the right offset. The best E's curve is kept.
+    """
+    tau = conf["threshold_px"] / _focal(cam_a, cam_b)
+    coarse = offsets_b_frames[::2]
+    hyps = []
+    corr = {}
+    for ia, a in enumerate(tracks_a):
+        for ib, b in enumerate(tracks_b):
+            c = _correspondences(a, b, fps_a, fps_b, coarse, conf, step=4)
+            if c is None:
+                continue
+            xa, xb, use = c
+            E, s = fit_essential(xa, xb, tau, iterations=2)
+            prominence = s - np.median(s)
+            for k in np.argsort(-prominence)[:3]:
+                hyps.append((float(prominence[k]), float(coarse[use][k]), ia, ib))
+            corr[(ia, ib)] = None
+    if not hyps:
+        return np.zeros(len(offsets_b_frames)), 0, None
+    hyps.sort(reverse=True)
+    candidates = []
+    for _, off, ia, ib in hyps[: conf["max_hypotheses"]]:
+        c = _correspondences(tracks_a[ia], tracks_b[ib], fps_a, fps_b, np.array([off]), conf)
+        E, _ = fit_essential(c[0], c[1], tau, iterations=4)
+        candidates.append(E[0])
+    totals = np.zeros((len(candidates), len(offsets_b_frames)))
+    for ia, ib in corr:
+        c = _correspondences(tracks_a[ia], tracks_b[ib], fps_a, fps_b, offsets_b_frames, conf, step=2)
+        if c is None:
+            continue
+        xa, xb, use = c
+        for h, E in enumerate(candidates):
+            totals[h, use] += score_with(E, xa, xb, tau)
+    h = int(np.argmax(totals.max(1)))
+    return totals[h], len(corr), candidates[h]
+
+
+def refine_essential(cam_a: Camera, cam_b: Camera, tracks_a, tracks_b, fps_a, fps_b, offset_b_frames: float,
+                     E: np.ndarray, conf: dict) -> np.ndarray:
+    """E refitted at one offset on the joints of all tracklet pairs that E already explains
+    (the right person pairs), with Cauchy reweighting."""
+    tau = conf["threshold_px"] / _focal(cam_a, cam_b)
+    xs_a, xs_b = [], []
+    for a in tracks_a:
+        for b in tracks_b:
+            c = _correspondences(a, b, fps_a, fps_b, np.array([offset_b_frames]), conf)
+            if c is None:
+                continue
+            xa, xb = c[0][0], c[1][0]
+            valid = np.isfinite(xa).all(-1) & np.isfinite(xb).all(-1)
+            e2 = _sampson2(E, _homogeneous(xa, valid), _homogeneous(xb, valid))
+            if (valid & (e2 < tau ** 2)).sum() >= 0.5 * max(valid.sum(), 1):
+                keep = valid & (e2 < 9 * tau ** 2)
+                xs_a.append(xa[keep])
+                xs_b.append(xb[keep])
+    if not xs_a or sum(len(x) for x in xs_a) < 16:
+        return E
+    E2, _ = fit_essential(np.concatenate(xs_a)[None], np.concatenate(xs_b)[None], tau, iterations=5)
+    return E2[0]
+
+
+def pair_scores_fixed(cam_a: Camera, cam_b: Camera, tracks_a, tracks_b, fps_a, fps_b,
+                      offsets_b_frames: np.ndarray, E: np.ndarray, conf: dict) -> np.ndarray:
+    """Score against (fractional) offsets of a camera pair under one fixed essential matrix."""
+    tau = conf["threshold_px"] / _focal(cam_a, cam_b)
+    total = np.zeros(len(offsets_b_frames))
+    for a in tracks_a:
+        for b in tracks_b:
+            c = _correspondences(a, b, fps_a, fps_b, offsets_b_frames, conf)
+            if c is not None:
+                total[c[2]] += score_with(E, c[0], c[1], tau)
+    return total
+
+
+def peak_confidence(offsets: np.ndarray, score: np.ndarray, exclude: float = 5.0) -> tuple[float, float]:
+    """(best offset, confidence): confidence = 1 - (best score more than ``exclude`` away) / peak."""
+    if not len(score) or not np.isfinite(score).any() or np.nanmax(score) <= 0:
+        return float("nan"), 0.0
+    i = int(np.nanargmax(score))
+    far = np.abs(offsets - offsets[i]) > exclude
+    second = float(np.nanmax(score[far])) if far.any() else 0.0
+    base = float(np.nanmedian(score))
+    if score[i] - base <= 0:
+        return float(offsets[i]), 0.0
+    return float(offsets[i]), float(np.clip((score[i] - max(second, base)) / (score[i] - base), 0.0, 1.0))
+
+
+def _parabola_peak(x: np.ndarray, y: np.ndarray) -> float:
+    i = int(np.nanargmax(y))
+    if 0 < i < len(y) - 1 and np.isfinite(y[i - 1:i + 2]).all():
+        y0, y1, y2 = y[i - 1:i + 2]
+        den = y0 - 2 * y1 + y2
+        if den < 0:
+            return float(x[i] + 0.5 * (y0 - y2) / den * (x[1] - x[0]))
+    return float(x[i])
+
+
+# ----------------------------------------------------------------------------- the camera graph
+
+def solve_offsets(names: list[str], reference: str, fps: dict[str, float],
+                  pairs: list[tuple[str, str, float, float]], iterations: int = 10,
+                  huber_s: float | None = None) -> dict[str, float]:
+    """Robust least squares on the camera graph: offset_s[B] - offset_s[A] = d for each
+    (A, B, d seconds, weight); the reference is 0. Cameras not connected to it get NaN."""
+    others = [n for n in names if n != reference]
+    col = {n: i for i, n in enumerate(others)}
+    # connected component of the reference
+    reach, grew = {reference}, True
+    while grew:
+        grew = False
+        for a, b, _, w in pairs:
+            if w > 0 and (a in reach) != (b in reach):
+                reach |= {a, b}
+                grew = True
+    rows, rhs, wts = [], [], []
+    for a, b, d, w in pairs:
+        if w <= 0 or a not in reach or b not in reach:
+            continue
+        r = np.zeros(len(others))
+        if b != reference:
+            r[col[b]] += 1
+        if a != reference:
+            r[col[a]] -= 1
+        rows.append(r)
+        rhs.append(d)
+        wts.append(w)
+    out = {n: (0.0 if n == reference else float("nan")) for n in names}
+    if not rows:
+        return out
+    A, y, w0 = np.array(rows), np.array(rhs), np.array(wts, float)
+    known = [col[n] for n in others if n in reach]
+    A = A[:, known]
+    if huber_s is None:
+        huber_s = 1.0 / max(fps.values())
+    w = w0.copy()
+    for _ in range(iterations):
+        sw = np.sqrt(w)
+        x, *_ = np.linalg.lstsq(A * sw[:, None], y * sw, rcond=None)
+        res = np.abs(A @ x - y)
+        w = w0 * np.where(res <= huber_s, 1.0, huber_s / np.maximum(res, 1e-12))
+    for k, i in enumerate(known):
+        out[others[i]] = float(x[k])
+    return out
+
+
+def camera_curve(camera: str, offsets_s: dict[str, float], fps: dict[str, float],
+                 pairs: list[PairEvidence], grid_frames: np.ndarray) -> np.ndarray:
+    """Summed evidence [G] for ``camera``'s offset on ``grid_frames`` (its own frames), with every
+    other camera at its current offset."""
+    total = np.zeros(len(grid_frames))
+    grid_s = grid_frames / fps[camera]
+    for p in pairs:
+        if camera not in (p.camera_a, p.camera_b) or p.confidence <= 0:
+            continue
+        other = p.camera_b if p.camera_a == camera else p.camera_a
+        if not np.isfinite(offsets_s.get(other, np.nan)):
+            continue
+        d_s = p.offsets_b_frames / fps[p.camera_b]       # offset_s[B] - offset_s[A]
+        if p.camera_b == camera:   # offset_s[camera] = offset_s[other] + d
+            x = offsets_s[other] + d_s
+        else:                      # offset_s[camera] = offset_s[other] - d
+            x = offsets_s[other] - d_s
+        order = np.argsort(x)
+        total += np.interp(grid_s, x[order], p.score[order], left=0.0, right=0.0)
+    return total
+
+
+def estimate_offsets(cameras: dict[str, Camera], poses: dict[str, dict[int, PoseFrame]],
+                     fps: dict[str, float], config: dict | None = None) -> SyncResult:
+    """Each camera's offset to the reference camera from the people's motion (see the module doc)."""
+    conf = {**default_conf, **(config or {})}
+    names = [n for n in cameras if poses.get(n)]
+    reference = conf["reference_camera"] or next(iter(cameras))
+    if reference not in cameras:
+        raise ValueError(f"reference camera {reference!r} is not among {sorted(cameras)}")
+    warnings: list[str] = []
+    tracks = {n: make_tracklets(cameras[n], poses[n], conf) for n in names}
+    for n in cameras:
+        if not tracks.get(n):
+            warnings.append(f"camera {n}: no moving person tracked for {conf['min_tracklet_frames']}+ "
+                            "frames; its offset cannot be measured")
+    grids = {n: np.arange(-np.ceil(conf["max_offset_s"] * fps[n]), np.ceil(conf["max_offset_s"] * fps[n]) + 1)
+             for n in cameras}
+    pair_grids = {n: np.arange(-np.ceil(2 * conf["max_offset_s"] * fps[n]),
+                               np.ceil(2 * conf["max_offset_s"] * fps[n]) + 1) for n in cameras}
+    pairs: list[PairEvidence] = []
+    for i, a in enumerate(names):
+        for b in names[i + 1:]:
+            if not tracks[a] or not tracks[b]:
+                continue
+            score, n, E = pair_evidence(cameras[a], cameras[b], tracks[a], tracks[b], fps[a], fps[b],
+                                        pair_grids[b], conf)
+            p = PairEvidence(a, b, pair_grids[b], score, n, E)
+            p.best, p.confidence = peak_confidence(pair_grids[b], score)
+            if p.confidence < conf["min_confidence"]:
+                p.confidence = 0.0
+            pairs.append(p)
+            logger.debug("sync pair %s-%s: best %+g frames, confidence %.2f, %d tracklet pairs", a, b,
+                         p.best, p.confidence, n)
+    usable = [p for p in pairs if p.confidence > 0]
+    if not usable:
+        warnings.append("no usable motion: no camera pair has moving people seen in both long enough "
+                        "to measure a time offset")
+        zero = {n: 0.0 for n in cameras}
+        return SyncResult(reference, dict(fps), zero, {n: 0 for n in cameras}, {n: 0.0 for n in cameras},
+                          {}, pairs, warnings, usable=False)
+
+    def weight(p):
+        return p.confidence * np.sqrt(max(float(np.nanmax(p.score)), 0.0))
+
+    offsets_s = solve_offsets(list(cameras), reference, fps,
+                              [(p.camera_a, p.camera_b, p.best / fps[p.camera_b], weight(p)) for p in usable])
+    # re-choose each camera on its summed evidence, the others fixed (twice: settles in one here)
+    evidence: dict[str, tuple[np.ndarray, np.ndarray]] = {}
+    for _ in range(2):
+        for n in cameras:
+            if n == reference or not np.isfinite(offsets_s[n]):
+                continue
+            curve = camera_curve(n, offsets_s, fps, usable, grids[n])
+            if curve.max() > 0:
+                offsets_s[n] = float(grids[n][int(np.argmax(curve))]) / fps[n]
+            evidence[n] = (grids[n], curve)
+    integer = {n: (int(round(offsets_s[n] * fps[n])) if np.isfinite(offsets_s[n]) else 0) for n in cameras}
+    continuous = {n: float(integer[n]) for n in cameras}
+
+    if conf["subframe"]:
+        fine = []
+        for p in usable:
+            k0 = integer[p.camera_b] - integer[p.camera_a] * fps[p.camera_b] / fps[p.camera_a]
+            p.E = refine_essential(cameras[p.camera_a], cameras[p.camera_b], tracks[p.camera_a],
+                                   tracks[p.camera_b], fps[p.camera_a], fps[p.camera_b], float(np.round(k0)),
+                                   p.E, conf)
+            grid = np.round(k0) + np.arange(-20, 21) / 10.0
+            s = pair_scores_fixed(cameras[p.camera_a], cameras[p.camera_b], tracks[p.camera_a],
+                                  tracks[p.camera_b], fps[p.camera_a], fps[p.camera_b], grid, p.E, conf)
+            if np.isfinite(s).any() and s.max() > 0:
+                p.subframe = _parabola_peak(grid, s)
+                fine.append((p.camera_a, p.camera_b, p.subframe / fps[p.camera_b], weight(p)))
+        sub_s = solve_offsets(list(cameras), reference, fps, fine, huber_s=0.5 / max(fps.values()))
+        for n in cameras:
+            if np.isfinite(sub_s[n]) and abs(sub_s[n] * fps[n] - integer[n]) <= 1.0:
+                continuous[n] = sub_s[n] * fps[n]
+
+    confidence = {}
+    for n in cameras:
+        if n == reference:
+            confidence[n] = 1.0
+        elif n in evidence:
+            grid, curve = evidence[n]
+            confidence[n] = round(peak_confidence(grid, curve)[1], 4)
+        else:
+            confidence[n] = 0.0
+            warnings.append(f"camera {n}: not connected to the reference {reference} by any usable camera "
+                            "pair; offset left at 0")
+    return SyncResult(reference, dict(fps), continuous, integer, confidence, evidence, pairs, warnings)
+
+
+# ----------------------------------------------------------------------------- resampling
+
+def resample_poses(camera: Camera, frames: dict[int, PoseFrame], offset_frames: float, fps: float,
+                   fps_ref: float, ref_frames: range) -> dict[int, PoseFrame]:
+    """The camera's poses on the reference timeline: reference frame g shows this camera's
+    fractional frame s = (g / fps_ref) * fps - offset_frames. Each person of the nearest frame is
+    linearly interpolated with the same person (tracked) in the other neighbouring frame when
+    there is one, else kept as it is. Frames with no nearby camera frame are left out."""
+    from pme_sfm.matching.tracking import track_camera
+
+    if not frames:
+        return {}
+    integral = abs(offset_frames - round(offset_frames)) < 1e-6 and abs(fps - fps_ref) < 1e-9
+    out: dict[int, PoseFrame] = {}
+    if integral:
+        k = int(round(offset_frames))
+        for g in ref_frames:
+            if g + k in frames:
+                out[g] = frames[g + k]
+        return out
+    diag = float(np.hypot(camera.width, camera.height))
+    succ: dict[tuple[int, int], int] = {}
+    pred: dict[tuple[int, int], int] = {}
+    for tr in track_camera(frames, camera.name, diag, max_length=None, max_gap_frames=0):
+        for (f0, d0), (f1, d1) in zip(zip(tr.frames, tr.detections), zip(tr.frames[1:], tr.detections[1:])):
+            if f1 == f0 + 1:
+                succ[(f0, d0)] = d1
+                pred[(f1, d1)] = d0
+    for g in ref_frames:
+        s = g * fps / fps_ref - offset_frames
+        n = int(np.floor(s + 0.5))
+        if n not in frames:
+            continue
+        pf = frames[n]
+        kps = np.array(pf.keypoints, dtype=float, copy=True)
+        alpha = s - n                      # in [-0.5, 0.5)
+        other = n + (1 if alpha >= 0 else -1)
+        link = succ if alpha >= 0 else pred
+        a = abs(alpha)
+        if a > 1e-9 and other in frames:
+            for d in range(len(kps)):
+                e = link.get((n, d))
+                if e is None:
+                    continue
+                ko = frames[other].keypoints[e]
+                both = (kps[d, :, 2] > 0) & (ko[:, 2] > 0)
+                kps[d, both, :2] = (1 - a) * kps[d, both, :2] + a * ko[both, :2]
+                kps[d, both, 2] = np.minimum(kps[d, both, 2], ko[both, 2])
+        out[g] = PoseFrame(keypoints=kps, features=pf.features)
+    return out
