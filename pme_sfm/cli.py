@@ -21,6 +21,7 @@ COMMANDS = {
     "synth": ("pme_sfm.synth.synthesize", "write a synthetic scene folder with ground truth"),
     "convert": ("pme_sfm.datasets.convert", "turn a real dataset (Shelf, Panoptic, ...) into a scene folder"),
     "detect": ("pme_sfm.detect_people", "people, 2D joints and re-ID features from videos or images"),
+    "sync": ("pme_sfm.synchronize", "time offsets between unsynchronised cameras -> OUT/sync.json, OUT/synced/"),
     "match": ("pme_sfm.matching.match_people", "match people across cameras (PME) -> identities.jsonl"),
     "reconstruct": ("pme_sfm.reconstruction.reconstruct", "cameras and 3D people with COLMAP"),
     "overlays": ("pme_sfm.overlays", "draw each view's people in one colour per identity (a picture to check)"),

@@ -20,6 +20,7 @@ logger = logging.getLogger(__name__)
 default_conf = {
     "overwrite": False,      # re-run stages whose outputs exist
     "detect": {},            # options of pme_sfm.detect_people (used only when poses/ is missing)
+    "sync": {"sync": "none"},  # options of pme_sfm.synchronize; "sync": auto|none|FILE (time offsets)
     "match": {},             # options of pme_sfm.matching.match_people
     "reconstruct": {},       # options of pme_sfm.reconstruction.reconstruct
     "overlays": True,        # draw matched people on the first frame of each view (blank canvas without media)
@@ -57,6 +58,10 @@ def main(scene_dir: str | Path, out_dir: str | Path, config: dict | None = None)
         detect_people.main(scene_dir, conf["detect"])
         timings["detect_s"] = time.perf_counter() - t0
 
+    scene_dir, sync_s = _synchronize(scene_dir, out_dir, conf["sync"], overwrite)
+    if sync_s is not None:
+        timings["sync_s"] = sync_s
+
     from pme_sfm.matching import match_people
 
     identities = out_dir / "identities.jsonl"
@@ -71,6 +76,10 @@ def main(scene_dir: str | Path, out_dir: str | Path, config: dict | None = None)
         t0 = time.perf_counter()
         reconstruct.main(scene_dir, identities, out_dir, {**conf["reconstruct"], "overwrite": True})
         timings["reconstruct_s"] = time.perf_counter() - t0
+        if sync_s is not None:
+            from pme_sfm.synchronize import add_to_report
+
+            add_to_report(out_dir)
     else:
         logger.info("reconstruction: %s exists, skipped (use --overwrite to redo)",
                     out_dir / "report.json")
@@ -79,6 +88,22 @@ def main(scene_dir: str | Path, out_dir: str | Path, config: dict | None = None)
         _draw_overlays(scene_dir, identities, out_dir / "overlays")
     logger.info("pipeline timings: %s", {k: round(v, 2) for k, v in timings.items()})
     return out_dir
+
+
+def _synchronize(scene_dir: Path, out_dir: Path, sync_conf: dict, overwrite: bool):
+    """(scene folder the later stages read, seconds or None): OUT/synced unless sync is none."""
+    from pme_sfm import synchronize
+
+    conf = merge_options(sync_conf, {**synchronize.default_conf, "sync": "none"}, "run: sync")
+    if conf["sync"] == "none":
+        return scene_dir, None
+    synced = out_dir / "synced"
+    if not overwrite and (out_dir / "sync.json").is_file() and synced.is_dir():
+        logger.info("sync: %s exists, skipped (use --overwrite to redo)", out_dir / "sync.json")
+        return synced, 0.0
+    t0 = time.perf_counter()
+    synced = synchronize.main(scene_dir, out_dir, {**conf, "overwrite": True})
+    return synced, time.perf_counter() - t0
 
 
 def _draw_overlays(scene_dir: Path, identities_path: Path, overlays_dir: Path) -> None:
@@ -132,6 +157,9 @@ def add_run_arguments(parser: argparse.ArgumentParser) -> None:
                         help="metric scale from a known distance between two cameras instead")
     parser.add_argument("--world-frame", choices=("camera", "floor"), default=None,
                         help="camera: the first camera's frame (default); floor: z up, floor at z = 0")
+    parser.add_argument("--sync", default=None,
+                        help="time offsets between the cameras: none (default: frames aligned by index), "
+                             "auto (from the people's motion) or FILE.json {camera: offset_frames}")
     parser.add_argument("--fps", type=float, default=None,
                         help="frame rate of the TRC marker files (default: the videos' rate, else 30)")
     parser.add_argument("--config", type=Path, default=None,
@@ -146,7 +174,7 @@ def read_run_config(path: Path) -> dict:
     from pme_sfm.scene import load_json
 
     data = load_json(Path(path), "a JSON object of stage options")
-    stages = ("detect", "match", "reconstruct")
+    stages = ("detect", "sync", "match", "reconstruct")
     if not isinstance(data, dict) or set(data) - set(stages) - {"overlays"}:
         raise InputError(f"{path}: expected an object with keys among {list(stages) + ['overlays']}, "
                          f"got {sorted(data) if isinstance(data, dict) else type(data).__name__}")
@@ -159,8 +187,10 @@ def read_run_config(path: Path) -> dict:
 def _run_config(args: argparse.Namespace) -> dict:
     file_conf = read_run_config(args.config) if args.config is not None else {}
     conf: dict = {"overwrite": args.overwrite, **{k: v for k, v in file_conf.items() if k == "overlays"}}
-    for stage in ("detect", "match", "reconstruct"):
+    for stage in ("detect", "sync", "match", "reconstruct"):
         conf[stage] = dict(file_conf.get(stage, {}))
+    if args.sync is not None:
+        conf["sync"]["sync"] = args.sync
     if args.num_people is not None:
         conf["match"]["num_people"] = args.num_people
     if args.models_dir is not None:

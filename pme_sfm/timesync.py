@@ -267,23 +267,72 @@ def pair_evidence(cam_a: Camera, cam_b: Camera, tracks_a: list[Tracklet], tracks
                 hyps.append((float(prominence[k]), float(coarse[use][k]), ia, ib))
             corr[(ia, ib)] = None
     if not hyps:
-        return np.zeros(len(offsets_b_frames)), 0, None
+        return np.zeros(len(offsets_b_frames)), 0, None, float("nan")
     hyps.sort(reverse=True)
-    candidates = []
-    for _, off, ia, ib in hyps[: conf["max_hypotheses"]]:
+    # each hypothesis (a tracklet pair at an offset) gives a geometry; the tracklet pairs it explains
+    # are fitted with one shared geometry at the offsets near it, moving to the best (a local search);
+    # the hypothesis whose shared geometry explains the most joints wins
+    best = (-1.0, None, 0.0)
+    seen = set()
+    for _, off, ia, ib in hyps:
+        if len(seen) >= conf["max_hypotheses"]:
+            break
+        if (off, ia, ib) in seen:
+            continue
+        seen.add((off, ia, ib))
         c = _correspondences(tracks_a[ia], tracks_b[ib], fps_a, fps_b, np.array([off]), conf)
-        E, _ = fit_essential(c[0], c[1], tau, iterations=4)
-        candidates.append(E[0])
-    totals = np.zeros((len(candidates), len(offsets_b_frames)))
+        E = fit_essential(c[0], c[1], tau, iterations=4)[0][0]
+        k, score = off, -1.0
+        for _ in range(4):
+            selected = _explained_pairs(tracks_a, tracks_b, fps_a, fps_b, k, E, tau, conf)
+            if not selected:
+                break
+            window = k + np.arange(-3, 4)
+            fits = [_joint_fit(selected, fps_a, fps_b, w, tau, conf) for w in window]
+            i = int(np.argmax([f[1] for f in fits]))
+            E, score = fits[i]
+            if window[i] == k:
+                break
+            k = float(window[i])
+        if score > best[0]:
+            best = (score, E, k)
+    E = best[1] if best[1] is not None else np.eye(3)
+    totals = np.zeros(len(offsets_b_frames))
     for ia, ib in corr:
         c = _correspondences(tracks_a[ia], tracks_b[ib], fps_a, fps_b, offsets_b_frames, conf, step=2)
-        if c is None:
-            continue
-        xa, xb, use = c
-        for h, E in enumerate(candidates):
-            totals[h, use] += score_with(E, xa, xb, tau)
-    h = int(np.argmax(totals.max(1)))
-    return totals[h], len(corr), candidates[h]
+        if c is not None:
+            totals[c[2]] += score_with(E, c[0], c[1], tau)
+    return totals, len(corr), E, float(best[2]) if best[1] is not None else float("nan")
+
+
+def _explained_pairs(tracks_a, tracks_b, fps_a, fps_b, k: float, E: np.ndarray, tau: float, conf: dict):
+    """Tracklet pairs of which E explains at least half the joints at offset k (the same people)."""
+    out = []
+    for a in tracks_a:
+        for b in tracks_b:
+            c = _correspondences(a, b, fps_a, fps_b, np.array([k]), conf)
+            if c is None:
+                continue
+            xa, xb = c[0][0], c[1][0]
+            valid = np.isfinite(xa).all(-1) & np.isfinite(xb).all(-1)
+            e2 = _sampson2(E, _homogeneous(xa, valid), _homogeneous(xb, valid))
+            if valid.sum() >= 16 and (valid & (e2 < tau ** 2)).sum() >= 0.5 * valid.sum():
+                out.append((a, b))
+    return out
+
+
+def _joint_fit(selected, fps_a, fps_b, k: float, tau: float, conf: dict):
+    """(E, score) of one geometry fitted to all selected tracklet pairs at offset k."""
+    xs_a, xs_b = [], []
+    for a, b in selected:
+        c = _correspondences(a, b, fps_a, fps_b, np.array([k]), conf)
+        if c is not None:
+            xs_a.append(c[0][0])
+            xs_b.append(c[1][0])
+    if not xs_a:
+        return np.eye(3), -1.0
+    E, score = fit_essential(np.concatenate(xs_a)[None], np.concatenate(xs_b)[None], tau, iterations=4)
+    return E[0], float(score[0])
 
 
 def refine_essential(cam_a: Camera, cam_b: Camera, tracks_a, tracks_b, fps_a, fps_b, offset_b_frames: float,
@@ -412,7 +461,23 @@ def camera_curve(camera: str, offsets_s: dict[str, float], fps: dict[str, float]
         else:                      # offset_s[camera] = offset_s[other] - d
             x = offsets_s[other] - d_s
         order = np.argsort(x)
-        total += np.interp(grid_s, x[order], p.score[order], left=0.0, right=0.0)
+        total += np.interp(grid_s, x[order], _normalised(p.score)[order], left=0.0, right=0.0)
+    return total
+
+
+def _normalised(score: np.ndarray) -> np.ndarray:
+    """A pair curve scaled so its median is 0 and its peak 1 (every pair votes alike)."""
+    base = float(np.median(score))
+    top = float(score.max())
+    return np.clip((score - base) / max(top - base, 1e-12), 0.0, None)
+
+
+def _objective(offsets_s: dict[str, float], fps: dict[str, float], pairs: list[PairEvidence]) -> float:
+    total = 0.0
+    for p in pairs:
+        d = (offsets_s[p.camera_b] - offsets_s[p.camera_a]) * fps[p.camera_b]
+        if np.isfinite(d):
+            total += p.confidence * float(np.interp(d, p.offsets_b_frames, _normalised(p.score), 0.0, 0.0))
     return total
 
 
@@ -423,7 +488,9 @@ def estimate_offsets(cameras: dict[str, Camera], poses: dict[str, dict[int, Pose
     names = [n for n in cameras if poses.get(n)]
     reference = conf["reference_camera"] or next(iter(cameras))
     if reference not in cameras:
-        raise ValueError(f"reference camera {reference!r} is not among {sorted(cameras)}")
+        from pme_sfm.errors import InputError
+
+        raise InputError(f"sync: reference camera {reference!r} is not among {sorted(cameras)}")
     warnings: list[str] = []
     tracks = {n: make_tracklets(cameras[n], poses[n], conf) for n in names}
     for n in cameras:
@@ -439,10 +506,11 @@ def estimate_offsets(cameras: dict[str, Camera], poses: dict[str, dict[int, Pose
         for b in names[i + 1:]:
             if not tracks[a] or not tracks[b]:
                 continue
-            score, n, E = pair_evidence(cameras[a], cameras[b], tracks[a], tracks[b], fps[a], fps[b],
-                                        pair_grids[b], conf)
+            score, n, E, k = pair_evidence(cameras[a], cameras[b], tracks[a], tracks[b], fps[a], fps[b],
+                                           pair_grids[b], conf)
             p = PairEvidence(a, b, pair_grids[b], score, n, E)
-            p.best, p.confidence = peak_confidence(pair_grids[b], score)
+            _, p.confidence = peak_confidence(pair_grids[b], score)
+            p.best = k
             if p.confidence < conf["min_confidence"]:
                 p.confidence = 0.0
             pairs.append(p)
@@ -459,18 +527,30 @@ def estimate_offsets(cameras: dict[str, Camera], poses: dict[str, dict[int, Pose
     def weight(p):
         return p.confidence * np.sqrt(max(float(np.nanmax(p.score)), 0.0))
 
-    offsets_s = solve_offsets(list(cameras), reference, fps,
-                              [(p.camera_a, p.camera_b, p.best / fps[p.camera_b], weight(p)) for p in usable])
-    # re-choose each camera on its summed evidence, the others fixed (twice: settles in one here)
-    evidence: dict[str, tuple[np.ndarray, np.ndarray]] = {}
-    for _ in range(2):
-        for n in cameras:
-            if n == reference or not np.isfinite(offsets_s[n]):
-                continue
-            curve = camera_curve(n, offsets_s, fps, usable, grids[n])
-            if curve.max() > 0:
-                offsets_s[n] = float(grids[n][int(np.argmax(curve))]) / fps[n]
-            evidence[n] = (grids[n], curve)
+    inits = [solve_offsets(list(cameras), reference, fps,
+                           [(p.camera_a, p.camera_b, p.best / fps[p.camera_b], weight(p)) for p in usable])]
+    direct = {n: 0.0 for n in cameras}
+    for p in usable:   # each camera straight from its pair with the reference
+        if p.camera_a == reference:
+            direct[p.camera_b] = p.best / fps[p.camera_b]
+        elif p.camera_b == reference:
+            direct[p.camera_a] = -p.best / fps[p.camera_b]
+    inits.append({n: (direct[n] if np.isfinite(inits[0][n]) else np.nan) for n in cameras})
+    # coordinate ascent on the summed (normalised) pair curves from each start; the best end wins
+    best_J, offsets_s, evidence = -1.0, inits[0], {}
+    for start in inits:
+        cur, ev = dict(start), {}
+        for _ in range(3):
+            for n in cameras:
+                if n == reference or not np.isfinite(cur[n]):
+                    continue
+                curve = camera_curve(n, cur, fps, usable, grids[n])
+                if curve.max() > 0:
+                    cur[n] = float(grids[n][int(np.argmax(curve))]) / fps[n]
+                ev[n] = (grids[n], curve)
+        J = _objective(cur, fps, usable)
+        if J > best_J:
+            best_J, offsets_s, evidence = J, cur, ev
     integer = {n: (int(round(offsets_s[n] * fps[n])) if np.isfinite(offsets_s[n]) else 0) for n in cameras}
     continuous = {n: float(integer[n]) for n in cameras}
 
@@ -478,13 +558,13 @@ def estimate_offsets(cameras: dict[str, Camera], poses: dict[str, dict[int, Pose
         fine = []
         for p in usable:
             k0 = integer[p.camera_b] - integer[p.camera_a] * fps[p.camera_b] / fps[p.camera_a]
-            p.E = refine_essential(cameras[p.camera_a], cameras[p.camera_b], tracks[p.camera_a],
-                                   tracks[p.camera_b], fps[p.camera_a], fps[p.camera_b], float(np.round(k0)),
-                                   p.E, conf)
-            grid = np.round(k0) + np.arange(-20, 21) / 10.0
-            s = pair_scores_fixed(cameras[p.camera_a], cameras[p.camera_b], tracks[p.camera_a],
-                                  tracks[p.camera_b], fps[p.camera_a], fps[p.camera_b], grid, p.E, conf)
-            if np.isfinite(s).any() and s.max() > 0:
+            tau = conf["threshold_px"] / _focal(cameras[p.camera_a], cameras[p.camera_b])
+            ta, tb, fa, fb = tracks[p.camera_a], tracks[p.camera_b], fps[p.camera_a], fps[p.camera_b]
+            selected = _explained_pairs(ta, tb, fa, fb, float(np.round(k0)), p.E, tau, conf)
+            grid = np.round(k0) + np.arange(-10, 11) / 10.0
+            s = np.array([_joint_fit(selected, fa, fb, g, tau, conf)[1] for g in grid]) if selected \
+                else np.zeros(len(grid))
+            if np.isfinite(s).any() and s.max() > 0 and 1 <= int(np.argmax(s)) <= len(s) - 2:
                 p.subframe = _parabola_peak(grid, s)
                 fine.append((p.camera_a, p.camera_b, p.subframe / fps[p.camera_b], weight(p)))
         sub_s = solve_offsets(list(cameras), reference, fps, fine, huber_s=0.5 / max(fps.values()))
@@ -556,3 +636,10 @@ def resample_poses(camera: Camera, frames: dict[int, PoseFrame], offset_frames: 
                 kps[d, both, 2] = np.minimum(kps[d, both, 2], ko[both, 2])
         out[g] = PoseFrame(keypoints=kps, features=pf.features)
     return out
+
+
+def check_conf(config: dict) -> dict:
+    """``config`` over ``default_conf``; InputError for unknown keys."""
+    from pme_sfm.options import merge_options
+
+    return merge_options(config, default_conf, "sync estimate")
