@@ -316,7 +316,7 @@ def _explained_pairs(tracks_a, tracks_b, fps_a, fps_b, k: float, E: np.ndarray, 
             xa, xb = c[0][0], c[1][0]
             valid = np.isfinite(xa).all(-1) & np.isfinite(xb).all(-1)
             e2 = _sampson2(E, _homogeneous(xa, valid), _homogeneous(xb, valid))
-            if valid.sum() >= 16 and (valid & (e2 < tau ** 2)).sum() >= 0.5 * valid.sum():
+            if valid.sum() >= 16 and (valid & (e2 < 4 * tau ** 2)).sum() >= 0.5 * valid.sum():
                 out.append((a, b))
     return out
 
@@ -603,8 +603,8 @@ def resample_poses(camera: Camera, frames: dict[int, PoseFrame], offset_frames: 
     if integral:
         k = int(round(offset_frames))
         for g in ref_frames:
-            if g + k in frames:
-                out[g] = frames[g + k]
+            if g - k in frames:
+                out[g] = frames[g - k]
         return out
     diag = float(np.hypot(camera.width, camera.height))
     succ: dict[tuple[int, int], int] = {}
