@@ -44,14 +44,15 @@ default_conf = {
     "max_offset_s": 4.0,         # search offsets within +- this many seconds
     "min_score": 0.3,            # joints scoring below this are not used
     "min_tracklet_frames": 15,   # shorter tracklets carry too little motion
-    "max_tracklets": 4,          # per camera, the longest moving tracklets are used
+    "max_tracklets": 6,          # per camera, the longest moving tracklets are used
     "min_overlap_frames": 15,    # an offset is scored only where two tracklets overlap this long
     "threshold_px": 4.0,         # epipolar distance of an inlier joint (truncated quadratic score)
     "smoothing_frames": 1.0,     # sigma of the Gaussian interpolation in time
     "min_motion_px": 0.5,        # median joint speed (px / frame) below which a tracklet is still
     "min_confidence": 0.05,      # pair curves whose peak stands out less than this are ignored
     "subframe": True,            # refine the integer offsets to 0.1 frame and below
-    "max_hypotheses": 8,         # per camera pair, candidate geometries verified over all tracklets
+    "subframe_threshold_factor": 3.0,  # sub-frame fits use a wider inlier band (closer to least squares)
+    "max_hypotheses": 12,         # per camera pair, candidate geometries verified over all tracklets
 }
 
 
@@ -175,6 +176,26 @@ def sample_track(tr: Tracklet, s: np.ndarray) -> np.ndarray:
     return out
 
 
+def sample_track_kernel(tr: Tracklet, s: np.ndarray, sigma: float) -> np.ndarray:
+    """The tracklet at fractional frames ``s`` [...] by the Gaussian kernel evaluated there (the same
+    noise reduction at every fractional part, unlike interpolating between frames, whose score would
+    peak at the frames themselves) -> [... x J x 2]; NaN where < 70% of the kernel is observed."""
+    reach = max(1, int(np.ceil(3 * sigma)))
+    taps = np.arange(-reach, reach + 1)
+    g = np.rint(s).astype(int)[..., None] + taps
+    w = np.exp(-0.5 * ((g - s[..., None]) / sigma) ** 2)
+    idx = g - tr.start
+    inside = (idx >= 0) & (idx < tr.length)
+    vals = tr.xy[np.clip(idx, 0, tr.length - 1)]
+    ok = inside[..., None] & np.isfinite(vals[..., 0])
+    wj = w[..., None] * ok
+    wsum = wj.sum(-2)
+    out = np.einsum("...tj,...tjc->...jc", wj, np.where(ok[..., None], vals, 0.0))
+    out = out / np.maximum(wsum, 1e-12)[..., None]
+    out[wsum < 0.7 * w.sum(-1)[..., None]] = np.nan
+    return out
+
+
 # ----------------------------------------------------------------------------- pair scores
 
 def _homogeneous(x: np.ndarray, valid: np.ndarray) -> np.ndarray:
@@ -211,6 +232,46 @@ def fit_essential(xa: np.ndarray, xb: np.ndarray, tau: float, essential: bool = 
     return E, np.where(valid, np.clip(1.0 - err2 / tau ** 2, 0.0, None), 0.0).sum(-1)
 
 
+def _skew(t: np.ndarray) -> np.ndarray:
+    return np.array([[0, -t[2], t[1]], [t[2], 0, -t[0]], [-t[1], t[0], 0]])
+
+
+def refine_essential_rt(E0: np.ndarray, xa: np.ndarray, xb: np.ndarray, tau: float) -> tuple[np.ndarray, float]:
+    """E on the 5-dof manifold (rotation + unit translation) minimising Cauchy-robust Sampson
+    distances of xa, xb [M x 2] (scipy least squares), starting from E0. Returns (E, robust cost)."""
+    import cv2
+    from scipy.optimize import least_squares
+    from scipy.spatial.transform import Rotation
+
+    ok = np.isfinite(xa).all(-1) & np.isfinite(xb).all(-1)
+    ha = np.concatenate([xa[ok], np.ones((ok.sum(), 1))], 1)
+    hb = np.concatenate([xb[ok], np.ones((ok.sum(), 1))], 1)
+    R1, R2, t = cv2.decomposeEssentialMat(E0)
+    t = t.ravel()
+    R0 = min((R1, R2), key=lambda R: float(np.sum(_sampson2((_skew(t) @ R)[None], ha[None], hb[None]))))
+    # t on the sphere: t = cos|v| t0 + sin|v| v/|v| with v in the tangent plane (basis b1, b2)
+    b1 = np.cross(t, [1.0, 0, 0] if abs(t[0]) < 0.9 else [0, 1.0, 0])
+    b1 /= np.linalg.norm(b1)
+    b2 = np.cross(t, b1)
+
+    def make(p):
+        R = Rotation.from_rotvec(p[:3]).as_matrix() @ R0
+        v = p[3] * b1 + p[4] * b2
+        n = np.linalg.norm(v)
+        tt = t if n < 1e-12 else np.cos(n) * t + np.sin(n) * v / n
+        return _skew(tt) @ R
+
+    def residuals(p):
+        E = make(p)
+        Ea, Eb = ha @ E.T, hb @ E
+        num = np.einsum("mi,mi->m", hb, Ea)
+        den = np.sqrt(Ea[:, 0] ** 2 + Ea[:, 1] ** 2 + Eb[:, 0] ** 2 + Eb[:, 1] ** 2)
+        return num / np.maximum(den, 1e-15)
+
+    res = least_squares(residuals, np.zeros(5), loss="cauchy", f_scale=tau, method="trf", max_nfev=50)
+    return make(res.x), float(res.cost)
+
+
 def score_with(E: np.ndarray, xa: np.ndarray, xb: np.ndarray, tau: float) -> np.ndarray:
     """MSAC-like scores [D] of correspondences [D x M x 2] under one fixed E [3 x 3]."""
     valid = np.isfinite(xa).all(-1) & np.isfinite(xb).all(-1)
@@ -219,7 +280,7 @@ def score_with(E: np.ndarray, xa: np.ndarray, xb: np.ndarray, tau: float) -> np.
 
 
 def _correspondences(a: Tracklet, b: Tracklet, fps_a: float, fps_b: float, offsets_b_frames: np.ndarray,
-                     conf: dict, step: int = 1):
+                     conf: dict, step: int = 1, kernel: bool = False):
     """Joint pairs of tracklets a and b for each offset of B relative to A (in B's frames):
     (xa, xb [D' x M x 2], the offsets used [D'] mask) or None when they never overlap enough."""
     fa = np.arange(a.start, a.start + a.length, step, dtype=float)
@@ -229,8 +290,12 @@ def _correspondences(a: Tracklet, b: Tracklet, fps_a: float, fps_b: float, offse
     if not use.any():
         return None
     # the same kernel on both sides: a sampled at its own frames, b at the matching instants
-    xa = sample_track(a, fa)                                             # [N x J x 2]
-    xb = sample_track(b, sb[use])                                        # [D' x N x J x 2]
+    if kernel:
+        xa = sample_track_kernel(a, fa, conf["smoothing_frames"])
+        xb = sample_track_kernel(b, sb[use], conf["smoothing_frames"])
+    else:
+        xa = sample_track(a, fa)                                         # [N x J x 2]
+        xb = sample_track(b, sb[use])                                    # [D' x N x J x 2]
     D = int(use.sum())
     xa_d = np.broadcast_to(xa.reshape(1, -1, 2), (D, xa.shape[0] * xa.shape[1], 2))
     return xa_d, xb.reshape(D, -1, 2), use
@@ -272,7 +337,7 @@ def pair_evidence(cam_a: Camera, cam_b: Camera, tracks_a: list[Tracklet], tracks
     # each hypothesis (a tracklet pair at an offset) gives a geometry; the tracklet pairs it explains
     # are fitted with one shared geometry at the offsets near it, moving to the best (a local search);
     # the hypothesis whose shared geometry explains the most joints wins
-    best = (-1.0, None, 0.0)
+    best = (-1.0, None, 0.0, [])
     seen = set()
     for _, off, ia, ib in hyps:
         if len(seen) >= conf["max_hypotheses"]:
@@ -282,7 +347,7 @@ def pair_evidence(cam_a: Camera, cam_b: Camera, tracks_a: list[Tracklet], tracks
         seen.add((off, ia, ib))
         c = _correspondences(tracks_a[ia], tracks_b[ib], fps_a, fps_b, np.array([off]), conf)
         E = fit_essential(c[0], c[1], tau, iterations=4)[0][0]
-        k, score = off, -1.0
+        k, score, selected = off, -1.0, []
         for _ in range(4):
             selected = _explained_pairs(tracks_a, tracks_b, fps_a, fps_b, k, E, tau, conf)
             if not selected:
@@ -295,11 +360,15 @@ def pair_evidence(cam_a: Camera, cam_b: Camera, tracks_a: list[Tracklet], tracks
                 break
             k = float(window[i])
         if score > best[0]:
-            best = (score, E, k)
-    E = best[1] if best[1] is not None else np.eye(3)
+            best = (score, E, k, selected)
+    if best[1] is None:
+        return np.zeros(len(offsets_b_frames)), len(corr), None, float("nan")
+    # the evidence: the winning geometry's score against offset over the tracklet pairs it explains
+    # (the same people; other pairings would add chance alignments of different people)
+    E = best[1]
     totals = np.zeros(len(offsets_b_frames))
-    for ia, ib in corr:
-        c = _correspondences(tracks_a[ia], tracks_b[ib], fps_a, fps_b, offsets_b_frames, conf, step=2)
+    for a, b in best[3]:
+        c = _correspondences(a, b, fps_a, fps_b, offsets_b_frames, conf, step=2)
         if c is not None:
             totals[c[2]] += score_with(E, c[0], c[1], tau)
     return totals, len(corr), E, float(best[2]) if best[1] is not None else float("nan")
@@ -321,11 +390,43 @@ def _explained_pairs(tracks_a, tracks_b, fps_a, fps_b, k: float, E: np.ndarray, 
     return out
 
 
-def _joint_fit(selected, fps_a, fps_b, k: float, tau: float, conf: dict):
+def refine_subframe(selected, fps_a: float, fps_b: float, k0: float, tau: float, conf: dict) -> float:
+    """Sub-frame offset of B relative to A near the integer ``k0``: the profile over a 0.1-frame grid
+    (+-1.2 frames) of the best 5-dof essential matrix (``refine_essential_rt``, on the same joints at
+    every trial offset), and a parabola fitted over +-0.5 frame of its peak. NaN without a clear peak."""
+    tau = tau * conf["subframe_threshold_factor"]
+    grid = k0 + np.arange(-12, 13) / 10.0
+    xs_a, xs_b = [], []
+    for a, b in selected:
+        c = _correspondences(a, b, fps_a, fps_b, grid, conf, kernel=True)
+        if c is None or not c[2].all():
+            continue
+        # the same joints at every trial offset: a sum over more joints would favour some offsets
+        common = (np.isfinite(c[0]).all(-1) & np.isfinite(c[1]).all(-1)).all(0)
+        xs_a.append(c[0][:, common])
+        xs_b.append(c[1][:, common])
+    if not xs_a or sum(x.shape[1] for x in xs_a) < 16:
+        return float("nan")
+    XA, XB = np.concatenate(xs_a, 1), np.concatenate(xs_b, 1)
+    E0, _ = fit_essential(XA[len(grid) // 2][None], XB[len(grid) // 2][None], tau, iterations=4)
+    # the profile over offsets of the best 5-dof geometry (an 8-dof linear fit absorbs more of a shift)
+    score = -np.array([refine_essential_rt(E0[0], XA[d], XB[d], tau)[1] for d in range(len(grid))])
+    i = int(np.argmax(score))
+    if not 2 <= i <= len(grid) - 3:
+        return float("nan")
+    near = slice(max(0, i - 5), i + 6)          # a parabola fitted over +-0.5 frame of the peak
+    c2, c1, _ = np.polyfit(grid[near] - grid[i], score[near], 2)
+    step = -c1 / (2 * c2) if c2 < 0 else np.inf
+    if abs(step) > 0.5:          # no clear peak: this pair gives no sub-frame evidence
+        return float("nan")
+    return float(grid[i] + step)
+
+
+def _joint_fit(selected, fps_a, fps_b, k: float, tau: float, conf: dict, kernel: bool = False):
     """(E, score) of one geometry fitted to all selected tracklet pairs at offset k."""
     xs_a, xs_b = [], []
     for a, b in selected:
-        c = _correspondences(a, b, fps_a, fps_b, np.array([k]), conf)
+        c = _correspondences(a, b, fps_a, fps_b, np.array([k]), conf, kernel=kernel)
         if c is not None:
             xs_a.append(c[0][0])
             xs_b.append(c[1][0])
@@ -561,16 +662,18 @@ def estimate_offsets(cameras: dict[str, Camera], poses: dict[str, dict[int, Pose
             tau = conf["threshold_px"] / _focal(cameras[p.camera_a], cameras[p.camera_b])
             ta, tb, fa, fb = tracks[p.camera_a], tracks[p.camera_b], fps[p.camera_a], fps[p.camera_b]
             selected = _explained_pairs(ta, tb, fa, fb, float(np.round(k0)), p.E, tau, conf)
-            grid = np.round(k0) + np.arange(-10, 11) / 10.0
-            s = np.array([_joint_fit(selected, fa, fb, g, tau, conf)[1] for g in grid]) if selected \
-                else np.zeros(len(grid))
-            if np.isfinite(s).any() and s.max() > 0 and 1 <= int(np.argmax(s)) <= len(s) - 2:
-                p.subframe = _parabola_peak(grid, s)
+            if not selected:
+                continue
+            p.subframe = refine_subframe(selected, fa, fb, float(np.round(k0)), tau, conf)
+            if np.isfinite(p.subframe):
                 fine.append((p.camera_a, p.camera_b, p.subframe / fps[p.camera_b], weight(p)))
         sub_s = solve_offsets(list(cameras), reference, fps, fine, huber_s=0.5 / max(fps.values()))
         for n in cameras:
-            if np.isfinite(sub_s[n]) and abs(sub_s[n] * fps[n] - integer[n]) <= 1.0:
+            # the sub-frame solution may move a camera to the neighbouring integer (the integer search
+            # scores sums over overlaps that change with the offset); never further
+            if np.isfinite(sub_s[n]) and abs(sub_s[n] * fps[n] - integer[n]) <= 1.5:
                 continuous[n] = sub_s[n] * fps[n]
+                integer[n] = int(round(continuous[n]))
 
     confidence = {}
     for n in cameras:
