@@ -18,6 +18,7 @@ logger = logging.getLogger("pme_sfm")
 COMMANDS = {
     "demo": ("pme_sfm.pipeline", "synthesise a scene, run the whole pipeline on it, print the figures"),
     "run": ("pme_sfm.pipeline", "every stage that applies: detect, match, reconstruct, export"),
+    "init": ("pme_sfm.init_scene", "a scene folder from videos: cameras.json (size, fps; intrinsics unknown or imported)"),
     "synth": ("pme_sfm.synth.synthesize", "write a synthetic scene folder with ground truth"),
     "convert": ("pme_sfm.datasets.convert", "turn a real dataset (Shelf, Panoptic, ...) into a scene folder"),
     "detect": ("pme_sfm.detect_people", "people, 2D joints and re-ID features from videos or images"),

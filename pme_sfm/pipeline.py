@@ -21,6 +21,7 @@ default_conf = {
     "overwrite": False,      # re-run stages whose outputs exist
     "detect": {},            # options of pme_sfm.detect_people (used only when poses/ is missing)
     "sync": {"sync": "none"},  # options of pme_sfm.synchronize; "sync": auto|none|FILE (time offsets)
+    "intrinsics": {"mode": "known"},  # options of pme_sfm.intrinsics; "mode": known|refine|unknown
     "match": {},             # options of pme_sfm.matching.match_people
     "reconstruct": {},       # options of pme_sfm.reconstruction.reconstruct
     "overlays": True,        # draw matched people on the first frame of each view (blank canvas without media)
@@ -51,6 +52,14 @@ def main(scene_dir: str | Path, out_dir: str | Path, config: dict | None = None)
     # The last stage's options are checked before the long ones run.
     reconstruct.merge_conf({**conf["reconstruct"], "overwrite": True})
 
+    from pme_sfm import intrinsics
+
+    intrinsics_conf = intrinsics.check_conf(conf["intrinsics"])
+    initial_cameras = None
+    if intrinsics_conf["mode"] != "known":
+        initial_cameras = intrinsics.initial_cameras(scene_dir / "cameras.json", intrinsics_conf)
+        scene_dir = intrinsics.write_view(scene_dir, initial_cameras, out_dir / "intrinsics" / "initial")
+
     if _needs_detection(scene_dir):
         from pme_sfm import detect_people
 
@@ -73,9 +82,18 @@ def main(scene_dir: str | Path, out_dir: str | Path, config: dict | None = None)
         logger.info("matching: %s exists, skipped (use --overwrite to redo)", identities)
 
     if overwrite or not (out_dir / "report.json").is_file():
+        recon_scene, intrinsics_report = scene_dir, None
+        if initial_cameras is not None:
+            t0 = time.perf_counter()
+            recon_scene, intrinsics_report = intrinsics.estimate(scene_dir, identities, out_dir,
+                                                                 conf["reconstruct"], intrinsics_conf,
+                                                                 initial_cameras)
+            timings["intrinsics_s"] = time.perf_counter() - t0
         t0 = time.perf_counter()
-        reconstruct.main(scene_dir, identities, out_dir, {**conf["reconstruct"], "overwrite": True})
+        reconstruct.main(recon_scene, identities, out_dir, {**conf["reconstruct"], "overwrite": True})
         timings["reconstruct_s"] = time.perf_counter() - t0
+        if intrinsics_report is not None:
+            intrinsics.add_to_report(out_dir, intrinsics_report)
         if sync_s is not None:
             from pme_sfm.synchronize import add_to_report
 
@@ -160,6 +178,9 @@ def add_run_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--sync", default=None,
                         help="time offsets between the cameras: none (default: frames aligned by index), "
                              "auto (from the people's motion) or FILE.json {camera: offset_frames}")
+    parser.add_argument("--intrinsics", choices=("known", "refine", "unknown"), default=None,
+                        help="known (default): cameras.json's, fixed; refine: start from them, bundle adjustment "
+                             "refines the focal length; unknown: cameras.json has model + size only")
     parser.add_argument("--fps", type=float, default=None,
                         help="frame rate of the TRC marker files (default: the videos' rate, else 30)")
     parser.add_argument("--config", type=Path, default=None,
@@ -174,7 +195,7 @@ def read_run_config(path: Path) -> dict:
     from pme_sfm.scene import load_json
 
     data = load_json(Path(path), "a JSON object of stage options")
-    stages = ("detect", "sync", "match", "reconstruct")
+    stages = ("detect", "sync", "intrinsics", "match", "reconstruct")
     if not isinstance(data, dict) or set(data) - set(stages) - {"overlays"}:
         raise InputError(f"{path}: expected an object with keys among {list(stages) + ['overlays']}, "
                          f"got {sorted(data) if isinstance(data, dict) else type(data).__name__}")
@@ -187,8 +208,10 @@ def read_run_config(path: Path) -> dict:
 def _run_config(args: argparse.Namespace) -> dict:
     file_conf = read_run_config(args.config) if args.config is not None else {}
     conf: dict = {"overwrite": args.overwrite, **{k: v for k, v in file_conf.items() if k == "overlays"}}
-    for stage in ("detect", "sync", "match", "reconstruct"):
+    for stage in ("detect", "sync", "intrinsics", "match", "reconstruct"):
         conf[stage] = dict(file_conf.get(stage, {}))
+    if args.intrinsics is not None:
+        conf["intrinsics"]["mode"] = args.intrinsics
     if args.sync is not None:
         conf["sync"]["sync"] = args.sync
     if args.num_people is not None:
