@@ -14,8 +14,8 @@ OUT/intrinsics/pass1; its cameras' intrinsics are the estimate. The final recons
 with them as known intrinsics (OUT/intrinsics/calibrated: the scene with the estimated cameras.json),
 so the exported cameras.toml, rig.json, the COLMAP model and the skeletons all carry them.
 Sensitivity: on the pass-1 model the focal length of each camera in turn is held at +-``probe_rel``
-and everything else re-adjusted; the rise of the mean reprojection error says how well the data pin
-the focal length (a warning names the cameras whose rise is below ``min_rise_px``).
+and everything else re-adjusted; the rise of the squared reprojection errors gives the focal's
+standard error (a warning names the cameras where it exceeds ``max_focal_std_rel``).
 
 Outputs: report.json ``intrinsics``: mode, per camera the initial and estimated params, the focal
 change (relative), the sensitivity (px of mean reprojection error per probe).
@@ -44,7 +44,7 @@ default_conf = {
     "refine_principal_point": False,  # also refine the principal point (weakly constrained by people)
     "refine_extra_params": False,     # also refine distortion
     "probe_rel": 0.05,                # sensitivity probe: focal held at +- this fraction
-    "min_rise_px": 0.05,              # below this rise of the mean reprojection error, warn: focal unconstrained
+    "max_focal_std_rel": 0.02,        # warn when a focal's standard error (probed) exceeds this fraction
 }
 
 
@@ -137,22 +137,36 @@ def model_cameras(model_dir: Path, cameras: dict[str, Camera]) -> dict[str, Came
     return out
 
 
+def _squared_error(rec) -> tuple[float, int]:
+    """(sum of squared reprojection errors (px^2, each track's mean error per observation), residuals)."""
+    rec.update_point_3d_errors()
+    cost, n = 0.0, 0
+    for p in rec.points3D.values():
+        k = p.track.length()
+        cost += float(p.error) ** 2 * k
+        n += 2 * k
+    return cost, n
+
+
 def focal_sensitivity(model_dir: Path, probe_rel: float) -> dict[str, dict]:
-    """Per camera: mean reprojection error (px) of the model re-adjusted with that camera's focal held
-    at 1 - probe_rel, 1 and 1 + probe_rel times its value (the others refined as in mapping)."""
+    """How well the data pin each camera's focal length: that focal held at 1 -+ ``probe_rel`` times
+    its value, everything else (poses, points, other focals) re-adjusted; with the cost rising as
+    a (df/f)^2 and sigma^2 = cost / residuals, the focal's standard error is sqrt(sigma^2 / a).
+    Returns per camera {focal_std_rel, mean_reprojection_px at (-, 0, +)}."""
     import pycolmap
 
-    base = pycolmap.Reconstruction(str(model_dir))
     out = {}
-    for img in base.images.values():
-        if not img.has_pose:
-            continue
-        errs = []
+    names = {img.camera_id: img.name for img in pycolmap.Reconstruction(str(model_dir)).images.values()
+             if img.has_pose}
+    for camera_id, name in names.items():
+        costs, errs = [], []
         for k in (1 - probe_rel, 1.0, 1 + probe_rel):
             rec = pycolmap.Reconstruction(str(model_dir))
-            cam = rec.cameras[img.camera_id]
+            cam = rec.cameras[camera_id]
+            params = np.array(cam.params)
             for i in cam.focal_length_idxs():
-                cam.params[i] *= k
+                params[i] *= k
+            cam.params = params
             opts = pycolmap.BundleAdjustmentOptions()
             opts.refine_focal_length = True
             opts.refine_principal_point = opts.refine_extra_params = False
@@ -163,13 +177,17 @@ def focal_sensitivity(model_dir: Path, probe_rel: float) -> dict[str, dict]:
             for image_id, image in rec.images.items():
                 if image.has_pose:
                     cfg.add_image(image_id)
-            cfg.set_constant_cam_intrinsics(img.camera_id)
+            cfg.set_constant_cam_intrinsics(camera_id)
             cfg.fix_gauge(pycolmap.BundleAdjustmentGauge.TWO_CAMS_FROM_WORLD)
             pycolmap.create_default_bundle_adjuster(opts, cfg, rec).solve()
-            rec.update_point_3d_errors()
+            c, n = _squared_error(rec)
+            costs.append(c)
             errs.append(float(rec.compute_mean_reprojection_error()))
-        out[img.name] = {"mean_reprojection_px": [round(e, 4) for e in errs],
-                         "rise_px": round(min(errs[0], errs[2]) - errs[1], 4)}
+        rise = 0.5 * (costs[0] + costs[2]) - costs[1]
+        sigma2 = costs[1] / max(n, 1)
+        std = probe_rel * np.sqrt(sigma2 / rise) if rise > 0 else float("inf")
+        out[name] = {"focal_std_rel": round(float(std), 5),
+                     "mean_reprojection_px": [round(e, 4) for e in errs]}
     return out
 
 
@@ -195,9 +213,9 @@ def estimate(scene_dir: Path, identities: Path, out_dir: Path, reconstruct_conf:
                  "focal_change_rel": round(f1 / f0 - 1.0, 5), "registered_in_pass1": name in sens}
         if name in sens:
             entry["sensitivity"] = {"probe_rel": conf["probe_rel"], **sens[name]}
-            if sens[name]["rise_px"] < conf["min_rise_px"]:
-                weak.append(f"{name} (+-{100 * conf['probe_rel']:.0f}% focal raises the mean reprojection "
-                            f"error by {sens[name]['rise_px']:.3f} px)")
+            if sens[name]["focal_std_rel"] > conf["max_focal_std_rel"]:
+                weak.append(f"{name} (standard error {100 * sens[name]['focal_std_rel']:.1f}% of the focal "
+                            f"length, from +-{100 * conf['probe_rel']:.0f}% probes)")
         report["cameras"][name] = entry
     if weak:
         msg = "the people do not constrain the focal length of " + ", ".join(weak)

@@ -1,0 +1,112 @@
+"""Unknown intrinsics (pme_sfm.intrinsics) and scenes from videos (pme-sfm init)."""
+from __future__ import annotations
+
+import json
+import os
+
+import numpy as np
+import pytest
+
+from pme_sfm.errors import InputError
+from conftest import shared_path
+
+
+def _withheld(scene, tmp_path, mode):
+    """A copy of ``scene`` whose cameras.json lacks the params (unknown) or has focals 10% off (refine)."""
+    cams = json.loads((scene / "cameras.json").read_text())["cameras"]
+    if mode == "unknown":
+        cams = {n: {k: v for k, v in c.items() if k != "params"} for n, c in cams.items()}
+    else:
+        cams = {n: {**c, "params": [p * 1.1 if i < 2 else p for i, p in enumerate(c["params"])]}
+                for n, c in cams.items()}
+    out = tmp_path / f"withheld_{mode}"
+    out.mkdir()
+    (out / "cameras.json").write_text(json.dumps({"cameras": cams}))
+    for sub in ("poses", "gt"):
+        os.symlink(scene / sub, out / sub)
+    return out
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("mode, tolerance", [("refine", 0.01), ("unknown", 0.03)])
+def test_focal_recovered(synth_scene, tmp_path, mode, tolerance):
+    from pme_sfm import pipeline
+
+    scene = synth_scene("easy", num_frames=100)
+    truth = json.loads((scene / "cameras.json").read_text())["cameras"]
+    out = pipeline.main(_withheld(scene, tmp_path, mode), tmp_path / "out",
+                        {"overwrite": True, "overlays": False, "intrinsics": {"mode": mode}})
+    report = json.loads((out / "report.json").read_text())
+    assert len(report["cameras_registered"]) == len(truth)
+    for name, entry in report["intrinsics"]["cameras"].items():
+        f_true, f_est = truth[name]["params"][0], entry["estimated_params"][0]
+        assert abs(f_est / f_true - 1) < tolerance, (name, f_est, f_true)
+        assert entry["sensitivity"]["focal_std_rel"] > 0
+    # the exports and the model carry the estimate
+    from pme_sfm.init_scene import read_intrinsics
+    from pme_sfm.intrinsics import model_cameras
+    from pme_sfm.scene import read_cameras
+
+    exported = read_intrinsics(out / "cameras.toml")
+    in_model = model_cameras(out / "sparse" / "0", read_cameras(scene / "cameras.json"))
+    for name, entry in report["intrinsics"]["cameras"].items():
+        assert exported[name]["K"][0, 0] == pytest.approx(entry["estimated_params"][0], rel=1e-4)
+        assert in_model[name].params[0] == pytest.approx(entry["estimated_params"][0], rel=1e-4)
+
+
+def test_unknown_with_params_is_an_error(synth_scene, tmp_path):
+    from pme_sfm import intrinsics
+
+    scene = synth_scene("easy", num_frames=20)
+    with pytest.raises(InputError, match="use --intrinsics refine") as e:
+        intrinsics.initial_cameras(scene / "cameras.json", intrinsics.check_conf({"mode": "unknown"}))
+    assert "cameras.json" in str(e.value)
+
+
+def test_unknown_starts_at_the_centre(tmp_path):
+    from pme_sfm import intrinsics
+
+    path = tmp_path / "cameras.json"
+    path.write_text(json.dumps({"cameras": {"a": {"model": "OPENCV", "width": 1000, "height": 500}}}))
+    cam = intrinsics.initial_cameras(path, intrinsics.check_conf({"mode": "unknown"}))["a"]
+    np.testing.assert_allclose(cam.params, [1200, 1200, 499.5, 249.5, 0, 0, 0, 0])
+
+
+def test_init_writes_cameras_from_a_real_video(tmp_path):
+    from pme_sfm.cli import main
+    from pme_sfm.scene import find_media
+
+    video = shared_path("data", "pose2sim_single", "videos", "cam01.mp4")
+    assert main(["init", str(tmp_path / "scene"), str(video)]) == 0
+    cams = json.loads((tmp_path / "scene" / "cameras.json").read_text())["cameras"]
+    assert cams == {"cam01": {"model": "PINHOLE", "width": 1080, "height": 1920, "fps": 60.0}}
+    link = find_media(tmp_path / "scene", "cam01")
+    assert link.is_symlink() and link.resolve() == video.resolve()
+
+
+def test_init_imports_intrinsics_from_toml(tmp_path):
+    from pme_sfm.init_scene import main, read_intrinsics
+
+    video = shared_path("data", "pose2sim_single", "videos", "cam01.mp4")
+    toml = tmp_path / "calib.toml"
+    toml.write_text('[cam_1]\nname = "cam01"\nsize = [ 1080.0, 1920.0,]\n'
+                    'matrix = [ [ 1500.0, 0.0, 540.0,], [ 0.0, 1501.0, 960.0,], [ 0.0, 0.0, 1.0,],]\n'
+                    'distortions = [ 0.01, -0.02, 0.0, 0.0,]\nrotation = [0, 0, 0]\ntranslation = [0, 0, 0]\n'
+                    '[metadata]\nadjusted = false\n')
+    assert set(read_intrinsics(toml)) == {"cam01"}
+    main(tmp_path / "scene", [video], {"intrinsics_from": str(toml), "media": "copy"})
+    cam = json.loads((tmp_path / "scene" / "cameras.json").read_text())["cameras"]["cam01"]
+    assert cam["model"] == "OPENCV" and cam["params"] == [1500.0, 1501.0, 540.0, 960.0, 0.01, -0.02, 0.0, 0.0]
+    assert not (tmp_path / "scene" / "videos" / "cam01.mp4").is_symlink()
+    bad = tmp_path / "bad.toml"
+    bad.write_text("[cam_1\nname=")
+    with pytest.raises(InputError, match="bad.toml"):
+        read_intrinsics(bad)
+
+
+def test_init_rejects_what_is_not_a_video(tmp_path):
+    from pme_sfm.init_scene import main
+
+    (tmp_path / "notes.txt").write_text("x")
+    with pytest.raises(InputError, match="notes.txt: not a video"):
+        main(tmp_path / "scene", [tmp_path / "notes.txt"])
