@@ -48,6 +48,7 @@ default_conf = {
     "min_overlap_frames": 15,    # an offset is scored only where two tracklets overlap this long
     "threshold_px": 4.0,         # epipolar distance of an inlier joint (truncated quadratic score)
     "smoothing_frames": 1.0,     # sigma of the Gaussian interpolation in time
+    "joints": list(range(17)),   # COCO-17 joints used (all: detectors place the face well too)
     "min_motion_px": 0.5,        # median joint speed (px / frame) below which a tracklet is still
     "min_confidence": 0.05,      # pair curves whose peak stands out less than this are ignored
     "subframe": True,            # refine the integer offsets to 0.1 frame and below
@@ -85,6 +86,7 @@ class PairEvidence:
     score: np.ndarray                # [D] summed score under the pair's best essential matrix
     tracklet_pairs: int
     E: np.ndarray | None = None      # that essential matrix (normalised coordinates, xb^T E xa = 0)
+    tau: float = 0.0                 # inlier threshold used (normalised units)
     best: float = float("nan")       # best offset (B frames), integer search
     confidence: float = 0.0
     subframe: float = float("nan")   # refined best offset (B frames)
@@ -120,10 +122,11 @@ def make_tracklets(camera: Camera, frames: dict[int, PoseFrame], conf: dict) -> 
         if len(tr) < conf["min_tracklet_frames"]:
             continue
         start, stop = tr.frames[0], tr.frames[-1] + 1
-        xy = np.full((stop - start, len(BODY_JOINTS), 2), np.nan)
+        joints = np.asarray(conf["joints"], int)
+        xy = np.full((stop - start, len(joints), 2), np.nan)
         px = np.full_like(xy, np.nan)
         for f, d in zip(tr.frames, tr.detections):
-            kp = frames[f].keypoints[d][BODY_JOINTS]
+            kp = frames[f].keypoints[d][joints]
             seen = kp[:, 2] >= conf["min_score"]
             px[f - start, seen] = kp[seen, :2]
         seen = np.isfinite(px[..., 0])
@@ -199,7 +202,11 @@ def sample_track_kernel(tr: Tracklet, s: np.ndarray, sigma: float) -> np.ndarray
 # ----------------------------------------------------------------------------- pair scores
 
 def _homogeneous(x: np.ndarray, valid: np.ndarray) -> np.ndarray:
-    return np.concatenate([np.where(valid[..., None], x, 0.0), valid[..., None] * 1.0], -1)
+    """[... x 3] (x, y, 1), all zero where not ``valid`` (zero rows add nothing to the fits)."""
+    h = np.zeros((*valid.shape, 3), dtype=x.dtype)
+    h[valid, :2] = x[valid]
+    h[valid, 2] = 1.0
+    return h
 
 
 def _sampson2(E: np.ndarray, ha: np.ndarray, hb: np.ndarray) -> np.ndarray:
@@ -227,9 +234,9 @@ def fit_essential(xa: np.ndarray, xb: np.ndarray, tau: float, essential: bool = 
         if essential:
             U, _, Vt = np.linalg.svd(E)
             E = U @ np.diag([1.0, 1.0, 0.0]) @ Vt
-        err2 = np.where(valid, _sampson2(E, ha, hb), np.inf)
+        err2 = _sampson2(E.astype(ha.dtype), ha, hb)
         w = valid / (1.0 + err2 / tau ** 2)
-    return E, np.where(valid, np.clip(1.0 - err2 / tau ** 2, 0.0, None), 0.0).sum(-1)
+    return E, (valid * np.clip(1.0 - err2 / tau ** 2, 0.0, None)).sum(-1)
 
 
 def _skew(t: np.ndarray) -> np.ndarray:
@@ -326,19 +333,28 @@ def pair_evidence(cam_a: Camera, cam_b: Camera, tracks_a: list[Tracklet], tracks
             if c is None:
                 continue
             xa, xb, use = c
-            E, s = fit_essential(xa, xb, tau, iterations=2)
+            E, s = fit_essential(xa.astype(np.float32), xb.astype(np.float32), tau, iterations=2)
             prominence = s - np.median(s)
             for k in np.argsort(-prominence)[:3]:
                 hyps.append((float(prominence[k]), float(coarse[use][k]), ia, ib))
             corr[(ia, ib)] = None
     if not hyps:
-        return np.zeros(len(offsets_b_frames)), 0, None, float("nan")
+        return np.zeros(len(offsets_b_frames)), 0, None, float("nan"), tau
     hyps.sort(reverse=True)
+    tau = _noise_scale(tracks_a, tracks_b, fps_a, fps_b, hyps[0], tau, conf)
     # each hypothesis (a tracklet pair at an offset) gives a geometry; the tracklet pairs it explains
     # are fitted with one shared geometry at the offsets near it, moving to the best (a local search);
     # the hypothesis whose shared geometry explains the most joints wins
     best = (-1.0, None, 0.0, [])
     seen = set()
+    cache: dict = {}
+
+    def joint_fit(selected, k):
+        key = (tuple((id(a), id(b)) for a, b in selected), k)
+        if key not in cache:
+            cache[key] = _joint_fit(selected, fps_a, fps_b, k, tau, conf)
+        return cache[key]
+
     for _, off, ia, ib in hyps:
         if len(seen) >= conf["max_hypotheses"]:
             break
@@ -346,6 +362,8 @@ def pair_evidence(cam_a: Camera, cam_b: Camera, tracks_a: list[Tracklet], tracks
             continue
         seen.add((off, ia, ib))
         c = _correspondences(tracks_a[ia], tracks_b[ib], fps_a, fps_b, np.array([off]), conf)
+        if c is None:
+            continue
         E = fit_essential(c[0], c[1], tau, iterations=4)[0][0]
         k, score, selected = off, -1.0, []
         for _ in range(4):
@@ -353,7 +371,7 @@ def pair_evidence(cam_a: Camera, cam_b: Camera, tracks_a: list[Tracklet], tracks
             if not selected:
                 break
             window = k + np.arange(-3, 4)
-            fits = [_joint_fit(selected, fps_a, fps_b, w, tau, conf) for w in window]
+            fits = [joint_fit(selected, float(w)) for w in window]
             i = int(np.argmax([f[1] for f in fits]))
             E, score = fits[i]
             if window[i] == k:
@@ -362,7 +380,7 @@ def pair_evidence(cam_a: Camera, cam_b: Camera, tracks_a: list[Tracklet], tracks
         if score > best[0]:
             best = (score, E, k, selected)
     if best[1] is None:
-        return np.zeros(len(offsets_b_frames)), len(corr), None, float("nan")
+        return np.zeros(len(offsets_b_frames)), len(corr), None, float("nan"), tau
     # the evidence: the winning geometry's score against offset over the tracklet pairs it explains
     # (the same people; other pairings would add chance alignments of different people)
     E = best[1]
@@ -371,7 +389,25 @@ def pair_evidence(cam_a: Camera, cam_b: Camera, tracks_a: list[Tracklet], tracks
         c = _correspondences(a, b, fps_a, fps_b, offsets_b_frames, conf, step=2)
         if c is not None:
             totals[c[2]] += score_with(E, c[0], c[1], tau)
-    return totals, len(corr), E, float(best[2]) if best[1] is not None else float("nan")
+    return totals, len(corr), E, float(best[2]), tau
+
+
+def _noise_scale(tracks_a, tracks_b, fps_a, fps_b, hyp, tau: float, conf: dict) -> float:
+    """The inlier threshold of a camera pair: ``threshold_px``, or twice the joints' robust epipolar
+    noise when larger (real detectors err by ~1% of a person's height: 12 px on pose2sim's 1920 px
+    portraits, 2-3 px on the synthetic scenes), measured on the strongest hypothesis fitted loosely."""
+    _, off, ia, ib = hyp
+    c = _correspondences(tracks_a[ia], tracks_b[ib], fps_a, fps_b, np.array([off]), conf)
+    if c is None:
+        return tau
+    xa, xb = c[0][0], c[1][0]
+    valid = np.isfinite(xa).all(-1) & np.isfinite(xb).all(-1)
+    if valid.sum() < 16:
+        return tau
+    E, _ = fit_essential(xa[valid][None], xb[valid][None], 10 * tau, iterations=5)
+    e = np.sqrt(_sampson2(E, _homogeneous(xa[valid], np.ones(valid.sum(), bool))[None],
+                          _homogeneous(xb[valid], np.ones(valid.sum(), bool))[None]))[0]
+    return float(max(tau, 2.0 * 1.4826 * np.median(e)))
 
 
 def _explained_pairs(tracks_a, tracks_b, fps_a, fps_b, k: float, E: np.ndarray, tau: float, conf: dict):
@@ -607,9 +643,9 @@ def estimate_offsets(cameras: dict[str, Camera], poses: dict[str, dict[int, Pose
         for b in names[i + 1:]:
             if not tracks[a] or not tracks[b]:
                 continue
-            score, n, E, k = pair_evidence(cameras[a], cameras[b], tracks[a], tracks[b], fps[a], fps[b],
+            score, n, E, k, tau_pair = pair_evidence(cameras[a], cameras[b], tracks[a], tracks[b], fps[a], fps[b],
                                            pair_grids[b], conf)
-            p = PairEvidence(a, b, pair_grids[b], score, n, E)
+            p = PairEvidence(a, b, pair_grids[b], score, n, E, tau_pair)
             _, p.confidence = peak_confidence(pair_grids[b], score)
             p.best = k
             if p.confidence < conf["min_confidence"]:
@@ -659,7 +695,7 @@ def estimate_offsets(cameras: dict[str, Camera], poses: dict[str, dict[int, Pose
         fine = []
         for p in usable:
             k0 = integer[p.camera_b] - integer[p.camera_a] * fps[p.camera_b] / fps[p.camera_a]
-            tau = conf["threshold_px"] / _focal(cameras[p.camera_a], cameras[p.camera_b])
+            tau = p.tau
             ta, tb, fa, fb = tracks[p.camera_a], tracks[p.camera_b], fps[p.camera_a], fps[p.camera_b]
             selected = _explained_pairs(ta, tb, fa, fb, float(np.round(k0)), p.E, tau, conf)
             if not selected:
