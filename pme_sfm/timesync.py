@@ -53,6 +53,11 @@ default_conf = {
     "min_confidence": 0.05,      # pair curves whose peak stands out less than this are ignored
     "subframe": True,            # refine the integer offsets to 0.1 frame and below
     "subframe_threshold_factor": 3.0,  # sub-frame fits use a wider inlier band (closer to least squares)
+    "profile_budget": 3000,      # offsets x tracklet pairs up to which a pair is scored by the RANSAC
+                                 # profile (small problems), else by verified hypotheses (fast)
+    "profile_max_points": 400,   # joints per RANSAC of the profile
+    "ransac": False,             # also try OpenCV's 5-point RANSAC in the shared-geometry fits
+    "seed": 0,                   # RANSAC seed (runs are reproducible)
     "max_hypotheses": 12,         # per camera pair, candidate geometries verified over all tracklets
 }
 
@@ -392,6 +397,60 @@ def pair_evidence(cam_a: Camera, cam_b: Camera, tracks_a: list[Tracklet], tracks
     return totals, len(corr), E, float(best[2]), tau
 
 
+def pair_profile(cam_a: Camera, cam_b: Camera, tracks_a: list[Tracklet], tracks_b: list[Tracklet],
+                 fps_a: float, fps_b: float, offsets_b_frames: np.ndarray, conf: dict):
+    """Score against offset of a camera pair by the profile: at every offset, every tracklet pair's
+    own best geometry (OpenCV 5-point RANSAC, at most ``profile_max_points`` joints) and its score;
+    each tracklet pair's curve minus its median, summed. Used when the problem is small (few people,
+    short clips: one person walking a line, where the shared-geometry hypotheses of
+    ``pair_evidence`` drift). Same returns as ``pair_evidence``."""
+    tau0 = conf["threshold_px"] / _focal(cam_a, cam_b)
+    total = np.zeros(len(offsets_b_frames))
+    n, best_pair = 0, None
+    for ia, a in enumerate(tracks_a):
+        for ib, b in enumerate(tracks_b):
+            c = _correspondences(a, b, fps_a, fps_b, offsets_b_frames, conf)
+            if c is None:
+                continue
+            xa, xb, use = c
+            ks = np.flatnonzero(use)
+
+            def sample(d):
+                ok = np.flatnonzero(np.isfinite(xa[d]).all(-1) & np.isfinite(xb[d]).all(-1))
+                if len(ok) > conf["profile_max_points"]:
+                    ok = ok[np.linspace(0, len(ok) - 1, conf["profile_max_points"]).astype(int)]
+                return xa[d][ok], xb[d][ok]
+
+            # the joints' noise: the smallest robust epipolar spread over a coarse scan of offsets
+            # (the right offset shows the detector's noise, wrong ones more)
+            spread = []
+            for d in range(0, len(ks), max(1, len(ks) // 12)):
+                pa, pb = sample(d)
+                E, sc = ransac_essential(pa, pb, 5 * tau0, conf["seed"])
+                if sc > 0:
+                    e = np.sqrt(_sampson2(E[None], _homogeneous(pa, np.ones(len(pa), bool))[None],
+                                          _homogeneous(pb, np.ones(len(pb), bool))[None]))[0]
+                    spread.append(1.4826 * np.median(e))
+            tau = max(tau0, 2.0 * min(spread)) if spread else tau0
+            curve = np.full(len(offsets_b_frames), np.nan)
+            for d, k in enumerate(ks):
+                pa, pb = sample(d)
+                curve[k] = ransac_essential(pa, pb, tau, conf["seed"])[1]
+            base = np.nanmedian(curve)
+            curve = np.clip(np.nan_to_num(curve - base, nan=0.0), 0.0, None)
+            if best_pair is None or curve.max() > best_pair[0]:
+                best_pair = (curve.max(), ia, ib, tau)
+            total += curve
+            n += 1
+    if best_pair is None or total.max() <= 0:
+        return total, n, None, float("nan"), tau0
+    k = float(offsets_b_frames[int(np.argmax(total))])
+    _, ia, ib, tau = best_pair
+    c = _correspondences(tracks_a[ia], tracks_b[ib], fps_a, fps_b, np.array([k]), conf)
+    E, _ = ransac_essential(c[0][0], c[1][0], tau, conf["seed"])
+    return total, n, E, k, tau
+
+
 def _noise_scale(tracks_a, tracks_b, fps_a, fps_b, hyp, tau: float, conf: dict) -> float:
     """The inlier threshold of a camera pair: ``threshold_px``, or twice the joints' robust epipolar
     noise when larger (real detectors err by ~1% of a person's height: 12 px on pose2sim's 1920 px
@@ -468,8 +527,38 @@ def _joint_fit(selected, fps_a, fps_b, k: float, tau: float, conf: dict, kernel:
             xs_b.append(c[1][0])
     if not xs_a:
         return np.eye(3), -1.0
-    E, score = fit_essential(np.concatenate(xs_a)[None], np.concatenate(xs_b)[None], tau, iterations=4)
-    return E[0], float(score[0])
+    xa, xb = np.concatenate(xs_a), np.concatenate(xs_b)
+    E, score = fit_essential(xa[None], xb[None], tau, iterations=4)
+    E, score = E[0], float(score[0])
+    if conf["ransac"]:
+        # the 5-point RANSAC copes with the near-degenerate configurations of one person walking a
+        # line, where the linear 8-point fit drifts; the better-scoring geometry is kept
+        E2, s2 = ransac_essential(xa, xb, tau, conf["seed"])
+        if s2 > score:
+            E, score = E2, s2
+    return E, score
+
+
+def ransac_essential(xa: np.ndarray, xb: np.ndarray, tau: float, seed: int = 0) -> tuple[np.ndarray, float]:
+    """OpenCV's 5-point RANSAC essential matrix on normalised correspondences [M x 2] (NaN = none);
+    returns (E, MSAC-like score), (identity, -1) when it fails."""
+    import cv2
+
+    ok = np.isfinite(xa).all(-1) & np.isfinite(xb).all(-1)
+    if ok.sum() < 8:
+        return np.eye(3), -1.0
+    pa, pb = xa[ok].astype(np.float64), xb[ok].astype(np.float64)
+    cv2.setRNGSeed(int(seed))
+    Es, _ = cv2.findEssentialMat(pa, pb, np.eye(3), method=cv2.RANSAC, prob=0.999, threshold=float(tau),
+                                 maxIters=500)
+    if Es is None:
+        return np.eye(3), -1.0
+    best = (np.eye(3), -1.0)
+    for E in Es.reshape(-1, 3, 3):
+        sc = float(score_with(E, pa[None], pb[None], tau)[0])
+        if sc > best[1]:
+            best = (E, sc)
+    return best
 
 
 def refine_essential(cam_a: Camera, cam_b: Camera, tracks_a, tracks_b, fps_a, fps_b, offset_b_frames: float,
@@ -643,8 +732,13 @@ def estimate_offsets(cameras: dict[str, Camera], poses: dict[str, dict[int, Pose
         for b in names[i + 1:]:
             if not tracks[a] or not tracks[b]:
                 continue
-            score, n, E, k, tau_pair = pair_evidence(cameras[a], cameras[b], tracks[a], tracks[b], fps[a], fps[b],
-                                           pair_grids[b], conf)
+            # the RANSAC profile where it is affordable (few tracklets, short clips), else the
+            # verified hypotheses; offsets without overlap are not scored either way
+            work = len(tracks[a]) * len(tracks[b]) * min(len(pair_grids[b]), 2 * max(
+                t.length for t in tracks[a] + tracks[b]))
+            method = pair_profile if work <= conf["profile_budget"] else pair_evidence
+            score, n, E, k, tau_pair = method(cameras[a], cameras[b], tracks[a], tracks[b], fps[a], fps[b],
+                                              pair_grids[b], conf)
             p = PairEvidence(a, b, pair_grids[b], score, n, E, tau_pair)
             _, p.confidence = peak_confidence(pair_grids[b], score)
             p.best = k
