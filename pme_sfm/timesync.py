@@ -7,24 +7,31 @@ reference has offset +7 (its frame 0 is the reference's frame 7).
 
 How the offsets are found:
 1. **Tracklets** per camera (``matching.tracking.track_camera`` without a length limit): the
-   12 body joints over time, undistorted to normalised image coordinates ([L x 12 x 2]).
-2. **Pair score against offset**: for a camera pair (A, B), a tracklet pair (a, b) and a
-   candidate offset, b's track is sampled at the instants of a's frames (a Gaussian-weighted
-   interpolation in time, sigma = 1 frame, applied to both sides alike so the noise reduction
-   does not depend on the fractional part of the offset), an essential matrix is fitted to all
-   joint pairs of the overlap (linear 8-point, projected onto the essential manifold, three
-   Cauchy-reweighted iterations), and the score is the truncated-quadratic (MSAC-like) count of
-   joints within ``threshold_px`` of their epipolar line. A rigid camera pair explains the two
-   tracks only at the right offset once people move; the scores of all tracklet pairs are
-   summed after subtracting each one's median over the offsets (static people and wrong person
-   pairings then add nothing).
-3. **Consistency over the camera graph**: each pair's best integer offset and its confidence
-   (how far the peak stands above the best offset more than 2 frames away) enter a robust
-   (Huber-reweighted) least squares for the per-camera offsets; then each camera's offset is
-   re-chosen on its summed evidence (all its pair curves shifted by the other cameras' offsets).
-4. **Sub-frame**: each usable pair's score is evaluated on a 0.1-frame grid around the chosen
-   integer offset, the peak refined by a parabola, and the same least squares gives the
-   continuous offsets.
+   COCO-17 joints over time, undistorted to normalised image coordinates ([L x 17 x 2]) and
+   smoothed in time by a Gaussian (sigma 1 frame, NaN-aware). The longest moving ones are kept.
+2. **Pair score against offset** (camera B relative to A, in B's frames; B's track sampled at the
+   instants of A's frames, so different frame rates share one time axis). Two ways, by size:
+   - *small problems* (few tracklets, short clips; e.g. Pose2Sim's one person walking a line):
+     the **profile**: at every offset each tracklet pair's own best essential matrix (OpenCV's
+     5-point RANSAC) and its truncated-quadratic (MSAC-like) score; each tracklet pair's curve minus
+     its median, summed. Linear fits drift on such near-degenerate motion; RANSAC does not.
+   - *larger ones*: **hypotheses, then verification**: every tracklet pair fitted with its own linear
+     8-point geometry at coarse offsets gives candidate (offset, tracklet pair)s; from each, the
+     tracklet pairs its geometry explains (the same people) are fitted with one shared geometry at
+     the offsets around it, moving to the best (a local search); the hypothesis whose shared
+     geometry explains the most joints wins, and its score against offset is the pair's evidence.
+   The inlier threshold is ``threshold_px`` or twice the measured epipolar noise (real detectors
+   err by ~1% of a person's height).
+3. **Consistency over the camera graph**: each pair's best offset and confidence (how far the peak
+   stands above the best offset more than 5 frames away, relative to the curve's median) enter a
+   robust (Huber) least squares for the per-camera offsets; then a coordinate ascent on the summed,
+   normalised pair curves (from that solution and from the direct pairs with the reference) picks
+   each camera's integer offset.
+4. **Sub-frame**: per usable pair, the profile over a 0.1-frame grid of the best 5-dof essential
+   matrix (scipy least squares on Cauchy-robust Sampson distances, the same joints at every trial
+   offset: sums over more joints would favour some offsets, and an 8-dof fit would absorb part of the
+   shift), a parabola at its peak; the same least squares gives the continuous offsets (the integer
+   may move by one).
 """
 from __future__ import annotations
 
@@ -44,7 +51,7 @@ default_conf = {
     "max_offset_s": 4.0,         # search offsets within +- this many seconds
     "min_score": 0.3,            # joints scoring below this are not used
     "min_tracklet_frames": 15,   # shorter tracklets carry too little motion
-    "max_tracklets": 6,          # per camera, the longest moving tracklets are used
+    "max_tracklets": 4,          # per camera, the longest moving tracklets are used
     "min_overlap_frames": 15,    # an offset is scored only where two tracklets overlap this long
     "threshold_px": 4.0,         # epipolar distance of an inlier joint (truncated quadratic score)
     "smoothing_frames": 1.0,     # sigma of the Gaussian interpolation in time
@@ -56,9 +63,13 @@ default_conf = {
     "profile_budget": 3000,      # offsets x tracklet pairs up to which a pair is scored by the RANSAC
                                  # profile (small problems), else by verified hypotheses (fast)
     "profile_max_points": 400,   # joints per RANSAC of the profile
+    "adaptive_threshold": False,  # hypotheses: threshold from the strongest hypothesis's noise (off:
+                                 # measured worse on the synthetic scenes; the profile measures it anyway)
     "ransac": False,             # also try OpenCV's 5-point RANSAC in the shared-geometry fits
     "seed": 0,                   # RANSAC seed (runs are reproducible)
-    "max_hypotheses": 12,         # per camera pair, candidate geometries verified over all tracklets
+    "hypothesis_frame_step": 6,  # hypotheses: every this many frames of A
+    "hypothesis_iterations": 1,  # hypotheses: reweighted linear fits
+    "max_hypotheses": 8,         # per camera pair, candidate geometries verified over all tracklets
 }
 
 
@@ -208,9 +219,9 @@ def sample_track_kernel(tr: Tracklet, s: np.ndarray, sigma: float) -> np.ndarray
 
 def _homogeneous(x: np.ndarray, valid: np.ndarray) -> np.ndarray:
     """[... x 3] (x, y, 1), all zero where not ``valid`` (zero rows add nothing to the fits)."""
-    h = np.zeros((*valid.shape, 3), dtype=x.dtype)
-    h[valid, :2] = x[valid]
-    h[valid, 2] = 1.0
+    h = np.empty((*valid.shape, 3), dtype=x.dtype)
+    np.copyto(h[..., :2], np.where(valid[..., None], x, 0))
+    h[..., 2] = valid
     return h
 
 
@@ -334,11 +345,12 @@ def pair_evidence(cam_a: Camera, cam_b: Camera, tracks_a: list[Tracklet], tracks
     corr = {}
     for ia, a in enumerate(tracks_a):
         for ib, b in enumerate(tracks_b):
-            c = _correspondences(a, b, fps_a, fps_b, coarse, conf, step=4)
+            c = _correspondences(a, b, fps_a, fps_b, coarse, conf, step=conf["hypothesis_frame_step"])
             if c is None:
                 continue
             xa, xb, use = c
-            E, s = fit_essential(xa.astype(np.float32), xb.astype(np.float32), tau, iterations=2)
+            E, s = fit_essential(xa.astype(np.float32), xb.astype(np.float32), tau,
+                                 iterations=conf["hypothesis_iterations"])
             prominence = s - np.median(s)
             for k in np.argsort(-prominence)[:3]:
                 hyps.append((float(prominence[k]), float(coarse[use][k]), ia, ib))
@@ -346,7 +358,8 @@ def pair_evidence(cam_a: Camera, cam_b: Camera, tracks_a: list[Tracklet], tracks
     if not hyps:
         return np.zeros(len(offsets_b_frames)), 0, None, float("nan"), tau
     hyps.sort(reverse=True)
-    tau = _noise_scale(tracks_a, tracks_b, fps_a, fps_b, hyps[0], tau, conf)
+    if conf["adaptive_threshold"]:
+        tau = _noise_scale(tracks_a, tracks_b, fps_a, fps_b, hyps[0], tau, conf)
     # each hypothesis (a tracklet pair at an offset) gives a geometry; the tracklet pairs it explains
     # are fitted with one shared geometry at the offsets near it, moving to the best (a local search);
     # the hypothesis whose shared geometry explains the most joints wins

@@ -14,6 +14,9 @@ Parts (each prints markdown tables):
   then cut at the poses level: cam02, cam03 and cam04 lose their first 7, 13 and 21 frames (their
   frames renumbered from 0, so their true offsets are +7, +13, +21). Runs: uncut ``none`` (the
   reference), uncut ``auto``, cut ``auto``; cameras against the uncut run and the Qualisys calibration.
+- intrinsics: cameras.json without params (``--intrinsics unknown``) on the synthetic ``default``
+  scene and on pose2sim (against the known-intrinsics runs and the calibrations), and the synthetic
+  offsets scene with intrinsics withheld too (``--sync auto --intrinsics unknown``).
 - synchronised: every real scene in ../shared that has time (Shelf: 301 frames; pose2sim above;
   pizza and Panoptic are single instants / 2 frames and must fall back to none): ``auto`` against
   ``none``.
@@ -42,18 +45,19 @@ def shared_dir() -> Path:
     return Path(os.environ.get("PME_SFM_SHARED") or REPO.parent / "shared")
 
 
-def run(scene: Path, out: Path, sync: str) -> dict:
-    """pme-sfm run with --sync ``sync``; returns timings and the sync report."""
+def run(scene: Path, out: Path, sync: str, intrinsics: str = "known") -> dict:
+    """pme-sfm run with --sync ``sync`` --intrinsics ``intrinsics``; returns timings and the reports."""
     from pme_sfm import pipeline
 
     t0 = time.perf_counter()
-    pipeline.main(scene, out, {"overwrite": True, "sync": {"sync": sync}, "overlays": False})
+    pipeline.main(scene, out, {"overwrite": True, "sync": {"sync": sync}, "overlays": False,
+                               "intrinsics": {"mode": intrinsics}})
     total = time.perf_counter() - t0
     report = json.loads((out / "report.json").read_text())
     matching = json.loads((out / "matching.json").read_text())
     sync_report = json.loads((out / "sync.json").read_text()) if (out / "sync.json").is_file() else None
     return {"total_s": total, "match_s": matching["timing"]["total_s"],
-            "reconstruct_s": sum(report["timings_s"].values()),
+            "reconstruct_s": sum(report["timings_s"].values()), "intrinsics": report.get("intrinsics"),
             "sync_s": sync_report["timing_s"] if sync_report else 0.0, "sync": sync_report,
             "registered": report["cameras_registered"]}
 
@@ -149,6 +153,10 @@ def cut_scene(scene_dir: Path, out: Path, cuts: dict[str, int]) -> Path:
         k = cuts.get(cam, 0)
         poses[cam] = {f - k: pf for f, pf in frames.items() if f >= k}
     write_scene(out, scene.cameras, poses, read_gt(scene_dir), overwrite=True)
+    from pme_sfm.synchronize import camera_fps
+    from pme_sfm.synth.timing import write_camera_fps
+
+    write_camera_fps(out / "cameras.json", camera_fps(scene_dir, scene.cameras, 30.0))  # the videos' rates
     return out
 
 
@@ -213,10 +221,68 @@ def part_synchronised(work: Path) -> str:
     return text + "\n" + "\n".join(lines) + "\n"
 
 
+def withheld(scene: Path, out: Path) -> Path:
+    """A view of ``scene`` whose cameras.json keeps model, width, height (and fps) but no params."""
+    cams = json.loads((Path(scene) / "cameras.json").read_text())["cameras"]
+    out.mkdir(parents=True, exist_ok=True)
+    (out / "cameras.json").write_text(json.dumps(
+        {"cameras": {n: {k: v for k, v in c.items() if k != "params"} for n, c in cams.items()}}))
+    for sub in ("poses", "gt"):
+        if (out / sub).is_symlink():
+            (out / sub).unlink()
+        os.symlink(Path(scene, sub).resolve(), out / sub)
+    return out
+
+
+def focal_table(scene: Path, runs: dict[str, dict]) -> str:
+    cams = json.loads((Path(scene) / "cameras.json").read_text())["cameras"]
+    lines = ["| run | camera | true focal | initial | estimated | error | standard error (probe) |",
+             "|---|---|---|---|---|---|---|"]
+    for name, r in runs.items():
+        for cam, e in r["intrinsics"]["cameras"].items():
+            f_true = cams[cam]["params"][0]
+            f0, f1 = e["initial_params"][0], e["estimated_params"][0]
+            std = e.get("sensitivity", {}).get("focal_std_rel", float("nan"))
+            lines.append(f"| {name} | {cam} | {f_true:.1f} | {f0:.1f} | {f1:.1f} | {100 * (f1 / f_true - 1):+.2f}% | "
+                         f"{100 * std:.2f}% |")
+    return "\n".join(lines)
+
+
+def part_intrinsics(work: Path, pose2sim_scene: Path | None) -> str:
+    """Intrinsics withheld: synthetic default, pose2sim, and synthetic with offsets + withheld."""
+    from pme_sfm.synth.synthesize import main as synthesize
+
+    text = []
+    scene = synthesize(work / "synthetic" / "scene", preset="default")
+    wh = withheld(scene, work / "synthetic" / "withheld")
+    runs = {"known": run(scene, work / "synthetic" / "known", "none"),
+            "unknown": run(wh, work / "synthetic" / "unknown", "none", "unknown")}
+    rows = {k: row(scene, work / "synthetic" / k, runs[k], work / "synthetic" / "known", 5) for k in runs}
+    text.append("**Synthetic `default` (200 frames), intrinsics withheld**\n\n" + runs_table(rows) + "\n\n"
+                + focal_table(scene, {"unknown": runs["unknown"]}) + "\n")
+    p2s = detected_pose2sim(work / "pose2sim", pose2sim_scene)
+    wh = withheld(p2s, work / "pose2sim" / "withheld")
+    runs = {"known": run(p2s, work / "pose2sim" / "known", "none"),
+            "unknown": run(wh, work / "pose2sim" / "unknown", "none", "unknown")}
+    rows = {k: row(p2s, work / "pose2sim" / k, runs[k], work / "pose2sim" / "known", 4) for k in runs}
+    text.append("**Pose2Sim, intrinsics withheld (compared with the Qualisys calibration)**\n\n"
+                + runs_table(rows) + "\n\n" + focal_table(p2s, {"unknown": runs["unknown"]}) + "\n")
+    both = synthesize(work / "both" / "scene", preset="default",
+                      overrides={"num_frames": 300, "fps": 30.0, "camera_time_offsets_s": SYNTH_OFFSETS_S})
+    wh = withheld(both, work / "both" / "withheld")
+    runs = {"auto + unknown": run(wh, work / "both" / "auto_unknown", "auto", "unknown")}
+    rows = {k: row(both, work / "both" / "auto_unknown", runs[k], None, 5) for k in runs}
+    truth = json.loads((both / "gt" / "info.json").read_text())["time"]["offset_frames"]
+    text.append("**Synthetic `default`, offsets up to +-3 s and intrinsics withheld, both at once**\n\n"
+                + runs_table(rows) + "\n\n" + offsets_table(truth, {"auto": runs["auto + unknown"]}) + "\n\n"
+                + focal_table(both, runs) + "\n")
+    return "\n".join(text)
+
+
 def main(argv=None) -> int:
     p = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     p.add_argument("-o", "--output", type=Path, required=True)
-    p.add_argument("--parts", default="synthetic,pose2sim,synchronised")
+    p.add_argument("--parts", default="synthetic,pose2sim,synchronised,intrinsics")
     p.add_argument("--pose2sim-scene", type=Path, default=None,
                    help="an already detected pose2sim scene folder (else converted and detected here)")
     args = p.parse_args(argv)
@@ -234,6 +300,8 @@ def main(argv=None) -> int:
         out.append(part_pose2sim(args.output / "pose2sim", args.pose2sim_scene))
     if "synchronised" in parts:
         out.append(part_synchronised(args.output / "synchronised"))
+    if "intrinsics" in parts:
+        out.append(part_intrinsics(args.output / "intrinsics", args.pose2sim_scene))
     print("\n".join(out))
     return 0
 
