@@ -445,10 +445,25 @@ def pair_profile(cam_a: Camera, cam_b: Camera, tracks_a: list[Tracklet], tracks_
                                           _homogeneous(pb, np.ones(len(pb), bool))[None]))[0]
                     spread.append(1.4826 * np.median(e))
             tau = max(tau0, 2.0 * min(spread)) if spread else tau0
+            # coarse (every other offset), then every offset within 3 of the best coarse ones
             curve = np.full(len(offsets_b_frames), np.nan)
-            for d, k in enumerate(ks):
+            done = np.zeros(len(ks), bool)
+            for d in range(0, len(ks), 2):
                 pa, pb = sample(d)
-                curve[k] = ransac_essential(pa, pb, tau, conf["seed"])[1]
+                curve[ks[d]] = ransac_essential(pa, pb, tau, conf["seed"])[1]
+                done[d] = True
+            coarse = np.nan_to_num(curve[ks], nan=-np.inf)
+            for top in np.argsort(-coarse)[:3]:
+                for d in range(max(0, top - 3), min(len(ks), top + 4)):
+                    if not done[d]:
+                        pa, pb = sample(d)
+                        curve[ks[d]] = ransac_essential(pa, pb, tau, conf["seed"])[1]
+                        done[d] = True
+            # offsets left out take their neighbours' mean (they are far from the peaks)
+            idx = np.flatnonzero(np.isfinite(curve))
+            if len(idx):
+                miss = ks[~done]
+                curve[miss] = np.interp(miss, idx, curve[idx])
             base = np.nanmedian(curve)
             curve = np.clip(np.nan_to_num(curve - base, nan=0.0), 0.0, None)
             if best_pair is None or curve.max() > best_pair[0]:

@@ -202,6 +202,15 @@ def part_synchronised(work: Path) -> str:
     if (data / "panoptic").is_dir():
         scenes["panoptic"] = convert("panoptic", data / "panoptic" / "160906_band1", work / "panoptic" / "scene",
                                      {}, overwrite=True)
+    if (data / "panoptic_pizza").is_dir():
+        from pme_sfm import detect_people
+
+        pizza = work / "pizza" / "scene"
+        if not (pizza / "poses").is_dir():
+            convert("pizza", data / "panoptic_pizza", pizza, {}, overwrite=True)
+            detect_people.main(pizza, {"models_dir": str(shared_dir() / "models"), "overwrite": True,
+                                       "progress": False})
+        scenes["pizza"] = pizza
     rows = {}
     methods = {}
     for name, scene in scenes.items():
