@@ -63,6 +63,7 @@ default_conf = {
     "profile_budget": 3000,      # offsets x tracklet pairs up to which a pair is scored by the RANSAC
                                  # profile (small problems), else by verified hypotheses (fast)
     "profile_max_points": 400,   # joints per RANSAC of the profile
+    "profile_ransac_iters": 100,  # RANSAC iterations per offset (wrong offsets would use them all)
     "adaptive_threshold": False,  # hypotheses: threshold from the strongest hypothesis's noise (off:
                                  # measured worse on the synthetic scenes; the profile measures it anyway)
     "ransac": False,             # also try OpenCV's 5-point RANSAC in the shared-geometry fits
@@ -450,14 +451,15 @@ def pair_profile(cam_a: Camera, cam_b: Camera, tracks_a: list[Tracklet], tracks_
             done = np.zeros(len(ks), bool)
             for d in range(0, len(ks), 2):
                 pa, pb = sample(d)
-                curve[ks[d]] = ransac_essential(pa, pb, tau, conf["seed"])[1]
+                curve[ks[d]] = ransac_essential(pa, pb, tau, conf["seed"], conf["profile_ransac_iters"])[1]
                 done[d] = True
             coarse = np.nan_to_num(curve[ks], nan=-np.inf)
             for top in np.argsort(-coarse)[:3]:
                 for d in range(max(0, top - 3), min(len(ks), top + 4)):
                     if not done[d]:
                         pa, pb = sample(d)
-                        curve[ks[d]] = ransac_essential(pa, pb, tau, conf["seed"])[1]
+                        curve[ks[d]] = ransac_essential(pa, pb, tau, conf["seed"],
+                                                        conf["profile_ransac_iters"])[1]
                         done[d] = True
             # offsets left out take their neighbours' mean (they are far from the peaks)
             idx = np.flatnonzero(np.isfinite(curve))
@@ -567,7 +569,8 @@ def _joint_fit(selected, fps_a, fps_b, k: float, tau: float, conf: dict, kernel:
     return E, score
 
 
-def ransac_essential(xa: np.ndarray, xb: np.ndarray, tau: float, seed: int = 0) -> tuple[np.ndarray, float]:
+def ransac_essential(xa: np.ndarray, xb: np.ndarray, tau: float, seed: int = 0,
+                     max_iters: int = 500) -> tuple[np.ndarray, float]:
     """OpenCV's 5-point RANSAC essential matrix on normalised correspondences [M x 2] (NaN = none);
     returns (E, MSAC-like score), (identity, -1) when it fails."""
     import cv2
@@ -578,7 +581,7 @@ def ransac_essential(xa: np.ndarray, xb: np.ndarray, tau: float, seed: int = 0) 
     pa, pb = xa[ok].astype(np.float64), xb[ok].astype(np.float64)
     cv2.setRNGSeed(int(seed))
     Es, _ = cv2.findEssentialMat(pa, pb, np.eye(3), method=cv2.RANSAC, prob=0.999, threshold=float(tau),
-                                 maxIters=500)
+                                 maxIters=int(max_iters))
     if Es is None:
         return np.eye(3), -1.0
     best = (np.eye(3), -1.0)
