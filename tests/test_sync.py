@@ -43,7 +43,7 @@ def test_synth_frame_rates(tmp_path):
 
 
 def test_auto_recovers_synthetic_offsets(unsynced, tmp_path):
-    synced = synchronize.main(unsynced, tmp_path, {"sync": "auto", "estimate": {"max_offset_s": 1.5}})
+    synced = synchronize.main(unsynced, tmp_path, {"sync": "auto", "estimate": {"max_offset_s": 1.2}})
     report = json.loads((tmp_path / "sync.json").read_text())
     truth = read_gt(unsynced).info["time"]["offset_frames"]
     for cam, entry in report["cameras"].items():
