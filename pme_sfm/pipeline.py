@@ -67,7 +67,9 @@ def main(scene_dir: str | Path, out_dir: str | Path, config: dict | None = None)
         detect_people.main(scene_dir, conf["detect"])
         timings["detect_s"] = time.perf_counter() - t0
 
-    scene_dir, sync_s = _synchronize(scene_dir, out_dir, conf["sync"], overwrite)
+    from pme_sfm import synchronize
+
+    scene_dir, sync_s = synchronize.run_step(scene_dir, out_dir, conf["sync"], overwrite)
     if sync_s is not None:
         timings["sync_s"] = sync_s
 
@@ -95,9 +97,7 @@ def main(scene_dir: str | Path, out_dir: str | Path, config: dict | None = None)
         if intrinsics_report is not None:
             intrinsics.add_to_report(out_dir, intrinsics_report)
         if sync_s is not None:
-            from pme_sfm.synchronize import add_to_report
-
-            add_to_report(out_dir)
+            synchronize.add_to_report(out_dir)
     else:
         logger.info("reconstruction: %s exists, skipped (use --overwrite to redo)",
                     out_dir / "report.json")
@@ -106,22 +106,6 @@ def main(scene_dir: str | Path, out_dir: str | Path, config: dict | None = None)
         _draw_overlays(scene_dir, identities, out_dir / "overlays")
     logger.info("pipeline timings: %s", {k: round(v, 2) for k, v in timings.items()})
     return out_dir
-
-
-def _synchronize(scene_dir: Path, out_dir: Path, sync_conf: dict, overwrite: bool):
-    """(scene folder the later stages read, seconds or None): OUT/synced unless sync is none."""
-    from pme_sfm import synchronize
-
-    conf = merge_options(sync_conf, {**synchronize.default_conf, "sync": "none"}, "run: sync")
-    if conf["sync"] == "none":
-        return scene_dir, None
-    synced = out_dir / "synced"
-    if not overwrite and (out_dir / "sync.json").is_file() and synced.is_dir():
-        logger.info("sync: %s exists, skipped (use --overwrite to redo)", out_dir / "sync.json")
-        return synced, 0.0
-    t0 = time.perf_counter()
-    synced = synchronize.main(scene_dir, out_dir, {**conf, "overwrite": True})
-    return synced, time.perf_counter() - t0
 
 
 def _draw_overlays(scene_dir: Path, identities_path: Path, overlays_dir: Path) -> None:

@@ -253,6 +253,21 @@ def cli(args) -> int:
     return 0
 
 
+def run_step(scene_dir: Path, out_dir: Path, sync_conf: dict, overwrite: bool) -> tuple[Path, float | None]:
+    """The step of `pme-sfm run`: (scene folder the later stages read, seconds or None). OUT/synced
+    unless sync is none (run's default), reused when it exists and not ``overwrite``."""
+    conf = merge_options(sync_conf, {**default_conf, "sync": "none"}, "run: sync")
+    if conf["sync"] == "none":
+        return Path(scene_dir), None
+    synced = Path(out_dir) / "synced"
+    if not overwrite and (Path(out_dir) / "sync.json").is_file() and synced.is_dir():
+        logger.info("sync: %s exists, skipped (use --overwrite to redo)", Path(out_dir) / "sync.json")
+        return synced, 0.0
+    t0 = time.perf_counter()
+    synced = main(scene_dir, out_dir, {**conf, "overwrite": True})
+    return synced, time.perf_counter() - t0
+
+
 def add_to_report(out_dir: Path) -> None:
     """report.json gains "sync": each camera's offset (frames, seconds), confidence and the method."""
     report_path, sync = Path(out_dir) / "report.json", read_sync_report(out_dir)

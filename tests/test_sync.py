@@ -124,10 +124,9 @@ def test_subframe_resampling_interpolates_tracked_people():
 def test_run_with_sync_none_is_todays_behaviour(unsynced, tmp_path):
     from pme_sfm import pipeline
 
-    conf = merge = pipeline.merge_options({}, pipeline.default_conf, "run")
-    assert conf["sync"] == {"sync": "none"} and merge is conf
-    scene, seconds = pipeline._synchronize(unsynced, tmp_path, conf["sync"], True)
-    assert scene == unsynced and seconds is None
+    assert pipeline.default_conf["sync"] == {"sync": "none"}
+    scene, seconds = synchronize.run_step(unsynced, tmp_path, pipeline.default_conf["sync"], True)
+    assert scene == unsynced and seconds is None and not (tmp_path / "sync.json").exists()
 
 
 def test_sync_cli(unsynced, tmp_path):
@@ -137,3 +136,18 @@ def test_sync_cli(unsynced, tmp_path):
     path.write_text(json.dumps({"cam1": 12}))
     assert main(["sync", str(unsynced), "-o", str(tmp_path / "out"), "--sync", str(path)]) == 0
     assert main(["sync", str(unsynced), "-o", str(tmp_path / "out2"), "--sync", str(tmp_path / "nope.json")]) == 2
+
+
+@pytest.mark.slow
+def test_run_with_sync_file_reconstructs_and_reports(unsynced, tmp_path):
+    from pme_sfm.cli import main
+
+    path = tmp_path / "offsets.json"
+    path.write_text(json.dumps(read_gt(unsynced).info["time"]["offset_frames"]))
+    out = tmp_path / "out"
+    assert main(["run", str(unsynced), "-o", str(out), "--sync", str(path)]) == 0
+    report = json.loads((out / "report.json").read_text())
+    assert len(report["cameras_registered"]) == 4
+    assert report["sync"]["cameras"]["cam3"]["offset_frames"] == 33.0
+    assert report["sync"]["method"].startswith("file")
+    assert (out / "synced" / "poses").is_dir() and (out / "sync.png").is_file()
