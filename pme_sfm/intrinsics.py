@@ -43,6 +43,7 @@ default_conf = {
     "focal_prior": 1.2,               # unknown: initial focal = this x max(width, height) (COLMAP's prior)
     "refine_principal_point": False,  # also refine the principal point (weakly constrained by people)
     "refine_extra_params": False,     # also refine distortion
+    "abs_pose_refine_focal_length": True,  # the mapper's absolute-pose step refines the focal length too
     "probe_rel": 0.05,                # sensitivity probe: focal held at +- this fraction
     "max_focal_std_rel": 0.02,        # warn when a focal's standard error (probed) exceeds this fraction
 }
@@ -111,7 +112,7 @@ def mapper_refine_options(conf: dict) -> dict:
     pp, extra = conf["refine_principal_point"], conf["refine_extra_params"]
     return {"incremental_options": {"ba_refine_focal_length": True, "ba_refine_principal_point": pp,
                                     "ba_refine_extra_params": extra,
-                                    "mapper": {"abs_pose_refine_focal_length": True,
+                                    "mapper": {"abs_pose_refine_focal_length": conf["abs_pose_refine_focal_length"],
                                                "abs_pose_refine_extra_params": extra}},
             "global_options": {"mapper": {"bundle_adjustment": {"refine_focal_length": True,
                                                                 "refine_principal_point": pp,

@@ -296,6 +296,7 @@ def main(argv=None) -> int:
                    help="an already detected pose2sim scene folder (else converted and detected here)")
     args = p.parse_args(argv)
     logging.basicConfig(level=logging.WARNING, format="%(levelname).1s %(name)s: %(message)s")
+    import pme_sfm  # noqa: F401  (before pycolmap: see pme_sfm/__init__.py, zlib)
     try:
         import pycolmap
         pycolmap.logging.minloglevel = 2
