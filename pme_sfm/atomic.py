@@ -101,6 +101,17 @@ def check_output_dir(out_dir: str | Path, inputs: Iterable[str | Path] = (), rep
                              "it is left untouched: choose a new or empty output folder")
 
 
+def claim_output_dir(out_dir: str | Path, inputs: Iterable[str | Path] = ()) -> Path:
+    """Make ``out_dir`` (checked as ``check_output_dir``) and mark it as this project's, for steps
+    that write sub-folders of OUT themselves (the intrinsics views)."""
+    out_dir = Path(out_dir)
+    check_output_dir(out_dir, inputs, replace=False)
+    out_dir.mkdir(parents=True, exist_ok=True)
+    if not (out_dir / MARKER).is_file():
+        _write_marker(out_dir)
+    return out_dir
+
+
 def _write_marker(folder: Path) -> None:
     from pme_sfm import __version__
 

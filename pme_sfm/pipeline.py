@@ -20,6 +20,8 @@ logger = logging.getLogger(__name__)
 default_conf = {
     "overwrite": False,      # re-run stages whose outputs exist
     "detect": {},            # options of pme_sfm.detect_people (used only when poses/ is missing)
+    "sync": {"sync": "none"},  # options of pme_sfm.synchronize; "sync": auto|none|FILE (time offsets)
+    "intrinsics": {"mode": "known"},  # options of pme_sfm.intrinsics; "mode": known|refine|unknown
     "match": {},             # options of pme_sfm.matching.match_people
     "reconstruct": {},       # options of pme_sfm.reconstruction.reconstruct
     "overlays": True,        # draw matched people on the first frame of each view (blank canvas without media)
@@ -38,18 +40,20 @@ def _needs_detection(scene_dir: Path) -> bool:
     return True
 
 
-option_constraints = {"overwrite": BOOL, "detect": OBJECT, "match": OBJECT, "reconstruct": OBJECT, "overlays": BOOL,
-                      "view": BOOL}
+option_constraints = {"overwrite": BOOL, "detect": OBJECT, "sync": OBJECT, "intrinsics": OBJECT, "match": OBJECT,
+                      "reconstruct": OBJECT, "overlays": BOOL, "view": BOOL}
 
 
 def merge_conf(config: dict | None) -> dict:
     """``default_conf`` updated by ``config``, with every stage's options checked (InputError)."""
-    from pme_sfm import detect_people
+    from pme_sfm import detect_people, intrinsics, synchronize
     from pme_sfm.matching import match_people
     from pme_sfm.reconstruction import reconstruct
 
     conf = merge_options(config, default_conf, "run", option_constraints)
     detect_people.merge_conf(conf["detect"])
+    synchronize.run_conf(conf["sync"])
+    intrinsics.check_conf(conf["intrinsics"])
     match_people.merge_conf({**conf["match"], "overwrite": True})
     reconstruct.merge_conf({**conf["reconstruct"], "overwrite": True})
     return conf
@@ -74,10 +78,27 @@ def main(scene_dir: str | Path, out_dir: str | Path, config: dict | None = None)
     overwrite = conf["overwrite"]
     timings = {}
 
+    from pme_sfm import intrinsics
+
+    intrinsics_conf = intrinsics.check_conf(conf["intrinsics"])
+    initial_cameras = None
+    if intrinsics_conf["mode"] != "known":
+        from pme_sfm.atomic import claim_output_dir
+
+        claim_output_dir(out_dir, [scene_dir])
+        initial_cameras = intrinsics.initial_cameras(scene_dir / "cameras.json", intrinsics_conf)
+        scene_dir = intrinsics.write_view(scene_dir, initial_cameras, out_dir / "intrinsics" / "initial")
+
     if _needs_detection(scene_dir):
         t0 = time.perf_counter()
         detect_people.main(scene_dir, conf["detect"])
         timings["detect_s"] = time.perf_counter() - t0
+
+    from pme_sfm import synchronize
+
+    scene_dir, sync_s = synchronize.run_step(scene_dir, out_dir, conf["sync"], overwrite)
+    if sync_s is not None:
+        timings["sync_s"] = sync_s
 
     identities = out_dir / "identities.jsonl"
     if overwrite or not identities.is_file():
@@ -88,9 +109,20 @@ def main(scene_dir: str | Path, out_dir: str | Path, config: dict | None = None)
         logger.info("matching: %s exists, skipped (use --overwrite to redo)", identities)
 
     if overwrite or not (out_dir / "report.json").is_file():
+        recon_scene, intrinsics_report = scene_dir, None
+        if initial_cameras is not None:
+            t0 = time.perf_counter()
+            recon_scene, intrinsics_report = intrinsics.estimate(scene_dir, identities, out_dir,
+                                                                 conf["reconstruct"], intrinsics_conf,
+                                                                 initial_cameras)
+            timings["intrinsics_s"] = time.perf_counter() - t0
         t0 = time.perf_counter()
-        reconstruct.main(scene_dir, identities, out_dir, {**conf["reconstruct"], "overwrite": True})
+        reconstruct.main(recon_scene, identities, out_dir, {**conf["reconstruct"], "overwrite": True})
         timings["reconstruct_s"] = time.perf_counter() - t0
+        if intrinsics_report is not None:
+            intrinsics.add_to_report(out_dir, intrinsics_report)
+        if sync_s is not None:
+            synchronize.add_to_report(out_dir)
     else:
         logger.info("reconstruction: %s exists, skipped (use --overwrite to redo)",
                     out_dir / "report.json")
@@ -158,6 +190,12 @@ def add_run_arguments(parser: argparse.ArgumentParser) -> None:
                         help="metric scale from a known distance between two cameras instead")
     parser.add_argument("--world-frame", choices=("camera", "floor"), default=None,
                         help="camera: the first camera's frame (default); floor: z up, floor at z = 0")
+    parser.add_argument("--sync", default=None,
+                        help="time offsets between the cameras: none (default: frames aligned by index), "
+                             "auto (from the people's motion) or FILE.json {camera: offset_frames}")
+    parser.add_argument("--intrinsics", choices=("known", "refine", "unknown"), default=None,
+                        help="known (default): cameras.json's, fixed; refine: start from them, bundle adjustment "
+                             "refines the focal length; unknown: cameras.json has model + size only")
     parser.add_argument("--fps", type=float, default=None,
                         help="frame rate of the TRC marker files (default: the videos' rate, else 30)")
     parser.add_argument("--config", type=Path, default=None,
@@ -175,7 +213,7 @@ def read_run_config(path: Path) -> dict:
     from pme_sfm.scene import load_json
 
     data = load_json(Path(path), "a JSON object of stage options")
-    stages = ("detect", "match", "reconstruct")
+    stages = ("detect", "sync", "intrinsics", "match", "reconstruct")
     if not isinstance(data, dict) or set(data) - set(stages) - {"overlays"}:
         raise InputError(f"{path}: expected an object with keys among {list(stages) + ['overlays']}, "
                          f"got {sorted(data) if isinstance(data, dict) else type(data).__name__}")
@@ -194,8 +232,12 @@ def _run_config(args: argparse.Namespace) -> dict:
     conf: dict = {"overwrite": args.overwrite, **{k: v for k, v in file_conf.items() if k == "overlays"}}
     if args.view:
         conf["view"] = True
-    for stage in ("detect", "match", "reconstruct"):
+    for stage in ("detect", "sync", "intrinsics", "match", "reconstruct"):
         conf[stage] = dict(file_conf.get(stage, {}))
+    if args.intrinsics is not None:
+        conf["intrinsics"]["mode"] = args.intrinsics
+    if args.sync is not None:
+        conf["sync"]["sync"] = args.sync
     if args.num_people is not None:
         conf["match"]["num_people"] = args.num_people
     if args.models_dir is not None:
