@@ -16,7 +16,7 @@ import numpy as np
 
 from pme_sfm.atomic import atomic_dir
 from pme_sfm.errors import InputError
-from pme_sfm.options import BOOL, OBJECT, TEXT, Kind, ListOf, Number, merge_options, parse_key_values
+from pme_sfm.options import BOOL, OBJECT, TEXT, Kind, ListOf, Number, OneOf, merge_options, parse_key_values
 from pme_sfm.scene import PoseFrame, read_cameras, write_pose_frames
 
 logger = logging.getLogger(__name__)
@@ -36,8 +36,15 @@ default_conf = {
                             # its size (two boxes on one person); None = keep all. Repeats lie within
                             # 0.03, close neighbours 0.1 or more (pizza, pose2sim)
     "cameras": None,        # names of the cameras to process (None = every camera with media)
-    "workers": 1,           # cameras processed in parallel processes
-    "threads": 0,           # onnxruntime threads per process (0 = CPU cores / workers)
+    "workers": 1,           # cameras processed in parallel processes (engine local)
+    "threads": 0,           # onnxruntime threads per process (0 = CPU cores / workers; engine ray: 1)
+    "engine": "local",      # local: this machine's processes; ray: chunks of frames on Ray workers
+                            # (pme_sfm/detect_ray.py; needs the ray extra)
+    "ray_address": None,    # engine ray: the cluster to join ("auto", "HOST:6379", "ray://HOST:10001");
+                            # None = start a local Ray
+    "ray_workers": None,    # engine ray: workers (one CPU and one set of sessions each); None = the
+                            # cluster's CPUs (a local Ray: this machine's cores)
+    "chunk_frames": 25,     # engine ray: processed frames per chunk (camera, frame range) of work
     "overwrite": False,     # replace an existing SCENE/poses
     "progress": True,       # a tqdm bar per camera
 }
@@ -58,6 +65,10 @@ option_constraints = {
     "cameras": (ListOf(TEXT, min_length=1), None),
     "workers": Number(1, 256, integer=True),
     "threads": Number(0, 1024, integer=True),
+    "engine": OneOf(("local", "ray")),
+    "ray_address": (TEXT, None),
+    "ray_workers": (Number(1, 10**5, integer=True), None),
+    "chunk_frames": Number(1, 10**9, integer=True),
     "overwrite": BOOL,
     "progress": BOOL,
 }
@@ -173,6 +184,10 @@ def main(scene_dir: str | Path, config: dict | None = None) -> Path:
     from pme_sfm.media import check_alignment, open_media, scene_media
 
     conf = merge_conf(config)
+    if conf["engine"] == "ray":
+        from pme_sfm.detect_ray import import_ray
+
+        import_ray()  # the install line before any work
     root = Path(scene_dir)
     if not root.is_dir():
         raise InputError(f"{root}: scene folder not found")
@@ -207,7 +222,12 @@ def main(scene_dir: str | Path, config: dict | None = None) -> Path:
 
     results: dict[str, dict[int, PoseFrame]] = {}
     workers = min(conf["workers"], len(media))
-    if workers == 1:
+    if conf["engine"] == "ray":
+        from pme_sfm import detect_ray
+
+        del models  # each Ray worker builds its own sessions
+        results = detect_ray.detect(media, {cam: info.num_frames for cam, info in infos.items()}, conf)
+    elif workers == 1:
         for cam, path in media.items():
             results[cam] = detect_camera(cam, path, conf, models, position=0, size_wh=sizes[cam])
     else:
@@ -245,7 +265,18 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     for kind in ("detector", "pose", "reid"):
         parser.add_argument(f"--{kind}-conf", action="append", metavar="KEY=VALUE",
                             help=f"an option of the {kind} backend, e.g. model=FILE (repeatable)")
-    parser.add_argument("--workers", type=int, default=1, help="cameras processed in parallel processes")
+    parser.add_argument("--workers", type=int, default=1,
+                        help="cameras processed in parallel processes (engine local)")
+    parser.add_argument("--engine", choices=("local", "ray"), default=default_conf["engine"],
+                        help="local: this machine; ray: chunks of frames on Ray workers "
+                             '(pip install -e ".[ray]")')
+    parser.add_argument("--ray-address", default=None,
+                        help="engine ray: the cluster to join (auto, HOST:6379, ray://HOST:10001); "
+                             "default: start a local Ray")
+    parser.add_argument("--ray-workers", type=int, default=None,
+                        help="engine ray: number of workers (default: the cluster's CPUs)")
+    parser.add_argument("--chunk-frames", type=int, default=default_conf["chunk_frames"],
+                        help="engine ray: processed frames per chunk of work")
     parser.add_argument("--every", type=int, default=1, help="process every N-th frame")
     parser.add_argument("--max-frames", type=int, default=None, help="at most N processed frames per camera")
     parser.add_argument("--cameras", nargs="+", default=None, help="only these cameras")
@@ -263,6 +294,8 @@ def cli(args: argparse.Namespace) -> int:
         "pose_conf": parse_key_values(args.pose_conf, "--pose-conf"),
         "reid_conf": parse_key_values(args.reid_conf, "--reid-conf"),
         "workers": args.workers, "every": args.every, "max_frames": args.max_frames,
+        "engine": args.engine, "ray_address": args.ray_address, "ray_workers": args.ray_workers,
+        "chunk_frames": args.chunk_frames,
         "cameras": args.cameras, "overwrite": args.overwrite, "progress": not args.no_progress,
         "pose_nms_frac": args.pose_nms_frac or None,
     }

@@ -28,14 +28,21 @@ class MediaInfo:
 
 
 class Media:
-    """Frames of one camera. ``frames(every, max_frames)`` yields (frame index, BGR uint8 image)."""
+    """Frames of one camera. ``frames(every, max_frames)`` yields (frame index, BGR uint8 image).
+
+    ``first`` / ``last`` (inclusive; None = to the end) restrict it to a range of positions in decoding
+    order (for a video the position is the frame index), so that a worker can decode a chunk of frames
+    alone; ``every`` always counts from position 0, so the chunks of a camera yield exactly the frames
+    of one sequential pass. ``max_frames`` counts the frames yielded by this call.
+    """
 
     path: Path
 
     def info(self) -> MediaInfo:
         raise NotImplementedError
 
-    def frames(self, every: int = 1, max_frames: int | None = None) -> Iterator[tuple[int, np.ndarray]]:
+    def frames(self, every: int = 1, max_frames: int | None = None, first: int = 0,
+               last: int | None = None) -> Iterator[tuple[int, np.ndarray]]:
         raise NotImplementedError
 
 
@@ -74,13 +81,18 @@ class VideoMedia(Media):
             self._info = MediaInfo(self.path, max(n, 1), fps, w, h)
         return self._info
 
-    def frames(self, every=1, max_frames=None):
+    def frames(self, every=1, max_frames=None, first=0, last=None):
+        import cv2
+
         cap = self._open()
         try:
-            expected = int(cap.get(__import__("cv2").CAP_PROP_FRAME_COUNT))
+            expected = int(cap.get(cv2.CAP_PROP_FRAME_COUNT))
             index = taken = 0
-            while max_frames is None or taken < max_frames:
-                if index % every == 0:
+            first = -(-first // every) * every  # the first processed frame of the range
+            if first > 0:
+                index = self._seek(cap, first)
+            while (max_frames is None or taken < max_frames) and (last is None or index <= last):
+                if index % every == 0 and index >= first:
                     ok, image = cap.read()
                 else:
                     ok, image = cap.grab(), None  # skipped frames are not decoded to pixels
@@ -97,6 +109,19 @@ class VideoMedia(Media):
                 index += 1
         finally:
             cap.release()
+
+    def _seek(self, cap, frame: int) -> int:
+        """Position ``cap`` before ``frame`` -> the index of the next frame it decodes. FFmpeg seeks to
+        the keyframe before and decodes forward (frames identical to a sequential pass: a test checks
+        it on real videos); when the backend cannot say it got there, frames are skipped from the
+        start with ``grab`` (decoded, not converted), which is always exact."""
+        import cv2
+
+        if cap.set(cv2.CAP_PROP_POS_FRAMES, frame) and int(cap.get(cv2.CAP_PROP_POS_FRAMES)) == frame:
+            return frame
+        logger.debug("%s: cannot seek to frame %d; skipping frames from the start", self.path, frame)
+        cap.set(cv2.CAP_PROP_POS_FRAMES, 0)
+        return 0
 
 
 class ImageSequence(Media):
@@ -133,12 +158,12 @@ class ImageSequence(Media):
             self._info = MediaInfo(self.path, len(self.files), None, w, h)
         return self._info
 
-    def frames(self, every=1, max_frames=None):
+    def frames(self, every=1, max_frames=None, first=0, last=None):
         taken = 0
         for n, (f, p) in enumerate(self.files.items()):
-            if max_frames is not None and taken >= max_frames:
+            if (max_frames is not None and taken >= max_frames) or (last is not None and n > last):
                 break
-            if n % every:
+            if n % every or n < first:
                 continue
             yield f, self.read(p)
             taken += 1
