@@ -147,6 +147,10 @@ def add_run_arguments(parser: argparse.ArgumentParser) -> None:
                         help="number of people (default: estimated from the data)")
     parser.add_argument("--models-dir", type=Path, default=None,
                         help="folder with the ONNX models for detection (or $PME_SFM_MODELS)")
+    parser.add_argument("--engine", choices=("local", "ray"), default=None,
+                        help="detection engine (default local); ray: chunks of frames on Ray workers, "
+                             'with `"detect": {"ray_address": ..., "ray_workers": ...}` in --config '
+                             '(pip install -e ".[ray]")')
     parser.add_argument("--mapper", choices=("incremental", "global"), default=None,
                         help="COLMAP mapper (default: the reconstruction stage's default)")
     parser.add_argument("--scene-features", action=argparse.BooleanOptionalAction, default=None,
@@ -196,6 +200,8 @@ def _run_config(args: argparse.Namespace) -> dict:
         conf["match"]["num_people"] = args.num_people
     if args.models_dir is not None:
         conf["detect"]["models_dir"] = str(args.models_dir)
+    if args.engine is not None:
+        conf["detect"]["engine"] = args.engine
     if args.mapper is not None:
         conf["reconstruct"]["mapper"] = args.mapper
     if args.scene_features is not None:

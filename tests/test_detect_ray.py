@@ -133,3 +133,21 @@ def test_ray_engine_writes_the_local_poses_even_when_a_worker_dies(video_scene, 
     assert marker.exists()  # a worker did exit mid-chunk
     died = [r.getMessage() for r in caplog.records if "worker died" in r.getMessage()]
     assert len(died) == 1 and "running the chunk again" in died[0]
+
+
+def test_run_passes_the_engine_and_its_options_to_detect(tmp_path):
+    import argparse
+    import json
+
+    from pme_sfm import pipeline
+
+    config = tmp_path / "run.json"
+    config.write_text(json.dumps({"detect": {"ray_address": "auto", "ray_workers": 4, "chunk_frames": 10}}))
+    parser = argparse.ArgumentParser()
+    pipeline.add_run_arguments(parser)
+    args = parser.parse_args([str(tmp_path), "-o", str(tmp_path / "out"), "--engine", "ray",
+                              "--config", str(config)])
+    conf = pipeline.merge_conf(pipeline._run_config(args))
+    assert conf["detect"] == {"ray_address": "auto", "ray_workers": 4, "chunk_frames": 10, "engine": "ray"}
+    with pytest.raises(InputError, match="chunk_frames"):
+        pipeline.merge_conf({"detect": {"chunk_frames": 0}})
