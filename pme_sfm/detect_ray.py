@@ -18,6 +18,7 @@ from __future__ import annotations
 
 import logging
 import os
+import time
 from collections import deque
 from dataclasses import dataclass
 from pathlib import Path
@@ -87,13 +88,20 @@ class ChunkWorker:
     """A Ray actor's state: the backends, built once per worker process, run chunk after chunk."""
 
     def __init__(self, conf: dict, threads: int):
+        self.conf, self.threads = conf, threads
+        self.models = None
+
+    def start(self) -> str:
+        """Build the sessions -> the node's id. A method, not ``__init__``, so that a worker's
+        own error (no model file at that path on its node) reaches the driver as that error."""
         import cv2
+        import ray
 
         from pme_sfm.detect_people import Models
 
-        cv2.setNumThreads(threads)
-        self.every = int(conf["every"])
-        self.models = Models(conf, num_threads=threads)
+        cv2.setNumThreads(self.threads)
+        self.models = Models(self.conf, num_threads=self.threads)
+        return ray.get_runtime_context().get_node_id()
 
     def run(self, chunk: Chunk, media_path: str) -> tuple[int, dict]:
         marker = os.environ.get(CRASH_ENV)
@@ -104,7 +112,7 @@ class ChunkWorker:
                 pass
             else:
                 os._exit(1)  # a crash, not an exception: the process is gone mid-chunk
-        return chunk.index, detect_chunk(self.models, chunk, Path(media_path), self.every)
+        return chunk.index, detect_chunk(self.models, chunk, Path(media_path), int(self.conf["every"]))
 
 
 def _connect(ray, conf: dict) -> bool:
@@ -125,7 +133,24 @@ def _connect(ray, conf: dict) -> bool:
     return True
 
 
-def _task_error(ray, error):
+def _kill(ray, actor) -> None:
+    try:
+        ray.kill(actor)
+    except Exception:  # already dead or its node gone: nothing to end
+        logger.debug("detect (ray): could not kill a worker", exc_info=True)
+
+
+def _get(ray, ref):
+    """``ray.get``, with a worker's own error raised as that error (one line for the CLI)."""
+    from ray.exceptions import RayTaskError
+
+    try:
+        return ray.get(ref)
+    except RayTaskError as e:
+        raise _task_error(e) from None
+
+
+def _task_error(error):
     """The exception to raise for a chunk whose task raised (not died): the detection's own error."""
     cause = getattr(error, "cause", None)
     if isinstance(cause, (InputError, StageError, OSError)):
@@ -155,7 +180,22 @@ def detect(media: dict[str, Path], num_frames: dict[str, int], conf: dict) -> di
         # a chunk is never run twice at once and its result is taken exactly once.
         remote = ray.remote(num_cpus=1, max_restarts=0, max_task_retries=0)(ChunkWorker)
         wconf = {**conf, "progress": False}
-        actors = [remote.remote(wconf, threads) for _ in range(n_workers)]
+
+        def new_worker():
+            actor = remote.remote(wconf, threads)
+            return actor, actor.start.remote()
+
+        def started_worker():
+            actor, ready = new_worker()
+            _get(ray, ready)
+            return actor
+
+        t0 = time.perf_counter()
+        actors, ready = zip(*[new_worker() for _ in range(n_workers)])
+        actors = list(actors)
+        nodes = [_get(ray, r) for r in ready]
+        logger.info("detect (ray): %d worker(s) ready on %d node(s) in %.1f s", n_workers, len(set(nodes)),
+                    time.perf_counter() - t0)
         logger.info("detect (ray): %d chunk(s) of <= %d frames over %d camera(s) on %d worker(s), "
                     "%d onnxruntime thread(s) each", len(chunks), conf["chunk_frames"], len(media),
                     n_workers, threads)
@@ -184,13 +224,13 @@ def detect(media: dict[str, Path], num_frames: dict[str, int], conf: dict) -> di
                     logger.warning("detect (ray): a worker died on camera %s, frames %d..%s; "
                                    "running the chunk again on a new worker", chunk.camera, chunk.first,
                                    "end" if chunk.last is None else chunk.last)
-                    ray.kill(actors[slot])
-                    actors[slot] = remote.remote(wconf, threads)
+                    _kill(ray, actors[slot])
+                    actors[slot] = started_worker()
                     queue.appendleft(chunk)
                     idle.append(slot)
                     continue
                 except RayTaskError as e:
-                    raise _task_error(ray, e) from None
+                    raise _task_error(e) from None
                 if index != chunk.index or index in results:  # cannot happen; never write doubles
                     raise StageError(f"detect (ray): chunk {chunk} returned twice or as {index}")
                 results[index] = frames
@@ -199,10 +239,7 @@ def detect(media: dict[str, Path], num_frames: dict[str, int], conf: dict) -> di
         bar.close()
     finally:
         for actor in actors:
-            try:
-                ray.kill(actor)
-            except Exception:  # already dead: nothing to end
-                pass
+            _kill(ray, actor)
         if started:
             ray.shutdown()
     return merge_chunks(chunks, results)
