@@ -155,7 +155,22 @@ def _task_error(error):
     cause = getattr(error, "cause", None)
     if isinstance(cause, (InputError, StageError, OSError)):
         return cause
-    return StageError(f"detect (ray): a worker failed: {error}")
+    what = f"{type(cause).__name__}: {cause}" if cause is not None else str(error)
+    return StageError(f"detect (ray): a worker failed: {what.splitlines()[-1] if what else error!r}")
+
+
+def worker_conf(conf: dict) -> dict:
+    """The options the workers get: paths made absolute (a worker's working folder is not the driver's),
+    the models folder of $PME_SFM_MODELS made explicit (a cluster's workers do not share the driver's
+    environment), no progress bars."""
+    out = {**conf, "progress": False}
+    models_dir = conf["models_dir"] or os.environ.get("PME_SFM_MODELS")
+    if models_dir:
+        out["models_dir"] = os.path.abspath(models_dir)
+    for key in ("detector_conf", "pose_conf", "reid_conf"):
+        out[key] = {k: os.path.abspath(v) if k in ("model", "path") and isinstance(v, str) and os.path.exists(v)
+                    else v for k, v in conf[key].items()}
+    return out
 
 
 def detect(media: dict[str, Path], num_frames: dict[str, int], conf: dict) -> dict[str, dict]:
@@ -179,7 +194,8 @@ def detect(media: dict[str, Path], num_frames: dict[str, int], conf: dict) -> di
         # max_restarts=0: a dead worker is replaced by the driver, which also resubmits its chunk, so
         # a chunk is never run twice at once and its result is taken exactly once.
         remote = ray.remote(num_cpus=1, max_restarts=0, max_task_retries=0)(ChunkWorker)
-        wconf = {**conf, "progress": False}
+        wconf = worker_conf(conf)
+        paths = {camera: os.path.abspath(path) for camera, path in media.items()}
 
         def new_worker():
             actor = remote.remote(wconf, threads)
@@ -210,7 +226,7 @@ def detect(media: dict[str, Path], num_frames: dict[str, int], conf: dict) -> di
             while queue and idle:
                 slot, chunk = idle.pop(), queue.popleft()
                 attempts[chunk.index] = attempts.get(chunk.index, 0) + 1
-                ref = actors[slot].run.remote(chunk, str(media[chunk.camera]))
+                ref = actors[slot].run.remote(chunk, paths[chunk.camera])
                 pending[ref] = (chunk, slot)
             done, _ = ray.wait(list(pending), num_returns=1)
             for ref in done:

@@ -151,3 +151,46 @@ def test_run_passes_the_engine_and_its_options_to_detect(tmp_path):
     assert conf["detect"] == {"ray_address": "auto", "ray_workers": 4, "chunk_frames": 10, "engine": "ray"}
     with pytest.raises(InputError, match="chunk_frames"):
         pipeline.merge_conf({"detect": {"chunk_frames": 0}})
+
+
+@pytest.mark.slow
+def test_ray_engine_joins_a_running_cluster(video_scene, tmp_path):
+    """Another process runs a Ray cluster; `ray_address` joins it, uses its workers and leaves it running."""
+    import subprocess
+    import textwrap
+
+    pytest.importorskip("ray", reason='the Ray engine needs the ray extra: pip install -e ".[ray]"')
+    models_dir = shared_path("models")
+    head = subprocess.Popen([sys.executable, "-c", textwrap.dedent("""
+        import sys, ray
+        ray.init(address="local", num_cpus=2, include_dashboard=False, object_store_memory=256 * 2**20)
+        print(ray.get_runtime_context().gcs_address, flush=True)
+        sys.stdin.read()  # until the test closes it
+        ray.shutdown()
+        """)], stdin=subprocess.PIPE, stdout=subprocess.PIPE, text=True)
+    try:
+        address = head.stdout.readline().strip()
+        assert address, "the head process did not start Ray"
+        conf = {"models_dir": models_dir, "max_frames": 6, "progress": False, "threads": 1}
+        local = _pose_files(detect_people.main(video_scene, conf))
+        joined = detect_people.main(video_scene, {**conf, "engine": "ray", "ray_address": address,
+                                                  "chunk_frames": 4, "overwrite": True})
+        assert _pose_files(joined) == local
+        assert head.poll() is None  # the cluster is still up: a joined cluster is not ours to stop
+    finally:
+        head.stdin.close()
+        head.wait(timeout=60)
+
+
+def test_workers_get_absolute_paths_and_the_models_folder_of_the_environment(tmp_path, monkeypatch):
+    from pme_sfm.detect_ray import worker_conf
+
+    (tmp_path / "keypoints").mkdir()
+    monkeypatch.chdir(tmp_path)
+    monkeypatch.setenv("PME_SFM_MODELS", "models")
+    conf = detect_people.merge_conf({"pose": "precomputed", "pose_conf": {"path": "keypoints"},
+                                     "reid_conf": {"model": "reid.onnx"}})
+    out = worker_conf(conf)
+    assert out["models_dir"] == str(tmp_path / "models") and out["progress"] is False
+    assert out["pose_conf"] == {"path": str(tmp_path / "keypoints")}
+    assert out["reid_conf"] == {"model": "reid.onnx"}  # a name to find in the models folder stays a name

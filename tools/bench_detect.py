@@ -4,6 +4,14 @@ Prints a markdown table of frames per second (1 / median seconds per frame) per 
 
     .venv/bin/python tools/bench_detect.py --models-dir ../shared/models \
         --videos ../shared/data/pose2sim_single/videos --frames 30 --threads 2
+
+With ``--ray-workers N [N ...]`` it times the whole stage (`detect_people.main` on a scene of those
+videos, every frame) instead: the local engine with the default settings, then the Ray engine with
+N single-threaded workers (one local Ray, started once and not timed), ``--runs`` times each, and
+prints the medians, frames/s and the speed-up over the first N:
+
+    .venv/bin/python tools/bench_detect.py --models-dir ../shared/models \
+        --videos ../shared/data/pose2sim_single/videos --ray-workers 1 2 --runs 3
 """
 from __future__ import annotations
 
@@ -39,11 +47,82 @@ def bench_video(path: Path, models: Models, frames: int) -> dict[str, list[float
     return timings
 
 
+def make_scene(videos: list[Path], root: Path) -> Path:
+    """A scene folder of symlinks to the videos, with cameras.json of their decoded sizes."""
+    import json
+
+    (root / "videos").mkdir(parents=True)
+    cams = {}
+    for video in videos:
+        (root / "videos" / video.name).symlink_to(video.resolve())
+        info = open_media(video).info()
+        f = 1.1 * max(info.width, info.height)
+        cams[video.stem] = {"model": "PINHOLE", "width": info.width, "height": info.height,
+                            "params": [f, f, (info.width - 1) / 2, (info.height - 1) / 2]}
+    (root / "cameras.json").write_text(json.dumps({"cameras": cams}))
+    return root
+
+
+def bench_engines(args, videos: list[Path]) -> int:
+    import os
+    import statistics
+    import tempfile
+
+    import ray
+
+    from pme_sfm import detect_people
+
+    frames = {v.stem: min(open_media(v).info().num_frames, args.frames or 10**9) for v in videos}
+    n_frames = sum(frames.values())
+    base = {"models_dir": args.models_dir, "reid": args.reid, "pose": args.pose, "progress": False,
+            "overwrite": True, "max_frames": args.frames}
+    runs = [("local", "default (1 process, %d threads)" % (os.cpu_count() or 1), {})]
+    runs += [("ray", f"{n} worker(s) x 1 thread", {"engine": "ray", "ray_workers": n, "threads": 1,
+                                                    "chunk_frames": args.chunk_frames})
+             for n in args.ray_workers]
+    ray.init(address="local", num_cpus=max(args.ray_workers), include_dashboard=False,
+             logging_level=logging.WARNING, object_store_memory=256 * 2**20)
+    rows = []
+    load = [os.getloadavg()[0]]
+    try:
+        with tempfile.TemporaryDirectory() as tmp:
+            scene = make_scene(videos, Path(tmp) / "scene")
+            for engine, what, conf in runs:
+                times = []
+                for _ in range(args.runs):
+                    t0 = time.perf_counter()
+                    detect_people.main(scene, {**base, **conf})
+                    times.append(time.perf_counter() - t0)
+                    logger.info("%s %s: %.1f s", engine, what, times[-1])
+                rows.append((engine, what, times, statistics.median(times)))
+    finally:
+        ray.shutdown()
+    load.append(os.getloadavg()[0])
+    ray_rows = [r for r in rows if r[0] == "ray"]
+    print(f"\n{len(videos)} cameras x {n_frames // len(videos)} frames ({n_frames} frames), pose {args.pose}, "
+          f"re-ID {args.reid}, chunks of {args.chunk_frames} frames; time of `detect_people.main` "
+          f"(decode + detect + pose + re-ID + write; Ray started once beforehand), {args.runs} runs each; "
+          f"{os.cpu_count()} CPU cores, 1-minute load average {load[0]:.1f} before, {load[1]:.1f} after\n")
+    print("| engine | workers | runs (s) | median (s) | frames/s (all cameras) | "
+          f"speed-up vs {ray_rows[0][1].split(' ')[0]} Ray worker(s) |")
+    print("|---|---|---|---|---|---|")
+    for engine, what, times, med in rows:
+        speed = f"{ray_rows[0][3] / med:.2f}x" if engine == "ray" else "-"
+        print(f"| {engine} | {what} | {', '.join(f'{t:.1f}' for t in times)} | {med:.1f} | "
+              f"{n_frames / med:.1f} | {speed} |")
+    return 0
+
+
 def main(argv=None) -> int:
     p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     p.add_argument("--models-dir", type=Path, required=True)
     p.add_argument("--videos", type=Path, required=True, help="folder of videos (one per camera)")
-    p.add_argument("--frames", type=int, default=30, help="frames per video")
+    p.add_argument("--frames", type=int, default=None,
+                   help="frames per video (default: 30 per step, every frame with --ray-workers)")
+    p.add_argument("--ray-workers", type=int, nargs="+", default=None,
+                   help="time the whole stage: local engine, then Ray with these worker counts")
+    p.add_argument("--runs", type=int, default=3, help="with --ray-workers: runs per setting")
+    p.add_argument("--chunk-frames", type=int, default=25, help="with --ray-workers: frames per chunk")
     p.add_argument("--threads", type=int, default=2, help="onnxruntime threads (the machine has 2 cores)")
     p.add_argument("--reid", default="reid_onnx")
     p.add_argument("--pose", default="movenet")
@@ -51,10 +130,13 @@ def main(argv=None) -> int:
     logging.basicConfig(level=logging.INFO, format="%(message)s")
     import cv2
 
+    videos = sorted(v for v in args.videos.iterdir() if v.suffix.lower() in (".mp4", ".avi", ".mov", ".mkv"))
+    if args.ray_workers:
+        return bench_engines(args, videos)
+    args.frames = args.frames or 30
     cv2.setNumThreads(args.threads)
     conf = {**default_conf, "models_dir": args.models_dir, "reid": args.reid, "pose": args.pose}
     models = Models(conf, num_threads=args.threads)
-    videos = sorted(v for v in args.videos.iterdir() if v.suffix.lower() in (".mp4", ".avi", ".mov", ".mkv"))
     steps = ("decode", "detect", "pose", "reid")
     rows = []
     for video in videos:
