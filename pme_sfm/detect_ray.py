@@ -103,7 +103,8 @@ class ChunkWorker:
         self.models = Models(self.conf, num_threads=self.threads)
         return ray.get_runtime_context().get_node_id()
 
-    def run(self, chunk: Chunk, media_path: str) -> tuple[int, dict]:
+    def run(self, chunk: Chunk, media_path: str) -> tuple[int, dict, float]:
+        """-> (chunk index, {frame: PoseFrame}, CPU seconds this process spent on it)."""
         marker = os.environ.get(CRASH_ENV)
         if marker:
             try:
@@ -112,7 +113,9 @@ class ChunkWorker:
                 pass
             else:
                 os._exit(1)  # a crash, not an exception: the process is gone mid-chunk
-        return chunk.index, detect_chunk(self.models, chunk, Path(media_path), int(self.conf["every"]))
+        cpu = time.process_time()
+        frames = detect_chunk(self.models, chunk, Path(media_path), int(self.conf["every"]))
+        return chunk.index, frames, time.process_time() - cpu
 
 
 def _connect(ray, conf: dict) -> bool:
@@ -222,6 +225,7 @@ def detect(media: dict[str, Path], num_frames: dict[str, int], conf: dict) -> di
         pending: dict = {}  # ObjectRef -> (chunk, worker slot)
         attempts: dict[int, int] = {}
         results: dict[int, dict] = {}
+        cpu_s, n_done, t0 = 0.0, 0, time.perf_counter()
         while queue or pending:
             while queue and idle:
                 slot, chunk = idle.pop(), queue.popleft()
@@ -232,7 +236,7 @@ def detect(media: dict[str, Path], num_frames: dict[str, int], conf: dict) -> di
             for ref in done:
                 chunk, slot = pending.pop(ref)
                 try:
-                    index, frames = ray.get(ref)
+                    index, frames, cpu = ray.get(ref)
                 except (RayActorError, WorkerCrashedError) as e:
                     if attempts[chunk.index] >= MAX_CHUNK_ATTEMPTS:
                         raise StageError(f"detect (ray): the worker died on chunk {chunk} "
@@ -250,9 +254,18 @@ def detect(media: dict[str, Path], num_frames: dict[str, int], conf: dict) -> di
                 if index != chunk.index or index in results:  # cannot happen; never write doubles
                     raise StageError(f"detect (ray): chunk {chunk} returned twice or as {index}")
                 results[index] = frames
+                cpu_s += cpu
+                n_done += len(frames)
                 bar.update(len(frames))
                 idle.append(slot)
         bar.close()
+        wall_s = time.perf_counter() - t0
+        # Cores used on average: far below the worker count means the workers wait for CPU (a shared
+        # or oversubscribed machine), not for each other.
+        logger.info("detect (ray): %d frames in %.1f s (%.1f frames/s); the workers used %.1f CPU-seconds, "
+                    "%.2f cores on average", n_done, wall_s, n_done / max(wall_s, 1e-9), cpu_s,
+                    cpu_s / max(wall_s, 1e-9), extra={"ray_stats": {"frames": n_done, "wall_s": wall_s,
+                                                                     "cpu_s": cpu_s, "workers": n_workers}})
     finally:
         for actor in actors:
             _kill(ray, actor)

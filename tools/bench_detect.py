@@ -63,6 +63,28 @@ def make_scene(videos: list[Path], root: Path) -> Path:
     return root
 
 
+def cpu_jiffies() -> tuple[int, int] | None:
+    """(busy, total) CPU time of the whole machine from /proc/stat, or None off Linux."""
+    try:
+        fields = [int(v) for v in Path("/proc/stat").read_text().split("\n", 1)[0].split()[1:]]
+    except (OSError, ValueError):
+        return None
+    idle = fields[3] + (fields[4] if len(fields) > 4 else 0)  # idle + iowait
+    return sum(fields) - idle, sum(fields)
+
+
+class StatsHandler(logging.Handler):
+    """Keeps the Ray engine's per-run figures (wall time, the workers' CPU-seconds)."""
+
+    def __init__(self):
+        super().__init__()
+        self.stats: list[dict] = []
+
+    def emit(self, record):
+        if hasattr(record, "ray_stats"):
+            self.stats.append(record.ray_stats)
+
+
 def bench_engines(args, videos: list[Path]) -> int:
     import os
     import statistics
@@ -84,17 +106,26 @@ def bench_engines(args, videos: list[Path]) -> int:
              logging_level=logging.WARNING, object_store_memory=256 * 2**20)
     rows = []
     load = [os.getloadavg()[0]]
+    handler = StatsHandler()
+    logging.getLogger("pme_sfm.detect_ray").addHandler(handler)
     try:
         with tempfile.TemporaryDirectory() as tmp:
             scene = make_scene(videos, Path(tmp) / "scene")
             for engine, what, conf in runs:
-                times = []
+                times, busy, used = [], [], []
                 for _ in range(args.runs):
-                    t0 = time.perf_counter()
+                    j0, t0 = cpu_jiffies(), time.perf_counter()
                     detect_people.main(scene, {**base, **conf})
                     times.append(time.perf_counter() - t0)
+                    j1 = cpu_jiffies()
+                    if j0 and j1:  # cores busy on the whole machine (ours and everyone else's)
+                        busy.append((j1[0] - j0[0]) / max(j1[1] - j0[1], 1) * (os.cpu_count() or 1))
+                    if engine == "ray" and handler.stats:
+                        st = handler.stats.pop()
+                        used.append(st["cpu_s"] / st["wall_s"])
                     logger.info("%s %s: %.1f s", engine, what, times[-1])
-                rows.append((engine, what, times, statistics.median(times)))
+                rows.append((engine, what, times, statistics.median(times),
+                             statistics.median(busy) if busy else None, statistics.median(used) if used else None))
     finally:
         ray.shutdown()
     load.append(os.getloadavg()[0])
@@ -104,12 +135,16 @@ def bench_engines(args, videos: list[Path]) -> int:
           f"(decode + detect + pose + re-ID + write; Ray started once beforehand), {args.runs} runs each; "
           f"{os.cpu_count()} CPU cores, 1-minute load average {load[0]:.1f} before, {load[1]:.1f} after\n")
     print("| engine | workers | runs (s) | median (s) | frames/s (all cameras) | "
-          f"speed-up vs {ray_rows[0][1].split(' ')[0]} Ray worker(s) |")
-    print("|---|---|---|---|---|---|")
-    for engine, what, times, med in rows:
+          f"speed-up vs {ray_rows[0][1].split(' ')[0]} Ray worker(s) | cores used by the workers | "
+          "cores busy on the machine |")
+    print("|---|---|---|---|---|---|---|---|")
+    for engine, what, times, med, busy, used in rows:
         speed = f"{ray_rows[0][3] / med:.2f}x" if engine == "ray" else "-"
         print(f"| {engine} | {what} | {', '.join(f'{t:.1f}' for t in times)} | {med:.1f} | "
-              f"{n_frames / med:.1f} | {speed} |")
+              f"{n_frames / med:.1f} | {speed} | {'-' if used is None else f'{used:.2f}'} | "
+              f"{'-' if busy is None else f'{busy:.2f}'} of {os.cpu_count()} |")
+    print("\ncores used by the workers: their CPU-seconds over the time from the first chunk to the last; "
+          "cores busy on the machine: /proc/stat over the whole run, every process included")
     return 0
 
 
