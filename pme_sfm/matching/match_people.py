@@ -31,6 +31,7 @@ from pme_sfm.atomic import staged_outputs, write_json
 from pme_sfm.errors import InputError
 from pme_sfm.matching.track_features import TRACK_FEATURE_METHODS
 from pme_sfm.options import BOOL, FRACTION, OBJECT, POSITIVE, Number, OneOf, merge_options
+from pme_sfm.progress import bar
 from pme_sfm.scene import PoseFrame, Scene, load_scene, write_identities
 
 logger = logging.getLogger(__name__)
@@ -365,10 +366,11 @@ def unmatch_unsupported_cameras(scene: Scene, ids: dict[tuple[str, int], np.ndar
     """Leave unmatched (-1, in place) the cameras whose matches fit no two-view geometry.
 
     Matching makes clusters of 2..N members whatever the cameras see: two cameras that share no
-    person still get "matches". The joints of true matches fit an essential matrix (inlier
-    ratios 0.64-0.98 on Shelf, pizza and the synthetic scenes); those of unrelated people fit one
-    by chance only (0.31 measured). A camera none of whose pairs reaches ``min_inlier_ratio`` is
-    unmatched. Returns ({"a-b": inlier ratio}, {unmatched camera: its best ratio}).
+    person still get "matches". The joints of true matches fit an essential matrix (inlier ratios
+    0.43-0.99 on pose2sim, Shelf, pizza and the synthetic scenes); those of people who are not the
+    same fit one at 0.18-0.79, so this catches only some such cameras (the reconstruction's rigidity
+    check catches the rest, docs/reliability.md). A camera none of whose pairs reaches
+    ``min_inlier_ratio`` is unmatched. Returns ({"a-b": inlier ratio}, {unmatched camera: its best ratio}).
     """
     from pme_sfm.reconstruction.database import estimate_pair_geometry
 
@@ -418,8 +420,6 @@ def cap_people_per_view(scene: Scene, limit: int, min_joint_score: float
 
 
 def _match_scene(scene: Scene, conf: dict, progress: bool = True) -> tuple[dict, dict]:
-    from tqdm import tqdm
-
     from pme_sfm.matching.identities import link_identities
     from pme_sfm.matching.track_features import detection_track_features
 
@@ -467,7 +467,7 @@ def _match_scene(scene: Scene, conf: dict, progress: bool = True) -> tuple[dict,
         t0 = time.perf_counter()
         per_frame_ms = []
         labels = {}
-        for s in tqdm(samples, desc="matching frames", unit="frame", disable=not progress):
+        for s in bar(samples, progress, desc="matching frames", unit="frame"):
             t1 = time.perf_counter()
             labels[s.frame] = cluster_frame(s, k, conf)
             per_frame_ms.append(1e3 * (time.perf_counter() - t1))
@@ -485,8 +485,7 @@ def _match_scene(scene: Scene, conf: dict, progress: bool = True) -> tuple[dict,
                                                                 config=conf["geometric"], labels=ids)
                 changed = 0
                 new_labels = {}
-                for s in tqdm(samples, desc=f"re-matching with geometry ({rounds})", unit="frame",
-                              disable=not progress):
+                for s in bar(samples, progress, desc=f"re-matching with geometry ({rounds})", unit="frame"):
                     pc = epipolar_pair_cost(scene, s, geometries, conf)
                     new_labels[s.frame] = cluster_frame(s, k, conf, pair_cost=pc)
                     changed += _partition(new_labels[s.frame]) != _partition(labels[s.frame])

@@ -55,8 +55,9 @@ default_conf = {
                                       # pair's matches, clipped to 12..30 (30 on video, lower on one instant)
     "min_num_inliers": "auto",        # two-view inliers for a pair to be used (also the mapper's
                                       # min_num_matches and initial / absolute-pose inliers); auto as above
-    "min_inlier_ratio": 0.35,         # ... and at least this fraction of its matches (true pairs: 0.43-0.98
-                                      # on Shelf, pizza, synthetic; unrelated people: 0.31)
+    "min_inlier_ratio": 0.35,         # ... and at least this fraction of its matches (true pairs 0.43-0.99 on
+                                      # pose2sim, Shelf, pizza, synthetic; people who are not the same in both
+                                      # views 0.18-0.79: a partial check, see docs/reliability.md)
     "mapper": "incremental",          # "incremental" (COLMAP) or "global" (GLOMAP)
     "max_reproj_error": 4.0,          # model points: drop observations beyond this, x joint_noise_px
     "min_track_length": 2,            # model points seen by fewer cameras are dropped; 2 keeps two-view
@@ -70,6 +71,9 @@ default_conf = {
                                       # fraction (and > 3 robust sigma) from the person's median; 0 = off
     "median_filter_frames": 5,        # skeletons: centred running median over this many frames (exact on
                                       # monotone motion, removes <= 2-frame jumps); 0/1 = off
+    "max_bone_length_cv": 0.08,       # a model whose people's bones vary more than this over time (median
+                                      # coefficient of variation) is refused: real people 0.016-0.054, cameras
+                                      # that share no person 0.086-1.78 (smoothing.bone_length_cv); None = off
     "skeleton_source": "model",       # "model": COLMAP's points where it has them, robust DLT for the rest;
                                       # "dlt": robust DLT (two-view RANSAC, score-weighted) for every joint
     "fix_left_right": True,           # skeletons: relabel joints whose left/right label is swapped in a view
@@ -124,6 +128,7 @@ option_constraints = {
     "max_gap_frames": Number(0, 10**6, integer=True),
     "bone_outlier_rel": Number(0, 10),
     "median_filter_frames": Number(0, 1000, integer=True),
+    "max_bone_length_cv": (POSITIVE, None),
     "skeleton_source": OneOf(("model", "dlt")),
     "fix_left_right": BOOL,
     "stature_m": Number(0.3, 3.0),
@@ -472,6 +477,12 @@ def run_reconstruction(scene: Scene, identities: dict[tuple[str, int], np.ndarra
     skel_stats["joints_bone_outliers"] = smoothing.reject_bone_outliers(skeletons, conf["bone_outlier_rel"])
     skel_stats["joints_interpolated"] = interpolate_gaps(skeletons, conf["max_gap_frames"])
     skel_stats["joints_median_filtered"] = smoothing.median_filter(skeletons, conf["median_filter_frames"])
+    skel_stats["bone_length_cv"] = cv = smoothing.bone_length_cv(skeletons)
+    if cv is not None and conf["max_bone_length_cv"] is not None and cv > conf["max_bone_length_cv"] and not fixed:
+        raise ReconstructionError(
+            f"the reconstructed people are not rigid: their bones change length by {100 * cv:.0f}% over time "
+            f"(median; real people {100 * 0.05:.0f}% or less, max_bone_length_cv {conf['max_bone_length_cv']}): the "
+            f"cameras {sorted(poses)} probably do not see the same people, or the matching failed")
     lap("triangulation_s")
 
     # metric scale and world frame (the fixed poses are already metric, in their own world)
