@@ -182,7 +182,7 @@ def detect(media: dict[str, Path], num_frames: dict[str, int], conf: dict) -> di
     ``media``: {camera: video or image folder}; ``num_frames``: their reported frame counts.
     The paths and ``conf["models_dir"]`` must be readable at the same paths on every worker.
     """
-    from tqdm import tqdm
+    from pme_sfm.progress import bar as progress_bar
 
     ray = import_ray()
     from ray.exceptions import RayActorError, RayTaskError, WorkerCrashedError
@@ -219,7 +219,7 @@ def detect(media: dict[str, Path], num_frames: dict[str, int], conf: dict) -> di
                     "%d onnxruntime thread(s) each", len(chunks), conf["chunk_frames"], len(media),
                     n_workers, threads)
         total = sum(_planned_frames(c, num_frames[c.camera], conf) for c in chunks)
-        bar = tqdm(total=total, desc="detect (ray)", unit="frame", disable=not conf["progress"])
+        bar = progress_bar(None, conf["progress"], total=total, desc="detect (ray)", unit="frame")
         queue = deque(chunks)
         idle = list(range(n_workers))
         pending: dict = {}  # ObjectRef -> (chunk, worker slot)

@@ -98,7 +98,7 @@ def bench_engines(args, videos: list[Path]) -> int:
     n_frames = sum(frames.values())
     base = {"models_dir": args.models_dir, "reid": args.reid, "pose": args.pose, "progress": False,
             "overwrite": True, "max_frames": args.frames}
-    runs = [("local", "default (1 process, %d threads)" % (os.cpu_count() or 1), {})]
+    runs = [] if args.skip_local else [("local", "default (1 process, %d threads)" % (os.cpu_count() or 1), {})]
     runs += [("ray", f"{n} worker(s) x 1 thread", {"engine": "ray", "ray_workers": n, "threads": 1,
                                                     "chunk_frames": args.chunk_frames})
              for n in args.ray_workers]
@@ -111,19 +111,23 @@ def bench_engines(args, videos: list[Path]) -> int:
     try:
         with tempfile.TemporaryDirectory() as tmp:
             scene = make_scene(videos, Path(tmp) / "scene")
-            for engine, what, conf in runs:
-                times, busy, used = [], [], []
-                for _ in range(args.runs):
-                    j0, t0 = cpu_jiffies(), time.perf_counter()
-                    detect_people.main(scene, {**base, **conf})
-                    times.append(time.perf_counter() - t0)
-                    j1 = cpu_jiffies()
-                    if j0 and j1:  # cores busy on the whole machine (ours and everyone else's)
-                        busy.append((j1[0] - j0[0]) / max(j1[1] - j0[1], 1) * (os.cpu_count() or 1))
-                    if engine == "ray" and handler.stats:
-                        st = handler.stats.pop()
-                        used.append(st["cpu_s"] / st["wall_s"])
-                    logger.info("%s %s: %.1f s", engine, what, times[-1])
+            figures = {what: ([], [], []) for _, what, _ in runs}  # times, cores busy, cores used
+            # Round-robin over the settings, so that a change in the machine's load (other users of a
+            # shared machine) falls on every setting alike.
+            for _, (engine, what, conf) in ((r, s) for r in range(args.runs) for s in runs):
+                times, busy, used = figures[what]
+                j0, t0 = cpu_jiffies(), time.perf_counter()
+                detect_people.main(scene, {**base, **conf})
+                times.append(time.perf_counter() - t0)
+                j1 = cpu_jiffies()
+                if j0 and j1:  # cores busy on the whole machine (ours and everyone else's)
+                    busy.append((j1[0] - j0[0]) / max(j1[1] - j0[1], 1) * (os.cpu_count() or 1))
+                if engine == "ray" and handler.stats:
+                    st = handler.stats.pop()
+                    used.append(st["cpu_s"] / st["wall_s"])
+                logger.info("%s %s: %.1f s", engine, what, times[-1])
+            for engine, what, _ in runs:
+                times, busy, used = figures[what]
                 rows.append((engine, what, times, statistics.median(times),
                              statistics.median(busy) if busy else None, statistics.median(used) if used else None))
     finally:
@@ -132,7 +136,8 @@ def bench_engines(args, videos: list[Path]) -> int:
     ray_rows = [r for r in rows if r[0] == "ray"]
     print(f"\n{len(videos)} cameras x {n_frames // len(videos)} frames ({n_frames} frames), pose {args.pose}, "
           f"re-ID {args.reid}, chunks of {args.chunk_frames} frames; time of `detect_people.main` "
-          f"(decode + detect + pose + re-ID + write; Ray started once beforehand), {args.runs} runs each; "
+          f"(decode + detect + pose + re-ID + write; Ray started once beforehand), {args.runs} runs each, "
+          f"the settings in turn; "
           f"{os.cpu_count()} CPU cores, 1-minute load average {load[0]:.1f} before, {load[1]:.1f} after\n")
     print("| engine | workers | runs (s) | median (s) | frames/s (all cameras) | "
           f"speed-up vs {ray_rows[0][1].split(' ')[0]} Ray worker(s) | cores used by the workers | "
@@ -158,6 +163,7 @@ def main(argv=None) -> int:
                    help="time the whole stage: local engine, then Ray with these worker counts")
     p.add_argument("--runs", type=int, default=3, help="with --ray-workers: runs per setting")
     p.add_argument("--chunk-frames", type=int, default=25, help="with --ray-workers: frames per chunk")
+    p.add_argument("--skip-local", action="store_true", help="with --ray-workers: no local-engine row")
     p.add_argument("--threads", type=int, default=2, help="onnxruntime threads (the machine has 2 cores)")
     p.add_argument("--reid", default="reid_onnx")
     p.add_argument("--pose", default="movenet")
