@@ -40,7 +40,7 @@ default_conf = {
     "threads": 0,           # onnxruntime threads per process (0 = CPU cores / workers; engine ray: 1)
     "engine": "local",      # local: this machine's processes; ray: chunks of frames on Ray workers
                             # (pme_sfm/detect_ray.py; needs the ray extra)
-    "ray_address": None,    # engine ray: the cluster to join ("auto", "HOST:6379", "ray://HOST:10001");
+    "ray_address": None,    # engine ray: the cluster to join ("auto", "HOST:6379");
                             # None = start a local Ray
     "ray_workers": None,    # engine ray: workers (one CPU and one set of sessions each); None = the
                             # cluster's CPUs (a local Ray: this machine's cores)
@@ -271,7 +271,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                         help="local: this machine; ray: chunks of frames on Ray workers "
                              '(pip install -e ".[ray]")')
     parser.add_argument("--ray-address", default=None,
-                        help="engine ray: the cluster to join (auto, HOST:6379, ray://HOST:10001); "
+                        help="engine ray: the cluster to join (auto, HOST:6379); "
                              "default: start a local Ray")
     parser.add_argument("--ray-workers", type=int, default=None,
                         help="engine ray: number of workers (default: the cluster's CPUs)")

@@ -191,7 +191,12 @@ def detect(media: dict[str, Path], num_frames: dict[str, int], conf: dict) -> di
     started = _connect(ray, conf)
     actors: list = []
     try:
-        n_workers = conf["ray_workers"] or max(1, int(ray.cluster_resources().get("CPU", 1)))
+        cpus = max(1, int(ray.cluster_resources().get("CPU", 1)))
+        n_workers = conf["ray_workers"] or cpus
+        if n_workers > cpus:  # workers that find no CPU would wait for one forever
+            logger.warning("detect (ray): %d worker(s) asked for but the cluster has %d CPU(s); using %d",
+                           n_workers, cpus, cpus)
+            n_workers = cpus
         n_workers = min(n_workers, len(chunks))
         threads = int(conf["threads"]) or 1
         # max_restarts=0: a dead worker is replaced by the driver, which also resubmits its chunk, so

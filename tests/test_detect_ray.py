@@ -154,8 +154,9 @@ def test_run_passes_the_engine_and_its_options_to_detect(tmp_path):
 
 
 @pytest.mark.slow
-def test_ray_engine_joins_a_running_cluster(video_scene, tmp_path):
-    """Another process runs a Ray cluster; `ray_address` joins it, uses its workers and leaves it running."""
+def test_ray_engine_joins_a_running_cluster(video_scene, tmp_path, caplog):
+    """Another process runs a Ray cluster of 2 CPUs; `ray_address` joins it, uses at most 2 workers (not
+    3 of which one would wait forever) and leaves it running."""
     import subprocess
     import textwrap
 
@@ -173,9 +174,11 @@ def test_ray_engine_joins_a_running_cluster(video_scene, tmp_path):
         assert address, "the head process did not start Ray"
         conf = {"models_dir": models_dir, "max_frames": 6, "progress": False, "threads": 1}
         local = _pose_files(detect_people.main(video_scene, conf))
-        joined = detect_people.main(video_scene, {**conf, "engine": "ray", "ray_address": address,
-                                                  "chunk_frames": 4, "overwrite": True})
+        with caplog.at_level(logging.WARNING, logger="pme_sfm.detect_ray"):
+            joined = detect_people.main(video_scene, {**conf, "engine": "ray", "ray_address": address,
+                                                      "ray_workers": 3, "chunk_frames": 4, "overwrite": True})
         assert _pose_files(joined) == local
+        assert "3 worker(s) asked for but the cluster has 2 CPU(s); using 2" in caplog.text
         assert head.poll() is None  # the cluster is still up: a joined cluster is not ours to stop
     finally:
         head.stdin.close()
@@ -194,3 +197,18 @@ def test_workers_get_absolute_paths_and_the_models_folder_of_the_environment(tmp
     assert out["models_dir"] == str(tmp_path / "models") and out["progress"] is False
     assert out["pose_conf"] == {"path": str(tmp_path / "keypoints")}
     assert out["reid_conf"] == {"model": "reid.onnx"}  # a name to find in the models folder stays a name
+
+
+def test_a_workers_own_error_comes_back_as_that_error():
+    from pme_sfm.detect_ray import _task_error
+
+    class FakeTaskError(Exception):  # what ray.get raises: the worker's exception as .cause
+        def __init__(self, cause):
+            super().__init__("Traceback (most recent call last):\n  ...\n" + str(cause))
+            self.cause = cause
+
+    own = InputError("/data/models/yolox_nano.onnx: model file not found")
+    assert _task_error(FakeTaskError(own)) is own
+    other = _task_error(FakeTaskError(ZeroDivisionError("division by zero")))
+    assert isinstance(other, StageError)
+    assert str(other) == "detect (ray): a worker failed: ZeroDivisionError: division by zero"
