@@ -144,13 +144,19 @@ def _kill(ray, actor) -> None:
 
 
 def _get(ray, ref):
-    """``ray.get``, with a worker's own error raised as that error (one line for the CLI)."""
-    from ray.exceptions import RayTaskError
+    """``ray.get`` of a worker's start, with its own error raised as that error (one line for the CLI)."""
+    from ray.exceptions import RayActorError, RayTaskError
 
     try:
         return ray.get(ref)
     except RayTaskError as e:
         raise _task_error(e) from None
+    except RayActorError as e:
+        raise StageError(f"detect (ray): a worker died while loading the models: {_first_line(e)}") from None
+
+
+def _first_line(error) -> str:
+    return (str(error).strip().splitlines() or [repr(error)])[0]
 
 
 def _task_error(error):
@@ -185,7 +191,10 @@ def detect(media: dict[str, Path], num_frames: dict[str, int], conf: dict) -> di
     from pme_sfm.progress import bar as progress_bar
 
     ray = import_ray()
-    from ray.exceptions import RayActorError, RayTaskError, WorkerCrashedError
+    from ray.exceptions import ObjectLostError, RayActorError, RayTaskError, WorkerCrashedError
+
+    # A dead worker, or its node gone with the chunk's result on it: run the chunk again.
+    died = (RayActorError, WorkerCrashedError, ObjectLostError)
 
     chunks = plan_chunks(num_frames, int(conf["every"]), conf["max_frames"], int(conf["chunk_frames"]))
     started = _connect(ray, conf)
@@ -242,10 +251,10 @@ def detect(media: dict[str, Path], num_frames: dict[str, int], conf: dict) -> di
                 chunk, slot = pending.pop(ref)
                 try:
                     index, frames, cpu = ray.get(ref)
-                except (RayActorError, WorkerCrashedError) as e:
+                except died as e:
                     if attempts[chunk.index] >= MAX_CHUNK_ATTEMPTS:
                         raise StageError(f"detect (ray): the worker died on chunk {chunk} "
-                                         f"{attempts[chunk.index]} times; last: {e}") from None
+                                         f"{attempts[chunk.index]} times; last: {_first_line(e)}") from None
                     logger.warning("detect (ray): a worker died on camera %s, frames %d..%s; "
                                    "running the chunk again on a new worker", chunk.camera, chunk.first,
                                    "end" if chunk.last is None else chunk.last)
