@@ -164,8 +164,8 @@ def _task_error(error):
     cause = getattr(error, "cause", None)
     if isinstance(cause, (InputError, StageError, OSError)):
         return cause
-    what = f"{type(cause).__name__}: {cause}" if cause is not None else str(error)
-    return StageError(f"detect (ray): a worker failed: {what.splitlines()[-1] if what else error!r}")
+    what = f"{type(cause).__name__}: {cause}" if cause is not None else _first_line(error)
+    return StageError(f"detect (ray): a worker failed: {what.strip().splitlines()[-1]}")
 
 
 def worker_conf(conf: dict) -> dict:
