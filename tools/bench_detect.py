@@ -128,8 +128,7 @@ def bench_engines(args, videos: list[Path]) -> int:
                 logger.info("%s %s: %.1f s", engine, what, times[-1])
             for engine, what, _ in runs:
                 times, busy, used = figures[what]
-                rows.append((engine, what, times, statistics.median(times),
-                             statistics.median(busy) if busy else None, statistics.median(used) if used else None))
+                rows.append((engine, what, times, statistics.median(times), busy, used))
     finally:
         ray.shutdown()
     load.append(os.getloadavg()[0])
@@ -146,10 +145,11 @@ def bench_engines(args, videos: list[Path]) -> int:
     for engine, what, times, med, busy, used in rows:
         speed = f"{ray_rows[0][3] / med:.2f}x" if engine == "ray" else "-"
         print(f"| {engine} | {what} | {', '.join(f'{t:.1f}' for t in times)} | {med:.1f} | "
-              f"{n_frames / med:.1f} | {speed} | {'-' if used is None else f'{used:.2f}'} | "
-              f"{'-' if busy is None else f'{busy:.2f}'} of {os.cpu_count()} |")
-    print("\ncores used by the workers: their CPU-seconds over the time from the first chunk to the last; "
-          "cores busy on the machine: /proc/stat over the whole run, every process included")
+              f"{n_frames / med:.1f} | {speed} | {', '.join(f'{u:.2f}' for u in used) or '-'} | "
+              f"{', '.join(f'{b:.2f}' for b in busy) or '-'} |")
+    print(f"\ncores used by the workers (per run): their CPU-seconds over the time from the first chunk to the "
+          f"last; cores busy on the machine (per run, of {os.cpu_count()}): /proc/stat over the whole run, every "
+          "process included")
     return 0
 
 
