@@ -427,12 +427,15 @@ def test_detect_on_a_real_video_with_empty_frames(shared_dir, tmp_path):
 
 def _stage_tables():
     import plugins
-    from pme_sfm import detect_people, merge_models, pipeline, scene_features
+    from pme_sfm import (detect_people, init_scene, intrinsics, merge_models, pipeline, scene_features, synchronize,
+                         timesync, viewer)
     from pme_sfm.datasets import panoptic, pizza, pose2sim, shelf
     from pme_sfm.matching import geometric, match_people
 
     tables = {"run": pipeline, "detect": detect_people, "match": match_people, "geometric": geometric,
               "reconstruct": reconstruct, "merge": merge_models, "scene_features": scene_features,
+              "sync": synchronize, "sync estimate": timesync, "intrinsics": intrinsics, "init": init_scene,
+              "view": viewer,
               **{f"convert {m.__name__}": m for m in (panoptic, pizza, pose2sim, shelf)}}
     out = {name: (m.default_conf, m.option_constraints) for name, m in tables.items()}
     for kind in plugins.KINDS:
