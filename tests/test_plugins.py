@@ -156,9 +156,12 @@ def test_yolox_finds_the_four_people_in_each_pizza_view(models_dir, pizza):
 
 # ----------------------------------------------------------------------------- poses
 
-def test_movenet_joints_inside_boxes_in_anatomical_order(movenet, pizza):
+@pytest.mark.parametrize("backend", ["movenet", "movenet_thunder"])
+def test_movenet_joints_inside_boxes_in_anatomical_order(backend, models_dir, pizza):
     from pme_sfm.skeleton import JOINT_INDEX as J
 
+    movenet = plugins.create("pose", backend, models_dir=models_dir)
+    assert movenet.input_hw == {"movenet": (192, 192), "movenet_thunder": (256, 256)}[backend]
     for view, image in pizza.items():
         boxes = labelled_boxes(view)
         joints = movenet(image, boxes)
@@ -170,8 +173,10 @@ def test_movenet_joints_inside_boxes_in_anatomical_order(movenet, pizza):
             margin = 0.1 * (box[3] - box[1])
             inside = ((kp[good, 0] > box[0] - margin) & (kp[good, 0] < box[2] + margin)
                       & (kp[good, 1] > box[1] - margin) & (kp[good, 1] < box[3] + margin))
-            # Occluded people lend a few joints to whoever stands in front of them.
-            assert inside.mean() > 0.75, f"view {view} person {name}: joints outside the box"
+            # Occluded people lend a few joints to whoever stands in front of them (Thunder more so:
+            # 8 of 11 confident joints of the half-hidden person C in view 3 stay in the box).
+            min_inside = {"movenet": 0.75, "movenet_thunder": 0.7}[backend]
+            assert inside.mean() > min_inside, f"view {view} person {name}: joints outside the box"
             if name in UPRIGHT.get(view, ()):
                 assert inside.all() and good.sum() >= 8, f"view {view} person {name}: {kp}"
                 y = kp[:, 1]
