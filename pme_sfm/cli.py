@@ -8,7 +8,9 @@ import argparse
 import importlib
 import logging
 import os
+import signal
 import sys
+import threading
 
 from pme_sfm import __version__
 from pme_sfm.errors import InputError, StageError
@@ -77,9 +79,17 @@ def setup_logging(verbose: int, quiet: bool) -> None:
             pass
 
 
+def _terminated(signum, frame):
+    # SIGTERM (kill, a job scheduler) ends the run like Ctrl-C: temporary outputs removed, the
+    # mapper's child process ended, instead of Python's default of dying on the spot
+    raise KeyboardInterrupt
+
+
 def main(argv: list[str] | None = None) -> int:
     args = build_parser().parse_args(argv)
     setup_logging(args.verbose, args.quiet)
+    if threading.current_thread() is threading.main_thread():
+        signal.signal(signal.SIGTERM, _terminated)
     try:
         return int(args._run(args) or 0)
     except InputError as e:

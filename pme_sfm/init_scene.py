@@ -27,7 +27,7 @@ import numpy as np
 from pme_sfm.atomic import atomic_dir, write_json
 from pme_sfm.errors import InputError
 from pme_sfm.options import BOOL, TEXT, Kind, OneOf, merge_options
-from pme_sfm.scene import CAMERA_MODELS, VIDEO_EXTENSIONS
+from pme_sfm.scene import CAMERA_MODELS, VIDEO_EXTENSIONS, check_camera_name
 
 logger = logging.getLogger(__name__)
 
@@ -115,7 +115,7 @@ def main(scene_dir: str | Path, videos: list[str | Path], config: dict | None = 
     for v in map(Path, videos):
         if v.suffix.lower() not in VIDEO_EXTENSIONS:
             raise InputError(f"{v}: not a video file (expected one of {list(VIDEO_EXTENSIONS)})")
-        name = v.stem
+        name = check_camera_name(v.stem, v)  # the file name becomes the camera name
         if name in cams:
             raise InputError(f"{v}: camera name {name!r} already taken by {sources[name]}")
         info = VideoMedia(v).info()
@@ -137,7 +137,7 @@ def main(scene_dir: str | Path, videos: list[str | Path], config: dict | None = 
                                cam["width"], cam["height"])
             cam["model"] = "OPENCV"
             cam["params"] = [float(K[0, 0]), float(K[1, 1]), float(K[0, 2]), float(K[1, 2]), k1, k2, p1, p2]
-    with atomic_dir(scene_dir, overwrite=conf["overwrite"]) as tmp:
+    with atomic_dir(scene_dir, overwrite=conf["overwrite"], inputs=sources.values()) as tmp:
         write_json(tmp / "cameras.json", {"cameras": cams})
         (tmp / "videos").mkdir()
         for name, src in sources.items():
