@@ -363,7 +363,8 @@ def _session_processes(sid: int) -> list[int]:
 
 
 @pytest.mark.slow
-def test_ctrl_c_during_mapping_ends_the_run_at_once(synth_scene, tmp_path):
+@pytest.mark.parametrize("how", ["ctrl-c", "sigterm"])
+def test_ctrl_c_during_mapping_ends_the_run_at_once(synth_scene, tmp_path, how):
     scene = synth_scene("default")
     out = tmp_path / "out"
     proc = subprocess.Popen([*PME_SFM, "run", str(scene), "-o", str(out)], stdout=subprocess.PIPE,
@@ -374,7 +375,10 @@ def test_ctrl_c_during_mapping_ends_the_run_at_once(synth_scene, tmp_path):
     assert list(out.glob(".tmp-stage-*/.work/run0")), "the mapper never started"
     time.sleep(0.3)
     t0 = time.monotonic()
-    os.killpg(proc.pid, signal.SIGINT)  # a terminal's Ctrl-C reaches the whole process group
+    if how == "ctrl-c":
+        os.killpg(proc.pid, signal.SIGINT)  # a terminal's Ctrl-C reaches the whole process group
+    else:
+        os.kill(proc.pid, signal.SIGTERM)  # `kill PID`: the parent only
     output = proc.communicate(timeout=30)[0].decode()
     assert proc.returncode == 130 and time.monotonic() - t0 < 5, output[-500:]
     assert "interrupted" in output.splitlines()[-1]
