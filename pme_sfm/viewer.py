@@ -119,18 +119,14 @@ def parse_frames(text: str | None) -> list | None:
 def _model_cameras(out_dir: Path) -> tuple[dict[str, tuple[object, tuple[np.ndarray, np.ndarray]]], object]:
     """({camera: (pme_sfm Camera in OpenCV pixels, (R, t) cam_from_world)} of OUT/sparse/0's registered
     images, the pycolmap Reconstruction)."""
-    import pycolmap
-
     from pme_sfm.scene import CAMERA_MODELS, Camera
 
     sparse = out_dir / "sparse" / "0"
     if not (sparse / "images.bin").is_file() and not (sparse / "images.txt").is_file():
         raise InputError(f"{sparse}: no COLMAP model here; run `pme-sfm run SCENE -o {out_dir}` first")
-    try:
-        rec = pycolmap.Reconstruction(str(sparse))
-    except Exception as e:  # pycolmap raises its own error types for unreadable models
-        reason = (str(e).strip().splitlines() or [type(e).__name__])[0]
-        raise InputError(f"{sparse}: unreadable COLMAP model ({reason})") from None
+    from pme_sfm.merge_models import read_model
+
+    rec = read_model(sparse)  # a corrupt model is one line, read first in a child with limits
     out = {}
     for image_id in sorted(rec.reg_image_ids()):
         image = rec.image(image_id)
