@@ -1,81 +1,21 @@
-"""Similarity transforms between two 3D frames (Umeyama fit, RANSAC fit) and camera centres.
+"""Fitting a similarity between two 3D frames to corresponding points (Umeyama fit, RANSAC fit).
 
-Conventions: a ``Similarity`` maps points of a *source* frame into a *destination* frame,
-``dst = scale * R @ src + t``. Camera poses are world->camera ``(R, t)`` with
-``x_cam = R @ X + t`` (``cam_from_world``), as everywhere in the package.
-No file I/O here.
+``Similarity`` itself (``dst = scale * R @ src + t``) and the camera centres are in
+``pme_sfm.geometry``; No file I/O here.
 """
 from __future__ import annotations
 
 import logging
-from dataclasses import dataclass, field
 
 import numpy as np
+
+from pme_sfm.geometry import Similarity
 
 logger = logging.getLogger(__name__)
 
 # Below this ratio of the second to the first principal spread, points are treated as collinear:
 # the rotation about their common line is then not determined by the data.
 MIN_LINE_SPREAD = 1e-6
-
-
-@dataclass
-class Similarity:
-    """``dst = scale * R @ src + t``: scale (float, > 0), R [3 x 3] rotation, t [3] (dst units)."""
-
-    scale: float = 1.0
-    R: np.ndarray = field(default_factory=lambda: np.eye(3))
-    t: np.ndarray = field(default_factory=lambda: np.zeros(3))
-
-    def __post_init__(self) -> None:
-        self.scale = float(self.scale)
-        self.R = np.asarray(self.R, dtype=float).reshape(3, 3)
-        self.t = np.asarray(self.t, dtype=float).reshape(3)
-
-    @classmethod
-    def identity(cls) -> "Similarity":
-        return cls()
-
-    @property
-    def matrix(self) -> np.ndarray:
-        """The transform as a [3 x 4] matrix ``[scale * R | t]``."""
-        return np.hstack([self.scale * self.R, self.t[:, None]])
-
-    def apply(self, points: np.ndarray) -> np.ndarray:
-        """Map points [... x 3] from the source into the destination frame; NaN stays NaN."""
-        points = np.asarray(points, dtype=float)
-        if points.shape[-1:] != (3,):
-            raise ValueError(f"{points.shape=} but expected (..., 3).")
-        return self.scale * points @ self.R.T + self.t
-
-    def inverse(self) -> "Similarity":
-        """The transform from the destination back into the source frame."""
-        R_inv = self.R.T
-        return Similarity(1.0 / self.scale, R_inv, -(R_inv @ self.t) / self.scale)
-
-    def compose(self, other: "Similarity") -> "Similarity":
-        """``self ∘ other``: first ``other``, then ``self``."""
-        return Similarity(self.scale * other.scale, self.R @ other.R,
-                          self.scale * self.R @ other.t + self.t)
-
-    def apply_to_camera(self, R_cw: np.ndarray, t_cw: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-        """Map a world->camera pose (R_cw [3 x 3], t_cw [3]) of the source world into the destination world.
-
-        The camera frame is rescaled with the world so the result is again a rigid world->camera
-        pose in destination units: the centre moves to ``apply(centre)``, the viewing directions
-        rotate by ``R``. Returns (R' [3 x 3], t' [3]).
-        """
-        R_cw = np.asarray(R_cw, dtype=float).reshape(3, 3)
-        t_cw = np.asarray(t_cw, dtype=float).reshape(3)
-        R_new = R_cw @ self.R.T
-        t_new = self.scale * t_cw - R_new @ self.t
-        return R_new, t_new
-
-    def to_pycolmap(self):
-        """This transform as a ``pycolmap.Sim3d`` (e.g. for ``Reconstruction.transform``)."""
-        import pycolmap
-
-        return pycolmap.Sim3d(self.scale, pycolmap.Rotation3d(self.R), self.t)
 
 
 def _check_pairs(src: np.ndarray, dst: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
@@ -185,13 +125,3 @@ def fit_similarity_ransac(src: np.ndarray, dst: np.ndarray, max_error: float,
     mask, _ = inliers_of(sim)
     logger.debug("similarity RANSAC: %d/%d inliers", int(mask.sum()), n)
     return sim, mask
-
-
-def camera_center(R: np.ndarray, t: np.ndarray) -> np.ndarray:
-    """Camera centre in world coordinates [3] of the world->camera pose (R [3 x 3], t [3]): -R^T t."""
-    return -np.asarray(R, dtype=float).reshape(3, 3).T @ np.asarray(t, dtype=float).reshape(3)
-
-
-def camera_centers(cam_from_world: dict) -> dict:
-    """Camera centres in world coordinates, ``-R^T t``: {name: (R [3 x 3], t [3])} -> {name: [3]}."""
-    return {name: camera_center(R, t) for name, (R, t) in cam_from_world.items()}

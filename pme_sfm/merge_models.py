@@ -27,8 +27,9 @@ from pathlib import Path
 
 import numpy as np
 
-from pme_sfm.alignment import Similarity, line_spread
+from pme_sfm.alignment import line_spread
 from pme_sfm.errors import InputError, StageError
+from pme_sfm.geometry import Similarity
 from pme_sfm.options import BOOL, POSITIVE, Number, merge_options
 from pme_sfm.scene import IMAGE_EXTENSIONS
 

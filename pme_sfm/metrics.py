@@ -13,7 +13,8 @@ from typing import Iterable
 
 import numpy as np
 
-from .alignment import Similarity, camera_centers, fit_similarity, line_spread
+from .alignment import fit_similarity, line_spread
+from .geometry import Similarity, camera_centers
 from .skeleton import JOINT_INDEX, LAYOUTS
 
 logger = logging.getLogger(__name__)

@@ -40,6 +40,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
+from pme_sfm.geometry import skew
 from pme_sfm.options import BOOL, FRACTION, Kind, ListOf, Number, merge_options
 
 from pme_sfm.scene import Camera, PoseFrame
@@ -269,10 +270,6 @@ def fit_essential(xa: np.ndarray, xb: np.ndarray, tau: float, essential: bool = 
     return E, (valid * np.clip(1.0 - err2 / tau ** 2, 0.0, None)).sum(-1)
 
 
-def _skew(t: np.ndarray) -> np.ndarray:
-    return np.array([[0, -t[2], t[1]], [t[2], 0, -t[0]], [-t[1], t[0], 0]])
-
-
 def refine_essential_rt(E0: np.ndarray, xa: np.ndarray, xb: np.ndarray, tau: float) -> tuple[np.ndarray, float]:
     """E on the 5-dof manifold (rotation + unit translation) minimising Cauchy-robust Sampson
     distances of xa, xb [M x 2] (scipy least squares), starting from E0. Returns (E, robust cost)."""
@@ -285,7 +282,7 @@ def refine_essential_rt(E0: np.ndarray, xa: np.ndarray, xb: np.ndarray, tau: flo
     hb = np.concatenate([xb[ok], np.ones((ok.sum(), 1))], 1)
     R1, R2, t = cv2.decomposeEssentialMat(E0)
     t = t.ravel()
-    R0 = min((R1, R2), key=lambda R: float(np.sum(_sampson2((_skew(t) @ R)[None], ha[None], hb[None]))))
+    R0 = min((R1, R2), key=lambda R: float(np.sum(_sampson2((skew(t) @ R)[None], ha[None], hb[None]))))
     # t on the sphere: t = cos|v| t0 + sin|v| v/|v| with v in the tangent plane (basis b1, b2)
     b1 = np.cross(t, [1.0, 0, 0] if abs(t[0]) < 0.9 else [0, 1.0, 0])
     b1 /= np.linalg.norm(b1)
@@ -296,7 +293,7 @@ def refine_essential_rt(E0: np.ndarray, xa: np.ndarray, xb: np.ndarray, tau: flo
         v = p[3] * b1 + p[4] * b2
         n = np.linalg.norm(v)
         tt = t if n < 1e-12 else np.cos(n) * t + np.sin(n) * v / n
-        return _skew(tt) @ R
+        return skew(tt) @ R
 
     def residuals(p):
         E = make(p)

@@ -5,8 +5,8 @@ import numpy as np
 import pytest
 from scipy.spatial.transform import Rotation
 
-from pme_sfm.alignment import (Similarity, camera_centers, fit_similarity, fit_similarity_ransac,
-                               line_spread)
+from pme_sfm.alignment import fit_similarity, fit_similarity_ransac, line_spread
+from pme_sfm.geometry import Similarity, camera_centers
 
 
 def _random_similarity(seed: int) -> Similarity:

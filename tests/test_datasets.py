@@ -12,7 +12,7 @@ import pytest
 from conftest import shared_path
 
 from pme_sfm import cli, skeleton
-from pme_sfm.alignment import camera_center
+from pme_sfm.geometry import camera_center
 from pme_sfm.datasets import convert, pizza, pose2sim, project_world, shelf
 from pme_sfm.errors import InputError
 from pme_sfm.scene import Camera, load_scene, read_gt

@@ -7,7 +7,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from pme_sfm.matching.geometric import (GeometricMatching, PairGeometry, default_conf,
+from pme_sfm.matching.geometric import (GeometricMatching, TrackletPairGeometry, default_conf,
                                         epipolar_cost, estimate_pair_geometries, group_frame,
                                         match_by_geometry)
 from pme_sfm.scene import Camera, PoseFrame
@@ -118,7 +118,7 @@ def test_epipolar_cost_small_for_true_pairs_large_for_wrong(scene):
     # the exact geometry, so this checks the cost itself
     R, t = relative_pose(extr, "cam0", "cam1")
     tx = np.array([[0, -t[2], t[1]], [t[2], 0, -t[0]], [-t[1], t[0], 0]])
-    geom = PairGeometry(E=tx @ R, R=R, t=t, num_inliers=0, inlier_ratio=1.0)
+    geom = TrackletPairGeometry(E=tx @ R, R=R, t=t, num_inliers=0, inlier_ratio=1.0)
     same, other = [], []
     for f in range(0, 60, 3):
         cost = epipolar_cost(cameras["cam0"], poses["cam0"][f].keypoints, cameras["cam1"],

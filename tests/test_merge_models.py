@@ -7,7 +7,7 @@ import json
 import numpy as np
 import pytest
 
-from pme_sfm.alignment import Similarity
+from pme_sfm.geometry import Similarity
 from pme_sfm.errors import InputError
 from pme_sfm.scene import Camera
 from pme_sfm.synth.rig import look_at

@@ -4,7 +4,7 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from pme_sfm import skeleton
+from pme_sfm import geometry, skeleton
 from pme_sfm.reconstruction import correspondences, mapping, scale
 from pme_sfm.scene import Camera, PoseFrame, Scene
 
@@ -49,12 +49,12 @@ def test_robust_dlt_drops_an_outlier_view():
     uv = Xc[..., :2] / Xc[..., 2:3]
     uv[:10, 2] += 0.05  # 50 px at f = 1000 in view 2
     valid = np.ones((50, 4), bool)
-    est, used, err = mapping.triangulate_dlt(P, uv, valid, np.full(4, 1000.0), max_error_px=4.0)
+    est, used, err = geometry.triangulate_dlt(P, uv, valid, np.full(4, 1000.0), max_error_px=4.0)
     np.testing.assert_allclose(est, X, atol=1e-6)
     assert not used[:10, 2].any() and used[10:].all()
     # two views only, one corrupt: cannot be told apart, so the point is rejected
     valid2 = np.zeros_like(valid); valid2[:, [1, 2]] = True
-    est2, _, _ = mapping.triangulate_dlt(P, uv, valid2, np.full(4, 1000.0), max_error_px=4.0)
+    est2, _, _ = geometry.triangulate_dlt(P, uv, valid2, np.full(4, 1000.0), max_error_px=4.0)
     assert np.isnan(est2[:10]).all() and np.isfinite(est2[10:]).all()
 
 
@@ -138,12 +138,12 @@ def test_robust_dlt_prefers_the_confident_pair_when_an_outlier_explains_itself()
     uv[0, 1] += [0.03, 0.0]
     valid = np.array([[True, True, True, False, False]])
     scores = np.array([[0.9, 0.3, 0.8, 0.0, 0.0]])
-    est, used, err = mapping.triangulate_dlt(P, uv, valid, np.full(5, 1000.0), max_error_px=4.0,
+    est, used, err = geometry.triangulate_dlt(P, uv, valid, np.full(5, 1000.0), max_error_px=4.0,
                                              weights=scores)
     np.testing.assert_allclose(est, X, atol=1e-9)
     assert used.tolist() == [[True, False, True, False, False]]
     # equal scores: a tie between pairs; still one of the self-consistent pairs, never a blend
-    est_eq, used_eq, _ = mapping.triangulate_dlt(P, uv, valid, np.full(5, 1000.0), max_error_px=4.0)
+    est_eq, used_eq, _ = geometry.triangulate_dlt(P, uv, valid, np.full(5, 1000.0), max_error_px=4.0)
     assert used_eq.sum() == 2 and err[0] < 1e-6
 
 

@@ -59,7 +59,7 @@ def match_consistency(scene, identities: dict, cam_from_world: dict, min_score: 
     A view matched to the wrong person reprojects far off (tens to hundreds of pixels).
     Returns [{frame, id, camera, person, error_px, views}] (error NaN without a shared joint).
     """
-    from pme_sfm.reconstruction.mapping import linear_triangulation
+    from pme_sfm.geometry import linear_triangulation
 
     rows = []
     for f in scene.frames:

@@ -22,7 +22,7 @@ from pathlib import Path
 import numpy as np
 
 from pme_sfm import skeleton
-from pme_sfm.alignment import camera_center
+from pme_sfm.geometry import camera_center
 from pme_sfm.datasets import project_world, write_scene_folder
 from pme_sfm.errors import InputError
 from pme_sfm.options import FRACTION, ListOf, Number, OneOf, TEXT, merge_options

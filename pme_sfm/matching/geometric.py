@@ -32,6 +32,7 @@ import numpy as np
 from scipy.optimize import linear_sum_assignment
 
 from pme_sfm import skeleton
+from pme_sfm.geometry import PairGeometry, find_essential, skew, symmetric_epipolar_px
 from pme_sfm.matching.tracking import Track, track_camera
 from pme_sfm.options import BOOL, COUNT, FRACTION, OBJECT, Number, merge_options
 from pme_sfm.scene import Camera, PoseFrame
@@ -63,21 +64,16 @@ default_conf = {
 
 
 @dataclass
-class PairGeometry:
-    """The relative geometry of one camera pair, from correspondences in normalised coordinates.
+class TrackletPairGeometry(PairGeometry):
+    """A ``geometry.PairGeometry`` (E, R, t: cam_b_from_cam_a, |t| = 1) found by the tracklet-pair RANSAC.
 
-    E: [3 x 3] essential matrix, x_b^T E x_a = 0 (x normalised homogeneous).
-    R, t: cam_b_from_cam_a (x_b = R x_a + t), |t| = 1 (the scale is unknown).
     num_inliers: joint correspondences within the RANSAC threshold of E.
     inlier_ratio: num_inliers / the correspondences E was refined on.
     num_inlier_pairs: tracklet pairs (or labelled person pairs) that agree with E.
     """
 
-    E: np.ndarray
-    R: np.ndarray
-    t: np.ndarray
-    num_inliers: int
-    inlier_ratio: float
+    num_inliers: int = 0
+    inlier_ratio: float = 0.0
     num_inlier_pairs: int = 0
 
 
@@ -86,13 +82,13 @@ class GeometricMatching:
     """What ``match_by_geometry`` returns.
 
     ids: {(camera, frame): [P] person id per pose entry in file order, -1 = unmatched}.
-    geometries: {(cam_a, cam_b): PairGeometry} for the camera pairs with a geometry.
+    geometries: {(cam_a, cam_b): TrackletPairGeometry} for the camera pairs with a geometry.
     tracks: {camera: [Track]} the tracklets used.
     info: diagnostics (counts of groups, people, camera pairs without geometry, ...).
     """
 
     ids: dict[tuple[str, int], np.ndarray]
-    geometries: dict[tuple[str, str], PairGeometry]
+    geometries: dict[tuple[str, str], TrackletPairGeometry]
     tracks: dict[str, list[Track]]
     info: dict = field(default_factory=dict)
 
@@ -162,25 +158,12 @@ def _normalise(camera: Camera, kps: np.ndarray, min_score: float, joints: np.nda
     return xy, seen
 
 
-def _symmetric_epipolar_px(E: np.ndarray, xa: np.ndarray, xb: np.ndarray, fa: float,
-                           fb: float) -> np.ndarray:
-    """Symmetric epipolar distance (px) of normalised correspondences xa, xb [... x 2]."""
-    ha = np.concatenate([xa, np.ones(xa.shape[:-1] + (1,))], -1)
-    hb = np.concatenate([xb, np.ones(xb.shape[:-1] + (1,))], -1)
-    line_b = ha @ E.T   # E x_a: the line in b
-    line_a = hb @ E     # E^T x_b: the line in a
-    num = np.abs((hb * line_b).sum(-1))
-    d_b = num / np.maximum(np.linalg.norm(line_b[..., :2], axis=-1), 1e-12) * fb
-    d_a = num / np.maximum(np.linalg.norm(line_a[..., :2], axis=-1), 1e-12) * fa
-    return (d_a + d_b) / 2
-
-
 def _cost_normalised(xa, sa, xb, sb, E, fa, fb, min_common_joints: int = 1) -> np.ndarray:
     """[Pa x Pb] mean symmetric epipolar distance (px) over shared joints; inf without enough."""
     out = np.full((len(xa), len(xb)), np.inf)
     if not len(xa) or not len(xb):
         return out
-    d = _symmetric_epipolar_px(E, xa[:, None], xb[None], fa, fb)  # [Pa x Pb x J]
+    d = symmetric_epipolar_px(E, xa[:, None], xb[None], fa, fb)  # [Pa x Pb x J]
     both = sa[:, None] & sb[None]
     n = both.sum(-1)
     mean = np.where(both, d, 0.0).sum(-1) / np.maximum(n, 1)
@@ -295,32 +278,14 @@ def _spread(sel: np.ndarray, max_points: int) -> np.ndarray:
     return sel[np.linspace(0, len(sel) - 1, max_points).round().astype(int)]
 
 
-def _find_essential(xa: np.ndarray, xb: np.ndarray, threshold_px: float, focal: float,
-                    max_iters: int = 1000):
-    """E and inlier mask from normalised correspondences; (None, None) when degenerate or too few."""
-    import cv2
-
-    if len(xa) < 8:
-        return None, None
-    E, mask = cv2.findEssentialMat(xa, xb, focal=1.0, pp=(0.0, 0.0), method=cv2.RANSAC,
-                                   prob=0.999, threshold=threshold_px / focal, maxIters=max_iters)
-    if E is None or E.shape[0] < 3:
-        return None, None
-    return E[:3], mask.ravel().astype(bool)
-
-
-def _skew(t: np.ndarray) -> np.ndarray:
-    return np.array([[0, -t[2], t[1]], [t[2], 0, -t[0]], [-t[1], t[0], 0]])
-
-
 def _refine_pose(xa, xb, R, t, fa, fb, scale_px):
     """Robust least squares of the symmetric epipolar distance (px) over R, t (|t| = 1)."""
     from scipy.optimize import least_squares
     from scipy.spatial.transform import Rotation
 
     def residuals(x):
-        E = _skew(x[3:] / np.linalg.norm(x[3:])) @ Rotation.from_rotvec(x[:3]).as_matrix()
-        return _symmetric_epipolar_px(E, xa, xb, fa, fb)
+        E = skew(x[3:] / np.linalg.norm(x[3:])) @ Rotation.from_rotvec(x[:3]).as_matrix()
+        return symmetric_epipolar_px(E, xa, xb, fa, fb)
 
     x0 = np.concatenate([Rotation.from_matrix(R).as_rotvec(), t / np.linalg.norm(t)])
     sol = least_squares(residuals, x0, loss="soft_l1", f_scale=scale_px, max_nfev=100)
@@ -333,7 +298,7 @@ def _refine_pose(xa, xb, R, t, fa, fb, scale_px):
 def _agreement(E, corr: _PairCorrespondences, fa, fb, conf):
     """Per tracklet pair: the fraction of its common frames that agree with E [T];
     per (pair, frame) group: whether it agrees [G]."""
-    d = _symmetric_epipolar_px(E, corr.xa, corr.xb, fa, fb)
+    d = symmetric_epipolar_px(E, corr.xa, corr.xb, fa, fb)
     n_groups = len(corr.group_pair)
     frame_mean = (np.bincount(corr.group, weights=d, minlength=n_groups)
                   / np.maximum(np.bincount(corr.group, minlength=n_groups), 1))
@@ -344,7 +309,7 @@ def _agreement(E, corr: _PairCorrespondences, fa, fb, conf):
 
 
 def _fit_pair(cam_a: Camera, cam_b: Camera, corr: _PairCorrespondences, conf,
-              hypotheses: list[np.ndarray]) -> PairGeometry | None:
+              hypotheses: list[np.ndarray]) -> TrackletPairGeometry | None:
     """RANSAC over hypotheses (each: indices of the correspondences E is fitted on)."""
     import cv2
 
@@ -353,8 +318,8 @@ def _fit_pair(cam_a: Camera, cam_b: Camera, corr: _PairCorrespondences, conf,
     best, best_score = None, -1.0
     for sel in hypotheses:
         sel = _spread(sel, conf["max_fit_points"])
-        E, _ = _find_essential(corr.xa[sel], corr.xb[sel], conf["ransac_threshold_px"], focal,
-                               conf["ransac_iterations"])
+        E, _ = find_essential(corr.xa[sel], corr.xb[sel], conf["ransac_threshold_px"] / focal, 0.999,
+                              conf["ransac_iterations"], min_points=8)
         if E is None:
             continue
         agree = _agreement(E, corr, fa, fb, conf)[0] >= conf["agree_min_fraction"]
@@ -373,14 +338,15 @@ def _fit_pair(cam_a: Camera, cam_b: Camera, corr: _PairCorrespondences, conf,
         # refit on the agreeing frames of the agreeing pairs only
         sel_new = np.flatnonzero(agree[corr.group_pair[corr.group]] & good[corr.group])
         fit = _spread(sel_new, 5 * conf["max_fit_points"])
-        E_new, _ = _find_essential(corr.xa[fit], corr.xb[fit], conf["ransac_threshold_px"], focal)
+        E_new, _ = find_essential(corr.xa[fit], corr.xb[fit], conf["ransac_threshold_px"] / focal, 0.999,
+                                  min_points=8)
         if E_new is None:
             break
         E, sel = E_new, sel_new
     agree = _agreement(E, corr, fa, fb, conf)[0] >= conf["agree_min_fraction"]
     if sel is None or agree.sum() < conf["min_agreeing_pairs"]:
         return None
-    d = _symmetric_epipolar_px(E, corr.xa[sel], corr.xb[sel], fa, fb)
+    d = symmetric_epipolar_px(E, corr.xa[sel], corr.xb[sel], fa, fb)
     inl = sel[d < conf["ransac_threshold_px"]]
     if len(inl) < 8:
         return None
@@ -389,18 +355,18 @@ def _fit_pair(cam_a: Camera, cam_b: Camera, corr: _PairCorrespondences, conf,
     # RANSAC's E comes from a minimal sample: refine it on all agreeing correspondences
     fit = _spread(sel, 5 * conf["max_fit_points"])
     R, t = _refine_pose(corr.xa[fit], corr.xb[fit], R, t.ravel(), fa, fb, conf["ransac_threshold_px"])
-    E = _skew(t) @ R
-    d = _symmetric_epipolar_px(E, corr.xa[sel], corr.xb[sel], fa, fb)
+    E = skew(t) @ R
+    d = symmetric_epipolar_px(E, corr.xa[sel], corr.xb[sel], fa, fb)
     inl = sel[d < conf["ransac_threshold_px"]]
     agree = _agreement(E, corr, fa, fb, conf)[0] >= conf["agree_min_fraction"]
-    return PairGeometry(E=E, R=R, t=t, num_inliers=len(inl),
+    return TrackletPairGeometry(E=E, R=R, t=t, num_inliers=len(inl),
                         inlier_ratio=len(inl) / len(sel), num_inlier_pairs=int(agree.sum()))
 
 
 def estimate_pair_geometries(cameras: dict[str, Camera], poses: dict[str, dict[int, PoseFrame]],
                              tracks: dict[str, list[Track]] | None = None, config: dict | None = None,
                              labels: dict[tuple[str, int], np.ndarray] | None = None,
-                             ) -> dict[tuple[str, str], PairGeometry]:
+                             ) -> dict[tuple[str, str], TrackletPairGeometry]:
     """One essential matrix per camera pair (cam_a < cam_b in ``cameras`` order).
 
     poses: {camera: {frame: PoseFrame}}. tracks: {camera: [Track]} (long tracklets; made with

@@ -21,47 +21,11 @@ from pathlib import Path
 import numpy as np
 
 from pme_sfm.errors import InputError
+from pme_sfm.geometry import PairGeometry, estimate_essential, sampson_error_px
 from pme_sfm.reconstruction.correspondences import Observations
 from pme_sfm.scene import Camera, Scene, find_media, opencv_to_colmap_px
 
 logger = logging.getLogger(__name__)
-
-
-@dataclass
-class PairGeometry:
-    """A calibrated two-view geometry estimated from joint matches (cam_b_from_cam_a)."""
-
-    E: np.ndarray            # [3 x 3] essential matrix, x_b^T E x_a = 0 on normalised coordinates
-    R: np.ndarray            # [3 x 3]
-    t: np.ndarray            # [3], unit length
-    inliers: np.ndarray      # [M] bool over the pair's matches
-
-
-def estimate_pair_geometry(cam_a: Camera, cam_b: Camera, xy_a: np.ndarray, xy_b: np.ndarray,
-                           max_error_px: float, confidence: float = 0.9999,
-                           seed: int = 0) -> PairGeometry | None:
-    """Essential matrix by RANSAC on undistorted normalised points (OpenCV, 4x faster than pycolmap's).
-
-    xy_a, xy_b: [M x 2] matched OpenCV pixels. The pixel threshold is turned into a normalised one
-    with the mean focal length of both cameras. Returns None when RANSAC finds no model.
-    """
-    import cv2
-
-    if len(xy_a) < 5:
-        return None
-    na, nb = cam_a.undistort_to_normalized(xy_a), cam_b.undistort_to_normalized(xy_b)
-    focal = np.mean([cam_a.K[0, 0], cam_a.K[1, 1], cam_b.K[0, 0], cam_b.K[1, 1]])
-    cv2.setRNGSeed(int(seed))  # RANSAC sampling is the only randomness
-    E, mask = cv2.findEssentialMat(na, nb, np.eye(3), method=cv2.RANSAC, prob=confidence,
-                                   threshold=max_error_px / focal, maxIters=10000)
-    if E is None or mask is None:
-        return None
-    E = E[:3]  # several solutions may be stacked; the first is the RANSAC winner
-    inl = mask.ravel().astype(bool)
-    _, R, t, pose_mask = cv2.recoverPose(E, na, nb, np.eye(3), mask=mask.copy())
-    # recoverPose drops points behind either camera: keep only those as inliers
-    inl &= pose_mask.ravel() > 0
-    return PairGeometry(E=E, R=R, t=t.ravel() / max(np.linalg.norm(t), 1e-12), inliers=inl)
 
 
 @dataclass
@@ -107,18 +71,6 @@ def scene_feature_rows(scene: Scene, mode, options: dict | None = None) -> Scene
     return SceneRows(features=features, matches=matches, images=images)
 
 
-def sampson_error_px(geo: PairGeometry, cam_a: Camera, cam_b: Camera, xy_a: np.ndarray,
-                     xy_b: np.ndarray) -> np.ndarray:
-    """Sampson distance [M] of matched OpenCV pixels to ``geo.E``, in pixels (mean focal length)."""
-    na = np.c_[cam_a.undistort_to_normalized(xy_a), np.ones(len(xy_a))]
-    nb = np.c_[cam_b.undistort_to_normalized(xy_b), np.ones(len(xy_b))]
-    Ea, Etb = na @ geo.E.T, nb @ geo.E
-    num = np.einsum("ij,ij->i", nb, Ea) ** 2
-    den = Ea[:, 0] ** 2 + Ea[:, 1] ** 2 + Etb[:, 0] ** 2 + Etb[:, 1] ** 2
-    focal = np.mean([cam_a.K[0, 0], cam_a.K[1, 1], cam_b.K[0, 0], cam_b.K[1, 1]])
-    return np.sqrt(num / np.maximum(den, 1e-300)) * focal
-
-
 def combined_geometries(cameras: dict[str, Camera], obs: Observations,
                         joint_matches: dict[tuple[str, str], np.ndarray], rows: SceneRows,
                         joint_max_error_px: float, sift_max_error_px: float, min_num_inliers: int,
@@ -153,7 +105,7 @@ def combined_geometries(cameras: dict[str, Camera], obs: Observations,
         m = np.vstack([ms, mj]).astype(np.uint32)
         all_matches[(a, b)] = m
         xa, xb = xy(a)[m[:, 0]], xy(b)[m[:, 1]]
-        geo = estimate_pair_geometry(cameras[a], cameras[b], xa, xb, joint_max_error_px, confidence, seed)
+        geo = estimate_essential(cameras[a], cameras[b], xa, xb, joint_max_error_px, confidence, seed)
         if geo is None:
             continue
         is_sift = np.arange(len(m)) < len(ms)

@@ -11,6 +11,7 @@ from pathlib import Path
 import numpy as np
 
 from pme_sfm.atomic import write_colmap_model
+from pme_sfm.geometry import triangulate_dlt
 from pme_sfm.metrics import rotation_error_deg
 from pme_sfm.reconstruction.correspondences import Observations, pack_keys
 from pme_sfm.scene import Camera, opencv_to_colmap_px
@@ -200,89 +201,6 @@ def clean_model(rec, image_keys: dict[int, np.ndarray], max_reproj_error_px: flo
 
 
 # ----------------------------------------------------------------------------- triangulation
-
-def linear_triangulation(P: np.ndarray, uv: np.ndarray, w: np.ndarray) -> np.ndarray:
-    """Linear triangulation of N points: P [C x 3 x 4], uv [N x C x 2], w [N x C] row weights (0 = unused)."""
-    rows_u = (uv[..., 0:1] * P[None, :, 2] - P[None, :, 0]) * w[..., None]
-    rows_v = (uv[..., 1:2] * P[None, :, 2] - P[None, :, 1]) * w[..., None]
-    _, _, vt = np.linalg.svd(np.concatenate([rows_u, rows_v], axis=1))
-    Xh = vt[:, -1]
-    with np.errstate(divide="ignore", invalid="ignore"):
-        return Xh[:, :3] / Xh[:, 3:4]
-
-
-def _reprojection_px(P: np.ndarray, X: np.ndarray, uv: np.ndarray, focal_px: np.ndarray) -> np.ndarray:
-    """[N x C] reprojection errors in pixels; points behind a camera (or not finite) get 1e9."""
-    Xc = np.einsum("cij,nj->nci", P[:, :, :3], X) + P[None, :, :, 3]
-    with np.errstate(divide="ignore", invalid="ignore"):
-        e = np.linalg.norm(Xc[..., :2] / Xc[..., 2:3] - uv, axis=-1) * focal_px[None]
-    return np.where((Xc[..., 2] > 0) & np.isfinite(e), e, 1e9)
-
-
-def triangulate_dlt(cam_from_world: np.ndarray, uv: np.ndarray, valid: np.ndarray, focal_px: np.ndarray,
-                    max_error_px: float, min_angle_deg: float = 1.0, weights: np.ndarray | None = None,
-                    num_refinements: int = 3):
-    """Robust multi-view triangulation of many points at once (exhaustive two-view RANSAC + DLT).
-
-    cam_from_world: [C x 3 x 4]; uv: [N x C x 2] normalised image coordinates; valid: [N x C] bool;
-    focal_px: [C] to express errors in pixels; weights: [N x C] confidence of each observation
-    (detector scores; None = all 1). Every pair of views proposes a point; its support is the summed
-    weight of the views that reproject within ``max_error_px`` (the pair itself must). The best
-    supported hypothesis is refined by DLT on its inliers (re-selecting them ``num_refinements``
-    times). Why not "drop the worst view": one gross outlier among three views drags the first DLT
-    so far that the worst-looking view is often a good one; with the score as support, a confident
-    pair beats a pair that includes a low-score outlier when both explain only themselves.
-    Returns (points [N x 3] with NaN where rejected, views used [N x C] bool, errors [N] mean px).
-    """
-    P = np.asarray(cam_from_world, float)
-    valid = np.asarray(valid, bool)
-    n, c = valid.shape
-    focal_px = np.asarray(focal_px, float)
-    w = np.ones((n, c)) if weights is None else np.nan_to_num(np.asarray(weights, float))
-    w = np.where(valid, np.maximum(w, 1e-3), 0.0)
-    best = np.full(n, -np.inf)
-    inl = np.zeros((n, c), bool)
-    for a in range(c):
-        for b in range(a + 1, c):
-            idx = np.flatnonzero(valid[:, a] & valid[:, b])
-            if len(idx) == 0:
-                continue
-            Xp = linear_triangulation(P[[a, b]], uv[idx][:, [a, b]], np.ones((len(idx), 2)))
-            ok = valid[idx] & (_reprojection_px(P, Xp, uv[idx], focal_px) <= max_error_px)
-            ok &= ok[:, [a]] & ok[:, [b]]  # the pair must explain itself
-            # tiny tie-break towards more views, then towards the lower pair index (deterministic)
-            support = np.where(ok.any(1), (w[idx] * ok).sum(1) + 1e-6 * ok.sum(1), -np.inf)
-            better = support > best[idx]
-            best[idx[better]] = support[better]
-            inl[idx[better]] = ok[better]
-    X = np.full((n, 3), np.nan)
-    err = np.full((n, c), 1e9)
-    active = np.flatnonzero(inl.sum(1) >= 2)
-    for _ in range(max(1, int(num_refinements))):
-        if len(active) == 0:
-            break
-        X[active] = linear_triangulation(P, uv[active], inl[active].astype(float))
-        err[active] = _reprojection_px(P, X[active], uv[active], focal_px)
-        new = valid[active] & (err[active] <= max_error_px)
-        keep = new.sum(1) >= 2  # a refinement that loses its support keeps the previous inliers
-        changed = keep & (new != inl[active]).any(1)
-        inl[active[keep]] = new[keep]
-        active = active[changed]
-    used = inl & (err <= max_error_px)
-    nv = used.sum(1)
-    ok = (nv >= 2) & np.isfinite(X).all(1)
-    # triangulation angle: the widest pair of rays must open by min_angle_deg
-    centres = np.stack([-Pc[:, :3].T @ Pc[:, 3] for Pc in P])
-    rays = np.nan_to_num(X)[:, None, :] - centres[None]
-    rays /= np.linalg.norm(rays, axis=-1, keepdims=True) + 1e-12
-    cos = np.einsum("nad,nbd->nab", rays, rays)
-    pair = used[:, :, None] & used[:, None, :]
-    ok &= np.where(pair, cos, 1.0).min(axis=(1, 2)) <= np.cos(np.radians(min_angle_deg))
-    X[~ok] = np.nan
-    used[~ok] = False
-    mean_err = np.where(ok, np.where(used, err, 0).sum(1) / np.maximum(nv, 1), np.nan)
-    return X, used, mean_err
-
 
 def registered_poses(rec, image_ids: dict[str, int]) -> dict[str, tuple[np.ndarray, np.ndarray]]:
     """{camera: (R, t)} cam_from_world of the registered images."""

@@ -32,7 +32,7 @@ from pathlib import Path
 import numpy as np
 
 from pme_sfm import skeleton
-from pme_sfm.alignment import camera_center
+from pme_sfm.geometry import Similarity, camera_center, estimate_essential
 from pme_sfm.atomic import disk_full_hint, staged_outputs, write_colmap_model, write_json
 from pme_sfm.errors import InputError, StageError
 from pme_sfm.options import (BOOL, FRACTION, OBJECT, POSITIVE, TEXT, Items, ListOf, Number, OneOf,
@@ -40,7 +40,7 @@ from pme_sfm.options import (BOOL, FRACTION, OBJECT, POSITIVE, TEXT, Items, List
 from pme_sfm.reconstruction import database, export, mapping, scale, smoothing
 from pme_sfm.reconstruction.correspondences import (Observations, all_matches, build_observations, mapping_frames,
                                                     min_score_per_joint, thinnest_spread_px)
-from pme_sfm.reconstruction.database import estimate_pair_geometry, write_database
+from pme_sfm.reconstruction.database import write_database
 from pme_sfm.scene import Scene, check_identities, load_scene, read_identities, write_skeletons
 
 logger = logging.getLogger(__name__)
@@ -401,7 +401,7 @@ def run_reconstruction(scene: Scene, identities: dict[tuple[str, int], np.ndarra
         if spread < noise:
             degenerate[f"{a}-{b}"] = round(spread, 3)
             continue
-        geo = estimate_pair_geometry(scene.cameras[a], scene.cameras[b], obs.xy[a][m[:, 0]], obs.xy[b][m[:, 1]],
+        geo = estimate_essential(scene.cameras[a], scene.cameras[b], obs.xy[a][m[:, 0]], obs.xy[b][m[:, 1]],
                                      max_error_px=conf["two_view_max_error"] * noise,
                                      confidence=conf["two_view_confidence"], seed=conf["seed"])
         n_in = 0 if geo is None else int(geo.inliers.sum())
@@ -501,7 +501,7 @@ def run_reconstruction(scene: Scene, identities: dict[tuple[str, int], np.ndarra
         raise ReconstructionError(f"origin camera {origin} did not register (registered: {sorted(poses)})")
     if fixed:
         factor, scale_info = 1.0, {"method": "fixed_cam_from_world"}
-        sim = scale.Similarity3()
+        sim = Similarity()
         frame_info = {"world_frame": "fixed_cam_from_world"}
     else:
         try:

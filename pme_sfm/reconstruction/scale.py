@@ -1,45 +1,17 @@
 """Metric scale and the world frame of a reconstruction (no I/O).
 
-A transform here is a similarity ``X_new = scale * R @ X + t`` (new_from_old), the convention of
-``pycolmap.Sim3d`` and ``Reconstruction.transform``.
+A transform here is a ``geometry.Similarity`` ``X_new = scale * R @ X + t`` (new_from_old), the
+convention of ``pycolmap.Sim3d`` and ``Reconstruction.transform``.
 """
 from __future__ import annotations
 
 import logging
-from dataclasses import dataclass
-
 import numpy as np
 
 from pme_sfm import skeleton
-from pme_sfm.alignment import camera_center
+from pme_sfm.geometry import Similarity, camera_center
 
 logger = logging.getLogger(__name__)
-
-
-@dataclass
-class Similarity3:
-    """new_from_old: X_new = scale * R @ X_old + t."""
-
-    scale: float = 1.0
-    R: np.ndarray = None
-    t: np.ndarray = None
-
-    def __post_init__(self):
-        self.R = np.eye(3) if self.R is None else np.asarray(self.R, float)
-        self.t = np.zeros(3) if self.t is None else np.asarray(self.t, float).reshape(3)
-
-    def apply(self, points: np.ndarray) -> np.ndarray:
-        return self.scale * np.asarray(points, float) @ self.R.T + self.t
-
-    def compose(self, first: "Similarity3") -> "Similarity3":
-        """self after first."""
-        return Similarity3(self.scale * first.scale, self.R @ first.R,
-                           self.scale * self.R @ first.t + self.t)
-
-    def to_pycolmap(self):
-        import pycolmap
-
-        return pycolmap.Sim3d(float(self.scale), pycolmap.Rotation3d(self.R), self.t)
 
 
 def stack_people(skeletons: dict[int, dict[int, np.ndarray]]) -> np.ndarray:
@@ -130,12 +102,12 @@ def scale_from_camera_distance(poses, cam_a: str, cam_b: str, metres: float) -> 
                         "distance_model_units": d}
 
 
-def camera_origin_frame(R: np.ndarray, t: np.ndarray, scale: float) -> Similarity3:
+def camera_origin_frame(R: np.ndarray, t: np.ndarray, scale: float) -> Similarity:
     """World = the camera's frame (x right, y down, z forward), in metres."""
-    return Similarity3(scale, R, scale * np.asarray(t).reshape(3))
+    return Similarity(scale, R, scale * np.asarray(t).reshape(3))
 
 
-def floor_frame(skeletons, origin_pose, scale: float, ankle_height_m: float = 0.08) -> tuple[Similarity3, dict]:
+def floor_frame(skeletons, origin_pose, scale: float, ankle_height_m: float = 0.08) -> tuple[Similarity, dict]:
     """Gravity-aligned world: z up, floor at z = 0, x along the origin camera's x on the floor.
 
     Up is opposite of the mean hips-to-ankles direction; when the ankles span a plane (people walk
@@ -179,4 +151,4 @@ def floor_frame(skeletons, origin_pose, scale: float, ankle_height_m: float = 0.
     c = camera_center(R_o, t_o)
     origin = c - (c @ up - floor_h) * up  # the origin camera's foot point on the floor
     t = -scale * R @ origin
-    return Similarity3(scale, R, t), info
+    return Similarity(scale, R, t), info

@@ -3,7 +3,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from pme_sfm.alignment import camera_center
+from pme_sfm.geometry import camera_center
 from pme_sfm.scene import Camera
 
 

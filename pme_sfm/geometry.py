@@ -1,0 +1,271 @@
+"""Geometry of cameras and points (no I/O): similarities, two-view geometry, triangulation.
+
+Conventions (as COLMAP): camera poses are ``cam_from_world`` ``(R, t)`` with ``x_cam = R @ X + t``;
+a two-view geometry is ``cam_b_from_cam_a`` with ``x_b^T E x_a = 0`` on normalised coordinates;
+a ``Similarity`` maps a *source* frame into a *destination* frame, ``dst = scale * R @ src + t``
+(new_from_old, the convention of ``pycolmap.Sim3d`` and ``Reconstruction.transform``).
+Used by matching, reconstruction, merging and the tools; the fits of a similarity to point
+pairs (Umeyama, RANSAC) are in ``pme_sfm.alignment``.
+"""
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+from typing import TYPE_CHECKING
+
+import numpy as np
+
+if TYPE_CHECKING:
+    from pme_sfm.scene import Camera
+
+
+# ----------------------------------------------------------------------------- similarity and cameras
+
+@dataclass
+class Similarity:
+    """``dst = scale * R @ src + t``: scale (float, > 0), R [3 x 3] rotation, t [3] (dst units)."""
+
+    scale: float = 1.0
+    R: np.ndarray = field(default_factory=lambda: np.eye(3))
+    t: np.ndarray = field(default_factory=lambda: np.zeros(3))
+
+    def __post_init__(self) -> None:
+        self.scale = float(self.scale)
+        self.R = np.asarray(self.R, dtype=float).reshape(3, 3)
+        self.t = np.asarray(self.t, dtype=float).reshape(3)
+
+    @classmethod
+    def identity(cls) -> "Similarity":
+        return cls()
+
+    @property
+    def matrix(self) -> np.ndarray:
+        """The transform as a [3 x 4] matrix ``[scale * R | t]``."""
+        return np.hstack([self.scale * self.R, self.t[:, None]])
+
+    def apply(self, points: np.ndarray) -> np.ndarray:
+        """Map points [... x 3] from the source into the destination frame; NaN stays NaN."""
+        points = np.asarray(points, dtype=float)
+        if points.shape[-1:] != (3,):
+            raise ValueError(f"{points.shape=} but expected (..., 3).")
+        return self.scale * points @ self.R.T + self.t
+
+    def inverse(self) -> "Similarity":
+        """The transform from the destination back into the source frame."""
+        R_inv = self.R.T
+        return Similarity(1.0 / self.scale, R_inv, -(R_inv @ self.t) / self.scale)
+
+    def compose(self, other: "Similarity") -> "Similarity":
+        """``self ∘ other``: first ``other``, then ``self``."""
+        return Similarity(self.scale * other.scale, self.R @ other.R,
+                          self.scale * self.R @ other.t + self.t)
+
+    def apply_to_camera(self, R_cw: np.ndarray, t_cw: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """Map a world->camera pose (R_cw [3 x 3], t_cw [3]) of the source world into the destination world.
+
+        The camera frame is rescaled with the world so the result is again a rigid world->camera
+        pose in destination units: the centre moves to ``apply(centre)``, the viewing directions
+        rotate by ``R``. Returns (R' [3 x 3], t' [3]).
+        """
+        R_cw = np.asarray(R_cw, dtype=float).reshape(3, 3)
+        t_cw = np.asarray(t_cw, dtype=float).reshape(3)
+        R_new = R_cw @ self.R.T
+        t_new = self.scale * t_cw - R_new @ self.t
+        return R_new, t_new
+
+    def to_pycolmap(self):
+        """This transform as a ``pycolmap.Sim3d`` (e.g. for ``Reconstruction.transform``)."""
+        import pycolmap
+
+        return pycolmap.Sim3d(self.scale, pycolmap.Rotation3d(self.R), self.t)
+
+
+def camera_center(R: np.ndarray, t: np.ndarray) -> np.ndarray:
+    """Camera centre in world coordinates [3] of the world->camera pose (R [3 x 3], t [3]): -R^T t."""
+    return -np.asarray(R, dtype=float).reshape(3, 3).T @ np.asarray(t, dtype=float).reshape(3)
+
+
+def camera_centers(cam_from_world: dict) -> dict:
+    """Camera centres in world coordinates, ``-R^T t``: {name: (R [3 x 3], t [3])} -> {name: [3]}."""
+    return {name: camera_center(R, t) for name, (R, t) in cam_from_world.items()}
+
+
+# ----------------------------------------------------------------------------- two-view geometry
+
+@dataclass
+class PairGeometry:
+    """A calibrated two-view geometry, cam_b_from_cam_a (the one class for it in the package).
+
+    E: [3 x 3] essential matrix, x_b^T E x_a = 0 on normalised coordinates; R [3 x 3], t [3]
+    (|t| = 1, the scale is unknown): x_b = R x_a + t; inliers: [M] bool over the matches it was
+    estimated from (None when not kept). ``matching.geometric.TrackletPairGeometry`` adds the
+    counts of the tracklet-pair RANSAC.
+    """
+
+    E: np.ndarray
+    R: np.ndarray
+    t: np.ndarray
+    inliers: np.ndarray | None = None
+
+
+def skew(t: np.ndarray) -> np.ndarray:
+    """[3 x 3] cross-product matrix of t [3]: skew(t) @ x = t x x."""
+    return np.array([[0, -t[2], t[1]], [t[2], 0, -t[0]], [-t[1], t[0], 0]])
+
+
+def find_essential(xa: np.ndarray, xb: np.ndarray, max_error: float, confidence: float = 0.999,
+                   max_iters: int = 1000, min_points: int = 5):
+    """Essential matrix by RANSAC (OpenCV) on normalised correspondences xa, xb [M x 2].
+
+    max_error: inlier threshold in normalised units (pixels / focal). Returns (E [3 x 3], inliers
+    [M] bool), or (None, None) with fewer than ``min_points`` points or no model. Several solutions
+    may be stacked by OpenCV; the first is the RANSAC winner.
+    """
+    import cv2
+
+    if len(xa) < min_points:
+        return None, None
+    E, mask = cv2.findEssentialMat(xa, xb, np.eye(3), method=cv2.RANSAC, prob=confidence,
+                                   threshold=max_error, maxIters=max_iters)
+    if E is None or mask is None or E.shape[0] < 3:
+        return None, None
+    return E[:3], mask.ravel().astype(bool)
+
+
+def mean_focal_px(*cameras) -> float:
+    """Mean of fx and fy over the cameras (turns normalised errors into pixels)."""
+    return np.mean([f for cam in cameras for f in (cam.K[0, 0], cam.K[1, 1])])
+
+
+def estimate_essential(cam_a: Camera, cam_b: Camera, xy_a: np.ndarray, xy_b: np.ndarray, max_error_px: float,
+                       confidence: float = 0.9999, seed: int = 0) -> PairGeometry | None:
+    """Two-view geometry by RANSAC on undistorted normalised points (OpenCV, 4x faster than pycolmap's).
+
+    cam_a, cam_b: ``scene.Camera``; xy_a, xy_b: [M x 2] matched OpenCV pixels. The pixel threshold
+    is turned into a normalised one with the mean focal length of both cameras. The inliers are
+    those of RANSAC in front of both cameras. Returns None when RANSAC finds no model.
+    """
+    import cv2
+
+    if len(xy_a) < 5:
+        return None
+    na, nb = cam_a.undistort_to_normalized(xy_a), cam_b.undistort_to_normalized(xy_b)
+    focal = mean_focal_px(cam_a, cam_b)
+    cv2.setRNGSeed(int(seed))  # RANSAC sampling is the only randomness
+    E, inl = find_essential(na, nb, max_error_px / focal, confidence, max_iters=10000)
+    if E is None:
+        return None
+    mask = inl.astype(np.uint8)[:, None]
+    _, R, t, pose_mask = cv2.recoverPose(E, na, nb, np.eye(3), mask=mask)
+    # recoverPose drops points behind either camera: keep only those as inliers
+    inl &= pose_mask.ravel() > 0
+    return PairGeometry(E=E, R=R, t=t.ravel() / max(np.linalg.norm(t), 1e-12), inliers=inl)
+
+
+def symmetric_epipolar_px(E: np.ndarray, xa: np.ndarray, xb: np.ndarray, fa: float,
+                           fb: float) -> np.ndarray:
+    """Symmetric epipolar distance (px) of normalised correspondences xa, xb [... x 2]."""
+    ha = np.concatenate([xa, np.ones(xa.shape[:-1] + (1,))], -1)
+    hb = np.concatenate([xb, np.ones(xb.shape[:-1] + (1,))], -1)
+    line_b = ha @ E.T   # E x_a: the line in b
+    line_a = hb @ E     # E^T x_b: the line in a
+    num = np.abs((hb * line_b).sum(-1))
+    d_b = num / np.maximum(np.linalg.norm(line_b[..., :2], axis=-1), 1e-12) * fb
+    d_a = num / np.maximum(np.linalg.norm(line_a[..., :2], axis=-1), 1e-12) * fa
+    return (d_a + d_b) / 2
+
+
+def sampson_error_px(geo: PairGeometry, cam_a: Camera, cam_b: Camera, xy_a: np.ndarray,
+                     xy_b: np.ndarray) -> np.ndarray:
+    """Sampson distance [M] of matched OpenCV pixels to ``geo.E``, in pixels (mean focal length)."""
+    na = np.c_[cam_a.undistort_to_normalized(xy_a), np.ones(len(xy_a))]
+    nb = np.c_[cam_b.undistort_to_normalized(xy_b), np.ones(len(xy_b))]
+    Ea, Etb = na @ geo.E.T, nb @ geo.E
+    num = np.einsum("ij,ij->i", nb, Ea) ** 2
+    den = Ea[:, 0] ** 2 + Ea[:, 1] ** 2 + Etb[:, 0] ** 2 + Etb[:, 1] ** 2
+    focal = mean_focal_px(cam_a, cam_b)
+    return np.sqrt(num / np.maximum(den, 1e-300)) * focal
+
+
+# ----------------------------------------------------------------------------- triangulation
+
+def linear_triangulation(P: np.ndarray, uv: np.ndarray, w: np.ndarray) -> np.ndarray:
+    """Linear triangulation of N points: P [C x 3 x 4], uv [N x C x 2], w [N x C] row weights (0 = unused)."""
+    rows_u = (uv[..., 0:1] * P[None, :, 2] - P[None, :, 0]) * w[..., None]
+    rows_v = (uv[..., 1:2] * P[None, :, 2] - P[None, :, 1]) * w[..., None]
+    _, _, vt = np.linalg.svd(np.concatenate([rows_u, rows_v], axis=1))
+    Xh = vt[:, -1]
+    with np.errstate(divide="ignore", invalid="ignore"):
+        return Xh[:, :3] / Xh[:, 3:4]
+
+
+def reprojection_px(P: np.ndarray, X: np.ndarray, uv: np.ndarray, focal_px: np.ndarray) -> np.ndarray:
+    """[N x C] reprojection errors in pixels; points behind a camera (or not finite) get 1e9."""
+    Xc = np.einsum("cij,nj->nci", P[:, :, :3], X) + P[None, :, :, 3]
+    with np.errstate(divide="ignore", invalid="ignore"):
+        e = np.linalg.norm(Xc[..., :2] / Xc[..., 2:3] - uv, axis=-1) * focal_px[None]
+    return np.where((Xc[..., 2] > 0) & np.isfinite(e), e, 1e9)
+
+
+def triangulate_dlt(cam_from_world: np.ndarray, uv: np.ndarray, valid: np.ndarray, focal_px: np.ndarray,
+                    max_error_px: float, min_angle_deg: float = 1.0, weights: np.ndarray | None = None,
+                    num_refinements: int = 3):
+    """Robust multi-view triangulation of many points at once (exhaustive two-view RANSAC + DLT).
+
+    cam_from_world: [C x 3 x 4]; uv: [N x C x 2] normalised image coordinates; valid: [N x C] bool;
+    focal_px: [C] to express errors in pixels; weights: [N x C] confidence of each observation
+    (detector scores; None = all 1). Every pair of views proposes a point; its support is the summed
+    weight of the views that reproject within ``max_error_px`` (the pair itself must). The best
+    supported hypothesis is refined by DLT on its inliers (re-selecting them ``num_refinements``
+    times). Why not "drop the worst view": one gross outlier among three views drags the first DLT
+    so far that the worst-looking view is often a good one; with the score as support, a confident
+    pair beats a pair that includes a low-score outlier when both explain only themselves.
+    Returns (points [N x 3] with NaN where rejected, views used [N x C] bool, errors [N] mean px).
+    """
+    P = np.asarray(cam_from_world, float)
+    valid = np.asarray(valid, bool)
+    n, c = valid.shape
+    focal_px = np.asarray(focal_px, float)
+    w = np.ones((n, c)) if weights is None else np.nan_to_num(np.asarray(weights, float))
+    w = np.where(valid, np.maximum(w, 1e-3), 0.0)
+    best = np.full(n, -np.inf)
+    inl = np.zeros((n, c), bool)
+    for a in range(c):
+        for b in range(a + 1, c):
+            idx = np.flatnonzero(valid[:, a] & valid[:, b])
+            if len(idx) == 0:
+                continue
+            Xp = linear_triangulation(P[[a, b]], uv[idx][:, [a, b]], np.ones((len(idx), 2)))
+            ok = valid[idx] & (reprojection_px(P, Xp, uv[idx], focal_px) <= max_error_px)
+            ok &= ok[:, [a]] & ok[:, [b]]  # the pair must explain itself
+            # tiny tie-break towards more views, then towards the lower pair index (deterministic)
+            support = np.where(ok.any(1), (w[idx] * ok).sum(1) + 1e-6 * ok.sum(1), -np.inf)
+            better = support > best[idx]
+            best[idx[better]] = support[better]
+            inl[idx[better]] = ok[better]
+    X = np.full((n, 3), np.nan)
+    err = np.full((n, c), 1e9)
+    active = np.flatnonzero(inl.sum(1) >= 2)
+    for _ in range(max(1, int(num_refinements))):
+        if len(active) == 0:
+            break
+        X[active] = linear_triangulation(P, uv[active], inl[active].astype(float))
+        err[active] = reprojection_px(P, X[active], uv[active], focal_px)
+        new = valid[active] & (err[active] <= max_error_px)
+        keep = new.sum(1) >= 2  # a refinement that loses its support keeps the previous inliers
+        changed = keep & (new != inl[active]).any(1)
+        inl[active[keep]] = new[keep]
+        active = active[changed]
+    used = inl & (err <= max_error_px)
+    nv = used.sum(1)
+    ok = (nv >= 2) & np.isfinite(X).all(1)
+    # triangulation angle: the widest pair of rays must open by min_angle_deg
+    centres = np.stack([-Pc[:, :3].T @ Pc[:, 3] for Pc in P])
+    rays = np.nan_to_num(X)[:, None, :] - centres[None]
+    rays /= np.linalg.norm(rays, axis=-1, keepdims=True) + 1e-12
+    cos = np.einsum("nad,nbd->nab", rays, rays)
+    pair = used[:, :, None] & used[:, None, :]
+    ok &= np.where(pair, cos, 1.0).min(axis=(1, 2)) <= np.cos(np.radians(min_angle_deg))
+    X[~ok] = np.nan
+    used[~ok] = False
+    mean_err = np.where(ok, np.where(used, err, 0).sum(1) / np.maximum(nv, 1), np.nan)
+    return X, used, mean_err
