@@ -8,3 +8,7 @@ class InputError(ValueError):
 class StageError(RuntimeError):
     """A stage could not produce its output from valid input (e.g. no camera registered).
     The message says what failed and why; the CLI exits with 1 and no traceback."""
+
+
+class ReconstructionError(StageError):
+    """No camera pair could be reconstructed; the message says which cameras failed and why."""

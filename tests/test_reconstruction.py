@@ -215,8 +215,8 @@ def test_trc_frame_rate_comes_from_the_videos(scene, tmp_path):
         writer.write(np.zeros((32, 32, 3), np.uint8))
         writer.release()
     with_videos = Scene(root=tmp_path, cameras=cameras)
-    assert reconstruct.trc_settings(with_videos, None, "camera")["fps"] == 12.0
-    assert reconstruct.trc_settings(with_videos, 50.0, "camera") == {
+    assert export.trc_settings(with_videos, None, "camera")["fps"] == 12.0
+    assert export.trc_settings(with_videos, 50.0, "camera") == {
         "fps": 50.0, "fps_source": "option", "axes": "as the world frame (camera)"}
 
 

@@ -5,7 +5,7 @@ import numpy as np
 import pytest
 
 from pme_sfm import geometry, skeleton
-from pme_sfm.reconstruction import correspondences, mapping, scale
+from pme_sfm.reconstruction import correspondences, mapping, scale, skeletons
 from pme_sfm.scene import Camera, PoseFrame, Scene
 
 
@@ -172,19 +172,19 @@ def _person_scene(names, cams, poses, swap_view: str | None, swap_pair=("l_wrist
 def test_left_right_swap_in_one_view_is_relabelled():
     names, cams, poses = _ring_cameras(4)
     J, obs = _person_scene(names, cams, poses, swap_view="c2")
-    allk, X, used, _ = mapping.triangulate_keys(obs, cams, poses, 4.0, 1.0)
+    allk, X, used, _ = skeletons.triangulate_keys(obs, cams, poses, 4.0, 1.0)
     lw = skeleton.JOINT_INDEX["l_wrist"]
     keys = correspondences.unpack_keys(allk)
     assert not used[keys[:, 2] == lw, names.index("c2")].any()  # the swapped view is an outlier
     ok = np.isfinite(X).all(1)
-    fixed, counts = mapping.fix_left_right_swaps(obs, cams, poses, dict(zip(allk[ok], X[ok])), 4.0)
+    fixed, counts = skeletons.fix_left_right_swaps(obs, cams, poses, dict(zip(allk[ok], X[ok])), 4.0)
     assert counts == {"c0": 0, "c1": 0, "c2": 6, "c3": 0}  # both wrists in 3 frames
     row = np.flatnonzero((fixed.keys["c2"][:, 0] == 1) & (fixed.keys["c2"][:, 2] == lw))[0]
     R, t = poses["c2"]
     np.testing.assert_allclose(fixed.xy["c2"][row], cams["c2"].project((J[lw] @ R.T + t)[None])[0], atol=1e-6)
     assert (np.diff(correspondences.pack_keys(fixed.keys["c2"])) > 0).all()  # still sorted, unique
     # after relabelling, every view agrees
-    _, X2, used2, _ = mapping.triangulate_keys(fixed, cams, poses, 4.0, 1.0)
+    _, X2, used2, _ = skeletons.triangulate_keys(fixed, cams, poses, 4.0, 1.0)
     assert used2.all()
     np.testing.assert_allclose(X2.reshape(3, 17, 3), np.broadcast_to(J, (3, 17, 3)), atol=1e-6)
 
@@ -192,8 +192,8 @@ def test_left_right_swap_in_one_view_is_relabelled():
 def test_no_swap_no_relabelling():
     names, cams, poses = _ring_cameras(4)
     _, obs = _person_scene(names, cams, poses, swap_view=None)
-    allk, X, _, _ = mapping.triangulate_keys(obs, cams, poses, 4.0, 1.0)
-    fixed, counts = mapping.fix_left_right_swaps(obs, cams, poses, dict(zip(allk, X)), 4.0)
+    allk, X, _, _ = skeletons.triangulate_keys(obs, cams, poses, 4.0, 1.0)
+    fixed, counts = skeletons.fix_left_right_swaps(obs, cams, poses, dict(zip(allk, X)), 4.0)
     assert sum(counts.values()) == 0
     for c in names:
         np.testing.assert_array_equal(fixed.keys[c], obs.keys[c])
@@ -222,38 +222,34 @@ def _walking_person(num_frames: int = 40, noise_m: float = 0.005, seed: int = 0)
 
 
 def test_bone_outliers_blame_the_joint_that_moved_and_are_refilled():
-    from pme_sfm.reconstruction import reconstruct, smoothing
-
     J = skeleton.JOINT_INDEX
     truth = _walking_person()
     bad = truth.copy()
     bad[20, J["r_wrist"]] += [0.0, 0.0, -0.15]   # a wrong wrist: only the lower arm changes length (x1.5)
     bad[25, J["l_elbow"]] += [0.4, 0.0, 0.0]     # a wrong elbow: both arm bones change (x1.7, x1.5)
-    mask = smoothing.bone_outlier_mask(bad)
+    mask = skeletons.bone_outlier_mask(bad)
     expected = np.zeros_like(mask)
     expected[20, J["r_wrist"]] = expected[25, J["l_elbow"]] = True
     np.testing.assert_array_equal(mask, expected)  # 5 mm noise alone blames nothing
 
     skel = {f: {3: bad[f].copy()} for f in range(len(bad))}
-    assert smoothing.reject_bone_outliers(skel, max_rel_dev=0.3) == 2
+    assert skeletons.reject_bone_outliers(skel, max_rel_dev=0.3) == 2
     assert np.isnan(skel[20][3][J["r_wrist"]]).all()
-    assert reconstruct.interpolate_gaps(skel, max_gap_frames=10) == 2
+    assert skeletons.interpolate_gaps(skel, max_gap_frames=10) == 2
     assert np.linalg.norm(skel[20][3][J["r_wrist"]] - truth[20, J["r_wrist"]]) < 0.03
     assert np.linalg.norm(skel[25][3][J["l_elbow"]] - truth[25, J["l_elbow"]]) < 0.03
-    assert smoothing.reject_bone_outliers(skel, max_rel_dev=0) == 0  # 0 = off
+    assert skeletons.reject_bone_outliers(skel, max_rel_dev=0) == 0  # 0 = off
 
 
 def test_median_filter_keeps_motion_and_removes_a_jump():
-    from pme_sfm.reconstruction import smoothing
-
     J = skeleton.JOINT_INDEX
     ramp = _walking_person(noise_m=0.0)
     frames = [f for f in range(40) if f not in (30, 31)]  # a gap in the frame numbers
     skel = {f: {0: ramp[f].copy()} for f in frames}
     skel[10][0][J["l_knee"]] += [0.0, 0.0, 0.3]        # a one-frame jump
     skel[12][0][J["nose"]] = np.nan                    # missing stays missing
-    assert smoothing.median_filter(skel, window_frames=1) == 0  # off
-    smoothing.median_filter(skel, window_frames=5)
+    assert skeletons.median_filter(skel, window_frames=1) == 0  # off
+    skeletons.median_filter(skel, window_frames=5)
     out = np.stack([skel[f][0] for f in frames])
     ok = np.isfinite(out).all(-1)
     assert not ok[frames.index(12), J["nose"]] and ok.sum() == out.shape[0] * 17 - 1
@@ -282,7 +278,7 @@ def test_shelf_head_rules_mvpose_and_voxelpose():
 
 
 def test_mapper_runs_stop_when_two_agree_and_the_largest_model_wins():
-    from pme_sfm.reconstruction.reconstruct import _runs_agree, _size_key
+    from pme_sfm.reconstruction.restarts import _runs_agree, _size_key
 
     def run(registered, observations, agrees=True):
         return {"registered": registered, "observations": observations, "agrees_with_pairs": agrees}

@@ -17,6 +17,7 @@ from __future__ import annotations
 import logging
 from dataclasses import dataclass
 from pathlib import Path
+from typing import TYPE_CHECKING
 
 import numpy as np
 
@@ -24,6 +25,9 @@ from pme_sfm.errors import InputError
 from pme_sfm.geometry import PairGeometry, estimate_essential, sampson_error_px
 from pme_sfm.reconstruction.correspondences import Observations
 from pme_sfm.scene import Camera, Scene, find_media, opencv_to_colmap_px
+
+if TYPE_CHECKING:
+    from pme_sfm.reconstruction.pairs import Correspondences, VerifiedPairs
 
 logger = logging.getLogger(__name__)
 
@@ -135,6 +139,36 @@ def index_keys(keys: dict[str, np.ndarray], rows: SceneRows | None = None) -> di
     offsets = joint_row_offsets(keys, rows)
     return {c: np.vstack([np.full((offsets[c], 3), -1, np.int64), np.asarray(k, np.int64).reshape(-1, 3)])
             for c, k in keys.items()}
+
+
+@dataclass
+class ColmapDatabase:
+    """Step 3 of ``reconstruct``: the database written, and what its rows are."""
+
+    path: Path
+    image_ids: dict[str, int]                          # {camera: image id = camera id}
+    image_keys: dict[int, np.ndarray]                  # ``image_row_keys``: the key of every row
+    scene_rows: SceneRows | None                       # background SIFT first in each image, or None
+    matches: dict[tuple[str, str], np.ndarray]         # in database rows (SIFT and joints)
+    geometries: dict[tuple[str, str], PairGeometry]    # ... verified two-view geometries
+
+
+def build_database(scene: Scene, corr: Correspondences, pairs: VerifiedPairs, path: Path,
+                   conf: dict) -> ColmapDatabase:
+    """The COLMAP database of the correspondences (and the scene's background SIFT, unless poses
+    are fixed or ``scene_features`` is off)."""
+    obs, noise = corr.observations, float(conf["joint_noise_px"])
+    # background SIFT first in each image, joints after (this module's docstring: the row offsets)
+    sift = scene_feature_rows(scene, False if conf["fixed_cam_from_world"] else conf["scene_features"],
+                              conf["scene_feature_options"])  # fixed poses: joints only
+    matches, geometries = corr.matches, pairs.geometries
+    if sift is not None:
+        matches, geometries = combined_geometries(
+            scene.cameras, obs, corr.matches, sift, conf["two_view_max_error"] * noise,
+            conf["scene_feature_options"].get("max_error_px", 4.0), conf["min_num_inliers"],
+            conf["two_view_confidence"], conf["seed"])
+    image_ids = write_database(path, scene.cameras, obs, matches, geometries, scene_rows=sift)
+    return ColmapDatabase(path, image_ids, image_row_keys(image_ids, obs, sift), sift, matches, geometries)
 
 
 def write_database(path: str | Path, cameras: dict[str, Camera], obs: Observations,

@@ -1,4 +1,5 @@
-"""Output files of the reconstruction: skeletons, PLYs, camera frustums, rig and calibration files.
+"""Output files of the reconstruction: skeletons, PLYs, camera frustums, rig and calibration files,
+TRC files, and report.json written from the steps' results (``write_outputs``).
 
 Poses are ``cam_from_world`` (R [3 x 3], t [3]) in the output world frame, metres.
 Write into a temporary folder (``pme_sfm.atomic.atomic_dir``); nothing here is atomic by itself.
@@ -7,12 +8,17 @@ from __future__ import annotations
 
 import json
 import logging
+import time
 from pathlib import Path
 
 import numpy as np
 
+from pme_sfm import geometry
+from pme_sfm.atomic import write_colmap_model, write_json
 from pme_sfm.palette import PALETTE, identity_rgb
-from pme_sfm.scene import Camera
+from pme_sfm.reconstruction.database import index_keys, scene_feature_report
+from pme_sfm.reconstruction.pairs import failure_reason
+from pme_sfm.scene import Camera, Scene, write_skeletons
 
 logger = logging.getLogger(__name__)
 
@@ -206,3 +212,100 @@ def write_trc_files(folder: Path, skeletons: dict[int, dict[int, np.ndarray]], f
         path.write_text(trc_text(path.name, frames, trc_markers(joints), list(TRC_MARKERS), fps, rotation))
         paths.append(path)
     return paths
+
+
+# ----------------------------------------------------------------------------- the stage's outputs (step 8)
+
+def scene_extent_m(poses) -> float:
+    centres = np.stack([geometry.camera_center(R, t) for R, t in poses.values()])
+    return float(np.linalg.norm(centres.max(0) - centres.min(0)))
+
+
+DEFAULT_FPS = 30.0
+
+
+def trc_settings(scene: Scene, fps: float | None, world_frame: str) -> dict:
+    """Frame rate and axes of the TRC files: ``fps``, else the videos' rate (when they agree), else
+    30; y up when the world frame is the floor's (OpenSim's convention), else the world frame as is."""
+    source = "option"
+    if fps is None:
+        from pme_sfm.media import open_media
+
+        rates = set()
+        for cam in scene.camera_names:
+            path = scene.media(cam)
+            if path is not None and path.is_file():
+                rate = open_media(path).info().fps
+                if rate:
+                    rates.add(round(float(rate), 3))
+        if len(rates) == 1:
+            fps, source = rates.pop(), "videos"
+        else:
+            fps, source = DEFAULT_FPS, "default (no single video frame rate; set --fps)"
+            logger.info("TRC files at %g fps: %s", fps, "the videos' rates differ" if rates else "no videos")
+    axes = "y up (floor frame, z up, turned to y up)" if world_frame == "floor" else f"as the world frame ({world_frame})"
+    return {"fps": float(fps), "fps_source": source, "axes": axes}
+
+
+def report_of(scene: Scene, conf: dict, corr, pairs, db, mapped, refined, people, world, trc: dict,
+              timings: dict) -> dict:
+    """report.json, written from the steps' results (``reconstruct.run_reconstruction``)."""
+    model, poses = mapped.model, world.cam_from_world
+    not_registered = {c: failure_reason(c, pairs.diagnostics[c], corr.shared, conf, mapped.other_models)
+                      for c in scene.camera_names if c not in poses}
+    for c, why in not_registered.items():
+        logger.warning("camera %s not registered: %s", c, why)
+    subset, geometries = corr.mapping_frames, pairs.geometries
+    return {
+        "cameras_registered": [c for c in scene.camera_names if c in poses],
+        "cameras_not_registered": not_registered,
+        "mapper": "fixed_cam_from_world" if mapped.fixed else conf["mapper"],
+        "mapper_runs": mapped.runs,
+        "mapper_run_kept": None if mapped.kept is None else mapped.kept["seed"],
+        "mean_reprojection_error_px": float(model.compute_mean_reprojection_error()),
+        "num_points3D": int(model.num_points3D()),
+        "mean_track_length": float(model.compute_mean_track_length()) if model.num_points3D() else 0.0,
+        "num_keypoints": {c: int(len(corr.observations.keys[c])) for c in corr.observations.cameras},
+        "mapping_frames": {"rule": "every frame" if subset is None else
+                           f"{len(subset)} frames evenly spread (max_mapping_frames)",
+                           "frames": None if subset is None else [int(f) for f in subset]},
+        "pairs": {f"{a}-{b}": {"matches": int(len(m)),
+                               "inliers": int(geometries[(a, b)].inliers.sum()) if (a, b) in geometries else 0}
+                  for (a, b), m in corr.raw_matches.items()},
+        "cameras": pairs.diagnostics,
+        "scale_factor": float(world.scale_factor),
+        "scale": world.scale_info,
+        "frame": world.frame_info,
+        "model_cleanup": refined.stats,
+        "skeletons": {"num_frames": len(world.skeletons), **people.stats},
+        "trc": trc,
+        "timings_s": timings,
+        "scene_features": scene_feature_report(model, db.image_ids, db.scene_rows, db.matches, db.geometries),
+    }
+
+
+def write_outputs(res, cameras: dict[str, Camera], out: Path, text: bool = False) -> None:
+    """Every output file of the stage into ``out`` (a temporary folder). ``res``: a
+    ``reconstruct.Reconstruction``, whose world frame, origin camera and TRC settings decide."""
+    from pme_sfm import pointcloud  # open3d, imported when needed
+
+    tic = time.perf_counter()
+    write_colmap_model(res.model, out / "sparse" / "0")
+    if text:
+        write_colmap_model(res.model, out / "sparse" / "0_text", text=True)
+    write_keypoints_index(out / "keypoints_index.npz", index_keys(res.observations.keys, res.scene_rows))
+    write_skeletons(out / "skeletons.jsonl", res.skeletons)
+    write_joints_ply(out / "joints.ply", res.skeletons)
+    depth = max(0.05, 0.1 * scene_extent_m(res.cam_from_world))
+    write_cameras_ply(out / "cameras.ply", cameras, res.cam_from_world, depth_m=depth)
+    pointcloud.write_reconstruction_views(out, res.model, res.skeletons, cameras, res.cam_from_world,
+                                          res.scene_rows, frustum_size_m=depth)
+    ref = res.origin_camera or next(iter(res.cam_from_world))
+    write_json(out / "rig.json", rig_config(res.cam_from_world, ref), indent=2)
+    meta = {"adjusted": False, "error": res.report["mean_reprojection_error_px"], "units": "metres",
+            "source": "pme_sfm reconstruct"}
+    (out / "cameras.toml").write_text(calibration_toml(cameras, res.cam_from_world, meta))
+    rotation = YUP_FROM_ZUP if res.world_frame == "floor" else None
+    write_trc_files(out / "trc", res.skeletons, res.trc_fps, rotation)
+    res.report["timings_s"]["export_s"] = round(time.perf_counter() - tic, 3)
+    write_json(out / "report.json", res.report, indent=1)

@@ -1,4 +1,4 @@
-"""Camera poses and 3D joints: pycolmap mappers, track clean-up, bundle adjustment, triangulation.
+"""Camera poses: pycolmap mappers, track clean-up, bundle adjustment, models from fixed poses.
 
 Every pixel threshold is a multiple of the detector's joint noise (``joint_noise_px``): COLMAP's
 defaults are tuned for sub-pixel SIFT and fragment tracks of human joints (see the pycolmap notes).
@@ -6,14 +6,16 @@ defaults are tuned for sub-pixel SIFT and fragment tracks of human joints (see t
 from __future__ import annotations
 
 import logging
+from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
 
 from pme_sfm.atomic import write_colmap_model
-from pme_sfm.geometry import triangulate_dlt
+from pme_sfm.errors import ReconstructionError
 from pme_sfm.metrics import rotation_error_deg
-from pme_sfm.reconstruction.correspondences import Observations, pack_keys
+from pme_sfm.reconstruction.correspondences import Observations
+from pme_sfm.reconstruction.skeletons import triangulate_keys
 from pme_sfm.scene import Camera, opencv_to_colmap_px
 
 logger = logging.getLogger(__name__)
@@ -120,6 +122,16 @@ def point_keys(rec, image_keys: dict[int, np.ndarray]) -> dict[int, int]:
     return out
 
 
+def model_joint_points(rec, image_keys: dict[int, np.ndarray], min_track_length: int) -> dict[int, np.ndarray]:
+    """{packed (frame, person, joint) key: xyz [3]} of the model's points seen by at least
+    ``min_track_length`` images."""
+    out = {}
+    for pid, key in point_keys(rec, image_keys).items():
+        if rec.point3D(pid).track.length() >= min_track_length:
+            out[key] = rec.point3D(pid).xyz
+    return out
+
+
 def merge_split_tracks(rec, image_keys: dict[int, np.ndarray]) -> int:
     """Merge 3D points that observe the same (frame, person, joint); returns the number of merges.
 
@@ -200,7 +212,26 @@ def clean_model(rec, image_keys: dict[int, np.ndarray], max_reproj_error_px: flo
     return stats
 
 
-# ----------------------------------------------------------------------------- triangulation
+@dataclass
+class Refinement:
+    """Step 5 of ``reconstruct``: the mapper's model cleaned and bundle-adjusted (in place)."""
+
+    cam_from_world: dict[str, tuple[np.ndarray, np.ndarray]]   # registered poses, model units
+    stats: dict                                                # report.json "model_cleanup"
+
+
+def refine_model(rec, image_ids: dict[str, int], image_keys: dict[int, np.ndarray], conf: dict,
+                 constant_poses: bool = False) -> Refinement:
+    """``clean_model`` with the stage's thresholds; fewer than two cameras left is a ReconstructionError."""
+    stats = clean_model(rec, image_keys, conf["max_reproj_error"] * float(conf["joint_noise_px"]),
+                        conf["min_track_length"], constant_poses=constant_poses)
+    poses = registered_poses(rec, image_ids)
+    if len(poses) < 2:
+        raise ReconstructionError(f"only {sorted(poses)} registered; nothing to reconstruct")
+    return Refinement(poses, stats)
+
+
+# ----------------------------------------------------------------------------- poses
 
 def registered_poses(rec, image_ids: dict[str, int]) -> dict[str, tuple[np.ndarray, np.ndarray]]:
     """{camera: (R, t)} cam_from_world of the registered images."""
@@ -223,45 +254,6 @@ def two_view_disagreement_deg(poses: dict[str, tuple[np.ndarray, np.ndarray]], g
     angles = [rotation_error_deg(poses[b][0] @ poses[a][0].T, geo.R)
               for (a, b), geo in geometries.items() if a in poses and b in poses]
     return float(np.median(angles)) if angles else None
-
-
-def gather_views(obs: Observations, cameras: dict[str, Camera], names: list[str], with_scores: bool = False):
-    """All keys seen by at least one of ``names``: (packed keys [N], uv normalised [N x C x 2], valid [N x C])
-    and, with ``with_scores``, the detector scores [N x C] (0 where not seen)."""
-    packed = {c: obs.packed(c) for c in names}
-    allk = np.unique(np.concatenate([packed[c] for c in names])) if names else np.zeros(0, np.int64)
-    uv = np.zeros((len(allk), len(names), 2))
-    valid = np.zeros((len(allk), len(names)), bool)
-    score = np.zeros((len(allk), len(names)))
-    for ci, c in enumerate(names):
-        idx = np.searchsorted(allk, packed[c])
-        uv[idx, ci] = cameras[c].undistort_to_normalized(obs.xy[c])
-        valid[idx, ci] = True
-        score[idx, ci] = obs.score[c]
-    return (allk, uv, valid, score) if with_scores else (allk, uv, valid)
-
-
-def triangulate_keys(obs: Observations, cameras: dict[str, Camera],
-                     poses: dict[str, tuple[np.ndarray, np.ndarray]], max_error_px: float,
-                     min_angle_deg: float):
-    """DLT-triangulate every key seen by >= 2 posed cameras.
-
-    Returns (packed keys [N], points [N x 3] NaN when rejected, views [N x C] bool, camera names).
-    """
-    names = [c for c in obs.cameras if c in poses]
-    allk, uv, valid, score = gather_views(obs, cameras, names, with_scores=True)
-    if len(names) < 2 or len(allk) == 0:
-        return allk, np.full((len(allk), 3), np.nan), valid, names
-    P = np.stack([np.c_[poses[c][0], poses[c][1]] for c in names])
-    focal = np.array([0.5 * (cameras[c].K[0, 0] + cameras[c].K[1, 1]) for c in names])
-    X = np.full((len(allk), 3), np.nan)
-    used = np.zeros_like(valid)
-    chunk = 20000  # bounds the memory of the batched SVD
-    for s in range(0, len(allk), chunk):
-        X[s:s + chunk], used[s:s + chunk], _ = triangulate_dlt(P, uv[s:s + chunk], valid[s:s + chunk],
-                                                               focal, max_error_px, min_angle_deg,
-                                                               weights=score[s:s + chunk])
-    return allk, X, used, names
 
 
 # ----------------------------------------------------------------------------- fixed poses
@@ -296,90 +288,3 @@ def model_from_fixed_poses(cameras: dict[str, Camera], obs: Observations, image_
             track.add_element(image_ids[names[ci]], int(rows[names[ci]][i]))
         rec.add_point3D(X[i], track, color)
     return rec
-
-
-# ----------------------------------------------------------------------------- left/right swaps
-
-def mirror_joints() -> np.ndarray:
-    """[17] COCO-17 index of each joint's left/right counterpart (itself for the nose)."""
-    from pme_sfm import skeleton
-
-    names = skeleton.COCO17_JOINTS
-    swap = {"l_": "r_", "r_": "l_"}
-    return np.array([skeleton.JOINT_INDEX.get(swap.get(n[:2], "") + n[2:], i) if n[:2] in swap else i
-                     for i, n in enumerate(names)])
-
-
-def fix_left_right_swaps(obs: Observations, cameras: dict[str, Camera],
-                         poses: dict[str, tuple[np.ndarray, np.ndarray]], points: dict[int, np.ndarray],
-                         max_error_px: float) -> tuple[Observations, dict[str, int]]:
-    """Relabel joints whose left/right label is swapped in one view (2D detectors do this often).
-
-    points: {packed key: 3D point} triangulated without trusting any single view (the robust DLT).
-    A detection labelled j is relabelled as its mirror joint j' when it reprojects beyond
-    ``max_error_px`` from the point of j but within it from the point of j' (and, when j' is
-    detected too, the exchanged pair fits better than the given one: both move together).
-    Returns (new observations, rows relabelled per camera); the rows stay sorted by key.
-    """
-    mirror = mirror_joints()
-    keys_all = np.fromiter(points, np.int64, len(points))
-    order = np.argsort(keys_all)
-    keys_sorted = keys_all[order]
-    pts = np.stack([points[k] for k in keys_all[order]]) if len(keys_all) else np.zeros((0, 3))
-
-    def lookup(packed):
-        idx = np.clip(np.searchsorted(keys_sorted, packed), 0, max(len(keys_sorted) - 1, 0))
-        found = (len(keys_sorted) > 0) & (keys_sorted[idx] == packed) if len(keys_sorted) else \
-            np.zeros(len(packed), bool)
-        X = np.full((len(packed), 3), np.nan)
-        X[found] = pts[idx[found]]
-        return X
-
-    out = Observations(duplicate_ids=dict(obs.duplicate_ids))
-    counts = {}
-    for cam in obs.cameras:
-        keys, xy, score = obs.keys[cam].copy(), obs.xy[cam], obs.score[cam]
-        if cam not in poses or len(keys) == 0:
-            out.keys[cam], out.xy[cam], out.score[cam] = keys, xy, score
-            continue
-        R, t = poses[cam]
-        mkeys = keys.copy()
-        mkeys[:, 2] = mirror[keys[:, 2]]
-
-        def err(X):
-            e = np.full(len(X), np.inf)
-            ok = np.isfinite(X).all(1)
-            Xc = X[ok] @ np.asarray(R).T + np.asarray(t).reshape(3)
-            front = Xc[:, 2] > 0
-            px = cameras[cam].project(Xc[front]) if front.any() else np.zeros((0, 2))
-            e_ok = np.full(ok.sum(), np.inf)
-            e_ok[front] = np.linalg.norm(px - xy[ok][front], axis=1)
-            e[ok] = e_ok
-            return e
-
-        e_same = err(lookup(pack_keys(keys)))
-        e_mirror = err(lookup(pack_keys(mkeys)))
-        cand = (mkeys[:, 2] != keys[:, 2]) & (e_same > max_error_px) & (e_mirror <= max_error_px)
-        # where the mirror joint is detected in this view too, the pair moves together
-        packed = pack_keys(keys)
-        pos = np.searchsorted(packed, pack_keys(mkeys))
-        pos_c = np.minimum(pos, len(packed) - 1)
-        has_mirror = (pos < len(packed)) & (packed[pos_c] == pack_keys(mkeys)) & (mkeys[:, 2] != keys[:, 2])
-        partner_ok = np.ones(len(keys), bool)
-        partner_ok[has_mirror] = (e_mirror[pos_c[has_mirror]] <= max_error_px) & \
-            (e_mirror[has_mirror] + e_mirror[pos_c[has_mirror]] < e_same[has_mirror] + e_same[pos_c[has_mirror]])
-        flip = cand & partner_ok
-        # a detected partner of a flipped joint flips with it (it may itself have fit, e.g. near the body axis)
-        flip[pos_c[flip & has_mirror]] = True
-        flip &= ~has_mirror | flip[pos_c]
-        keys[flip, 2] = mirror[keys[flip, 2]]
-        order = np.lexsort((keys[:, 2], keys[:, 1], keys[:, 0]))
-        # a relabelled joint that collides with an unflipped one of the same name: keep neither
-        pk = pack_keys(keys[order])
-        dup = np.zeros(len(pk), bool)
-        dup[1:] |= pk[1:] == pk[:-1]
-        dup[:-1] |= pk[1:] == pk[:-1]
-        order = order[~dup]
-        out.keys[cam], out.xy[cam], out.score[cam] = keys[order], xy[order], score[order]
-        counts[cam] = int(flip.sum())
-    return out, counts

@@ -17,7 +17,17 @@ OUT/preview.png          a rendered picture of the points, cameras and people
 OUT/report.json          registration, reasons for failures, errors, scale, timings
 ```
 
-``run_reconstruction`` is the in-memory part (it needs a work folder for COLMAP's database).
+``run_reconstruction`` is the in-memory part (it needs a work folder for COLMAP's database), a
+driver of named steps, each returning a typed result that holds what later steps need:
+
+1. ``pairs.find_correspondences`` -> ``Correspondences`` (joints, matches, pair thresholds)
+2. ``pairs.verify_pairs`` -> ``VerifiedPairs`` (two-view geometries, degenerate pairs, per camera figures)
+3. ``database.build_database`` -> ``ColmapDatabase`` (+ background SIFT)
+4. ``restarts.map_cameras`` -> ``MapperRuns`` (mapper in a child process, restarted until two runs agree)
+5. ``mapping.refine_model`` -> ``Refinement`` (merged tracks, bundle adjustment, pruned points)
+6. ``triangulate_people`` -> ``People`` (``skeletons``: DLT, left/right repair, clean-up, rigidity check)
+7. ``scale.metric_world_frame`` -> ``WorldFrame`` (metric scale, world frame, origin camera)
+8. ``export.report_of`` / ``export.write_outputs`` (report.json written from the results)
 """
 from __future__ import annotations
 
@@ -32,16 +42,19 @@ from pathlib import Path
 import numpy as np
 
 from pme_sfm import skeleton
-from pme_sfm.geometry import Similarity, camera_center, estimate_essential
-from pme_sfm.atomic import disk_full_hint, staged_outputs, write_colmap_model, write_json
-from pme_sfm.errors import InputError, StageError
+from pme_sfm.atomic import staged_outputs
+from pme_sfm.errors import InputError, ReconstructionError
 from pme_sfm.options import (BOOL, FRACTION, OBJECT, POSITIVE, TEXT, Items, ListOf, Number, OneOf,
                              merge_options)
-from pme_sfm.reconstruction import database, export, mapping, scale, smoothing
-from pme_sfm.reconstruction.correspondences import (Observations, all_matches, build_observations, mapping_frames,
-                                                    min_score_per_joint, thinnest_spread_px)
-from pme_sfm.reconstruction.database import write_database
-from pme_sfm.scene import Scene, check_identities, load_scene, read_identities, write_skeletons
+from pme_sfm.reconstruction import export, mapping
+from pme_sfm.reconstruction.correspondences import Observations, build_observations, min_score_per_joint
+from pme_sfm.reconstruction.database import build_database
+from pme_sfm.reconstruction.pairs import find_correspondences, verify_pairs
+from pme_sfm.reconstruction.restarts import map_cameras
+from pme_sfm.reconstruction.scale import metric_world_frame
+from pme_sfm.reconstruction.skeletons import (bone_length_cv, interpolate_gaps, median_filter, reject_bone_outliers,
+                                             triangulate_skeletons)
+from pme_sfm.scene import Scene, check_identities, load_scene, read_identities
 
 logger = logging.getLogger(__name__)
 
@@ -77,7 +90,7 @@ default_conf = {
                                       # monotone motion, removes <= 2-frame jumps); 0/1 = off
     "max_bone_length_cv": 0.08,       # a model whose people's bones vary more than this over time (median
                                       # coefficient of variation) is refused: real people 0.016-0.054, cameras
-                                      # that share no person 0.086-1.78 (smoothing.bone_length_cv); None = off
+                                      # that share no person 0.086-1.78 (skeletons.bone_length_cv); None = off
     "skeleton_source": "model",       # "model": COLMAP's points where it has them, robust DLT for the rest;
                                       # "dlt": robust DLT (two-view RANSAC, score-weighted) for every joint
     "fix_left_right": True,           # skeletons: relabel joints whose left/right label is swapped in a view
@@ -157,21 +170,28 @@ option_constraints = {
 }
 
 
-class ReconstructionError(StageError):
-    """No camera pair could be reconstructed; the message says which cameras failed and why."""
-
-
 @dataclass
 class Reconstruction:
     """Result of ``run_reconstruction``; poses and skeletons in the output world frame, metres."""
 
     model: object                                   # pycolmap.Reconstruction
     cam_from_world: dict[str, tuple[np.ndarray, np.ndarray]]
-    skeletons: dict[int, dict[int, np.ndarray]]     # {frame: {person id: [17 x 3], NaN = missing}}
+    skeletons: dict[int, dict[int, np.ndarray]]     # {frame: {person id: [17 x 3]}, NaN = missing}
     image_ids: dict[str, int]
     observations: Observations                      # the keypoints in the database
-    report: dict = field(default_factory=dict)
+    world_frame: str = "camera"                     # "camera", "floor" or "fixed_cam_from_world"
+    origin_camera: str | None = None                # the camera at the origin (None with fixed poses)
+    trc_fps: float = export.DEFAULT_FPS             # frame rate of the TRC files
+    report: dict = field(default_factory=dict)      # report.json, written from the steps' results
     scene_rows: object = None                       # database.SceneRows when background SIFT was used
+
+
+@dataclass
+class People:
+    """Step 6: the 3D people in the model frame."""
+
+    skeletons: dict[int, dict[int, np.ndarray]]     # {frame: {person id: [17 x 3]}, NaN = missing}
+    stats: dict                                     # report.json "skeletons" (without num_frames)
 
 
 def merge_conf(config: dict | None) -> dict:
@@ -189,20 +209,6 @@ def merge_conf(config: dict | None) -> dict:
             except (ValueError, TypeError, AttributeError, RuntimeError) as e:
                 raise InputError(f"reconstruct: {key} {conf[key]!r} are not pycolmap options ({e})") from None
     return conf
-
-
-def pair_thresholds(conf: dict, raw_matches: dict) -> dict:
-    """min_num_matches / min_num_inliers with "auto" resolved from the pairs' match counts.
-
-    Video gives thousands of joint matches per pair (auto = 30, COLMAP-like); a single instant
-    of 4 people gives 15-27, which a fixed 30 would reject outright.
-    """
-    counts = [len(m) for m in raw_matches.values() if len(m)]
-    auto = int(np.clip(round(0.5 * np.median(counts)), 12, 30)) if counts else 30
-    out = {}
-    for key in ("min_num_matches", "min_num_inliers"):  # checked by option_constraints
-        out[key] = auto if conf[key] == "auto" else int(conf[key])
-    return out
 
 
 def check_camera_names(conf: dict, scene: Scene) -> None:
@@ -223,406 +229,79 @@ def check_camera_names(conf: dict, scene: Scene) -> None:
 
 # ----------------------------------------------------------------------------- the in-memory part
 
-def _camera_diagnostics(obs: Observations, matches, geometries, conf) -> dict[str, dict]:
-    diag = {}
-    for cam in obs.cameras:
-        pairs = {tuple(sorted(p)): m for p, m in matches.items() if cam in p}
-        best_matches = max((len(m) for m in pairs.values()), default=0)
-        verified = [p for p in pairs if geometries.get(p) is not None
-                    and geometries[p].inliers.sum() >= conf["min_num_inliers"]]
-        diag[cam] = {"num_keypoints": int(len(obs.keys[cam])),
-                     "num_people": int(len(np.unique(obs.keys[cam][:, 1]))) if len(obs.keys[cam]) else 0,
-                     "pairs_with_matches": len(pairs), "max_matches_with_a_camera": int(best_matches),
-                     "verified_pairs": len(verified)}
-    return diag
+def triangulate_people(scene: Scene, identities, model, db, poses, conf: dict) -> People:
+    """Every joint down to ``skeleton_min_score``, in every frame, triangulated from the adjusted poses
+    and cleaned over the sequence (``skeletons``); people whose bones are not rigid refuse the model."""
+    obs_skel = build_observations(scene, identities, joints=range(skeleton.NUM_JOINTS),
+                                  min_score=np.minimum(min_score_per_joint(conf["min_score"]),
+                                                       conf["skeleton_min_score"]))
+    model_points = (mapping.model_joint_points(model, db.image_keys, conf["min_track_length"])
+                    if conf["skeleton_source"] == "model" else None)
+    skeletons, stats = triangulate_skeletons(obs_skel, scene.cameras, poses,
+                                             conf["triangulation_max_error"] * float(conf["joint_noise_px"]),
+                                             conf["min_tri_angle_deg"], conf["fix_left_right"], model_points)
+    stats["joints_bone_outliers"] = reject_bone_outliers(skeletons, conf["bone_outlier_rel"])
+    stats["joints_interpolated"] = interpolate_gaps(skeletons, conf["max_gap_frames"])
+    stats["joints_median_filtered"] = median_filter(skeletons, conf["median_filter_frames"])
+    stats["bone_length_cv"] = cv = bone_length_cv(skeletons)
+    limit = conf["max_bone_length_cv"]
+    if cv is not None and limit is not None and cv > limit and not conf["fixed_cam_from_world"]:
+        raise ReconstructionError(
+            f"the reconstructed people are not rigid: their bones change length by {100 * cv:.0f}% over time "
+            f"(median; real people {100 * 0.05:.0f}% or less, max_bone_length_cv {limit}): the "
+            f"cameras {sorted(poses)} probably do not see the same people, or the matching failed")
+    return People(skeletons, stats)
 
 
-def _failure_reason(cam: str, d: dict, all_counts: dict, conf: dict, other_models: dict) -> str:
-    if d["num_keypoints"] == 0:
-        return "no matched joints above the score threshold (no person with an id, or min_score too high)"
-    if all_counts.get(cam, 0) == 0:
-        return "shares no matched people with the other cameras"
-    if d["pairs_with_matches"] == 0:
-        return (f"too few joints shared with any other camera (at most {all_counts[cam]}, "
-                f"need min_num_matches = {conf['min_num_matches']})")
-    if d["verified_pairs"] == 0:
-        return ("two-view geometry failed with every other camera (too few inliers; people all on one side, "
-                "or joint_noise_px too small?)")
-    if cam in other_models:
-        return f"registered only in a separate model with {other_models[cam]} (not connected to the main one)"
-    return "the mapper could not register it (too few 2D-3D correspondences with the registered cameras)"
+class _Laps:
+    """Seconds per step, for report.json's "timings_s"."""
 
+    def __init__(self):
+        self.timings: dict[str, float] = {}
+        self._tic = time.perf_counter()
 
-def _skeletons_from(model, image_keys, obs_all: Observations, cameras, poses, conf):
-    """{frame: {id: [17 x 3]}} in the model frame: robust DLT of every joint from the adjusted poses
-    (after relabelling left/right swaps); with skeleton_source "model", model points replace it."""
-    noise = conf["joint_noise_px"]
-    max_err = conf["triangulation_max_error"] * noise
-    allk, X, used, _ = mapping.triangulate_keys(obs_all, cameras, poses, max_err, conf["min_tri_angle_deg"])
-    swaps: dict[str, int] = {}
-    if conf["fix_left_right"]:
-        ok = np.isfinite(X).all(1)
-        obs_all, swaps = mapping.fix_left_right_swaps(obs_all, cameras, poses, dict(zip(allk[ok], X[ok])),
-                                                      max_err)
-        if sum(swaps.values()):
-            allk, X, used, _ = mapping.triangulate_keys(obs_all, cameras, poses, max_err,
-                                                        conf["min_tri_angle_deg"])
-    source = np.where(np.isfinite(X).all(1), 2, 0)  # 2 = DLT
-    key_to_point = {}
-    for pid, key in (mapping.point_keys(model, image_keys).items() if conf["skeleton_source"] == "model" else ()):
-        if model.point3D(pid).track.length() >= conf["min_track_length"]:
-            key_to_point[key] = model.point3D(pid).xyz
-    if key_to_point:
-        mk = np.fromiter(key_to_point, np.int64)
-        idx = np.searchsorted(allk, mk)
-        inside = (idx < len(allk)) & (allk[np.minimum(idx, len(allk) - 1)] == mk)
-        pts = np.stack([key_to_point[k] for k in mk])
-        X[idx[inside]] = pts[inside]
-        source[idx[inside]] = 1  # 1 = model point
-    from pme_sfm.reconstruction.correspondences import unpack_keys
-
-    keys = unpack_keys(allk)
-    out: dict[int, dict[int, np.ndarray]] = {}
-    for (f, p, j), x, s in zip(keys, X, source):
-        if s == 0:
-            continue
-        out.setdefault(int(f), {}).setdefault(int(p), np.full((skeleton.NUM_JOINTS, 3), np.nan))[j] = x
-    return out, {"joints_from_model_points": int((source == 1).sum()),
-                 "joints_from_dlt": int((source == 2).sum()),
-                 "joints_not_triangulated": int((source == 0).sum()),
-                 "left_right_relabelled": swaps}
-
-
-def interpolate_gaps(skeletons: dict[int, dict[int, np.ndarray]], max_gap_frames: int) -> int:
-    """Fill joints missing for at most ``max_gap_frames`` consecutive frames of a person by linear
-    interpolation between the frames around the gap (in place); returns the number filled."""
-    if max_gap_frames <= 0:
-        return 0
-    filled = 0
-    ids = {p for people in skeletons.values() for p in people}
-    for pid in ids:
-        frames = np.array(sorted(f for f, people in skeletons.items() if pid in people))
-        J = np.stack([skeletons[f][pid] for f in frames])  # [F x 17 x 3]
-        for j in range(J.shape[1]):
-            ok = np.isfinite(J[:, j]).all(1)
-            known = np.flatnonzero(ok)
-            for a, b in zip(known[:-1], known[1:]):
-                if b - a <= 1 or frames[b] - frames[a] - 1 > max_gap_frames:
-                    continue
-                w = (frames[a + 1:b] - frames[a]) / (frames[b] - frames[a])
-                J[a + 1:b, j] = (1 - w)[:, None] * J[a, j] + w[:, None] * J[b, j]
-                filled += int(b - a - 1)
-        for i, f in enumerate(frames):
-            skeletons[f][pid] = J[i]
-    return filled
-
-
-def _map(db_path: Path, work_dir: Path, conf: dict, noise: float, seed: int) -> list:
-    """One mapper run with ``seed``; its models, largest first. The mapper runs in a child process
-    that Ctrl-C and ``mapper_timeout_s`` end (COLMAP's C++ loop does not return to Python)."""
-    import pycolmap
-
-    from pme_sfm import child_process
-
-    overrides = conf["incremental_options"] if conf["mapper"] == "incremental" else conf["global_options"]
-    args = (db_path, work_dir, conf["mapper"], noise, conf["min_num_inliers"], seed, overrides,
-            int(pycolmap.logging.minloglevel))
-    try:
-        folders = child_process.call(mapping.map_to_disk, args, timeout_s=conf["mapper_timeout_s"],
-                                     what=f"COLMAP's {conf['mapper']} mapper (seed {seed})")
-    except child_process.ChildTimeout as e:
-        raise ReconstructionError(f"{e}; raise mapper_timeout_s, or check the joints for degenerate input "
-                                  "(e.g. every joint at one pixel)") from None
-    except StageError as e:
-        raise StageError(f"{e}{disk_full_hint(work_dir.parent)}") from None
-    return [pycolmap.Reconstruction(folder) for folder in folders]
-
-
-def _model_size(model, image_ids: dict[str, int], geometries: dict, max_disagreement_deg: float) -> dict:
-    """What a mapper run explains, for choosing between runs: whether it agrees with the two-view
-    geometries, registered cameras, observations (None: the run made no model)."""
-    if model is None:
-        return {"registered": 0, "observations": 0, "two_view_rotation_deg": None, "agrees_with_pairs": False}
-    disagreement = mapping.two_view_disagreement_deg(mapping.registered_poses(model, image_ids), geometries)
-    return {"registered": int(model.num_reg_images()),
-            "observations": int(sum(p.track.length() for p in model.points3D.values())),
-            "two_view_rotation_deg": None if disagreement is None else round(disagreement, 2),
-            "agrees_with_pairs": disagreement is None or disagreement <= max_disagreement_deg}
-
-
-def _size_key(size: dict) -> tuple[bool, int, int]:
-    # A depth-reversed model is wrong everywhere; one registering fewer cameras is right where it is.
-    return size["agrees_with_pairs"], size["registered"], size["observations"]
-
-
-def _runs_agree(runs: list[dict], rel: float = 0.01) -> bool:
-    """The two largest runs agree with the two-view geometries, register the same number of cameras
-    and explain observations within ``rel``: a further run would not change the choice."""
-    a, b = sorted(runs, key=_size_key, reverse=True)[:2]
-    return (a["agrees_with_pairs"] and b["agrees_with_pairs"] and a["registered"] == b["registered"]
-            and a["observations"] - b["observations"] <= rel * a["observations"])
+    def __call__(self, name: str) -> None:
+        now = time.perf_counter()
+        self.timings[name] = round(now - self._tic, 3)
+        self._tic = now
 
 
 def run_reconstruction(scene: Scene, identities: dict[tuple[str, int], np.ndarray], work_dir: Path,
                        config: dict | None = None) -> Reconstruction:
-    """Correspondences -> database -> mapping -> clean-up -> skeletons -> metric world frame.
+    """Correspondences -> verified pairs -> database -> mapping -> refinement -> skeletons -> metric
+    world frame (the module's docstring lists the steps and their results).
 
     work_dir receives database.db (and mapper scratch in work_dir/.work). Raises
     ``ReconstructionError`` when fewer than two cameras register.
     """
     conf = merge_conf(config)
     work_dir = Path(work_dir)
-    noise = float(conf["joint_noise_px"])
-    timings: dict[str, float] = {}
-    tic = time.perf_counter()
-
-    def lap(name):
-        nonlocal tic
-        now = time.perf_counter()
-        timings[name] = round(now - tic, 3)
-        tic = now
-
-    obs_all = build_observations(scene, identities, joints=range(skeleton.NUM_JOINTS), min_score=conf["min_score"])
-    obs = obs_all.subset(conf["joints"])
-    subset = mapping_frames(obs, conf["max_mapping_frames"])
-    if subset is not None:
-        logger.info("mapping on %d of the recording's frames (max_mapping_frames), evenly spread; the skeletons "
-                    "cover every frame", len(subset))
-        obs = obs.frames_subset(subset)
-    raw_counts = all_matches(obs, min_num_matches=1)
-    shared = {c: max([len(m) for p, m in raw_counts.items() if c in p], default=0) for c in obs.cameras}
-    conf = {**conf, **pair_thresholds(conf, raw_counts)}
-    matches = {p: m for p, m in raw_counts.items() if len(m) >= conf["min_num_matches"]}
+    lap = _Laps()
+    corr = find_correspondences(scene, identities, conf)
+    conf = {**conf, **corr.thresholds}
     lap("correspondences_s")
-
-    geometries, degenerate = {}, {}
-    for (a, b), m in matches.items():
-        spread = min(thinnest_spread_px(obs.xy[a][m[:, 0]]), thinnest_spread_px(obs.xy[b][m[:, 1]]))
-        if spread < noise:
-            degenerate[f"{a}-{b}"] = round(spread, 3)
-            continue
-        geo = estimate_essential(scene.cameras[a], scene.cameras[b], obs.xy[a][m[:, 0]], obs.xy[b][m[:, 1]],
-                                     max_error_px=conf["two_view_max_error"] * noise,
-                                     confidence=conf["two_view_confidence"], seed=conf["seed"])
-        n_in = 0 if geo is None else int(geo.inliers.sum())
-        logger.debug("pair %s-%s: %d matches, %d inliers", a, b, len(m), n_in)
-        # unrelated people fit an essential matrix by chance at a ratio near 0.3, true matches at 0.6+
-        if geo is not None and n_in >= conf["min_num_inliers"] and n_in >= conf["min_inlier_ratio"] * len(m):
-            geometries[(a, b)] = geo
+    pairs = verify_pairs(scene, corr, conf)
     lap("two_view_geometry_s")
-    if degenerate:
-        logger.warning("camera pairs whose matched joints lie on one point or line (spread in px below "
-                       "joint_noise_px %g), not used: %s", noise, degenerate)
-        if not geometries:
-            raise ReconstructionError(f"degenerate input: in every camera pair the matched joints lie on one "
-                                      f"point or one line (thinnest spread in px: {degenerate}); check the "
-                                      f"pose files in {scene.root / 'poses'}")
-    diag = _camera_diagnostics(obs, matches, geometries, conf)
-
-    db_path = work_dir / "database.db"
-    # background SIFT first in each image, joints after (database.py documents the row offsets)
-    sift = database.scene_feature_rows(scene, False if conf["fixed_cam_from_world"] else conf["scene_features"],
-                                       conf["scene_feature_options"])  # fixed poses: joints only
-    db_matches, db_geometries = matches, geometries
-    if sift is not None:
-        db_matches, db_geometries = database.combined_geometries(
-            scene.cameras, obs, matches, sift, conf["two_view_max_error"] * noise,
-            conf["scene_feature_options"].get("max_error_px", 4.0), conf["min_num_inliers"],
-            conf["two_view_confidence"], conf["seed"])
-    image_ids = write_database(db_path, scene.cameras, obs, db_matches, db_geometries, scene_rows=sift)
-    image_keys = database.image_row_keys(image_ids, obs, sift)
+    db = build_database(scene, corr, pairs, work_dir / "database.db", conf)
     lap("database_s")
-
-    other_models: dict[str, list[str]] = {}
-    restarts: list[dict] = []
-    best = None  # the kept run's record (mapper runs only)
-    fixed = conf["fixed_cam_from_world"]
-    if fixed:
-        fixed_poses = {c: (np.asarray(R, float).reshape(3, 3), np.asarray(t, float).reshape(3))
-                       for c, (R, t) in fixed.items()}
-        model = mapping.model_from_fixed_poses(scene.cameras, obs, image_ids, fixed_poses,
-                                               conf["triangulation_max_error"] * noise, conf["min_tri_angle_deg"],
-                                               conf["min_track_length"])
-    else:
-        models = []
-        for run in range(max(int(conf["mapper_restarts"]), 1) if db_geometries else 0):
-            seed = int(conf["seed"]) + run
-            run_models = _map(db_path, work_dir / ".work" / f"run{run}", conf, noise, seed)
-            restarts.append({"seed": seed, **_model_size(run_models[0] if run_models else None, image_ids,
-                                                         db_geometries, conf["max_two_view_disagreement_deg"])})
-            if run_models and (best is None or _size_key(restarts[-1]) > _size_key(best)):
-                models, best = run_models, restarts[-1]
-            if len(restarts) >= 2 and _runs_agree(restarts):
-                break  # two runs found the same model: a third would not change the choice
-        if restarts:
-            logger.info("mapper runs (seed: registered cameras, observations, median deg from the two-view "
-                        "rotations): %s", ", ".join(f"{r['seed']}: {r['registered']}, {r['observations']}, "
-                                                    f"{r['two_view_rotation_deg']}" for r in restarts))
-        if best is not None and not best["agrees_with_pairs"]:
-            logger.warning("no mapper run agrees with the camera pairs' two-view geometries (best: %s deg from "
-                           "them, median over pairs); the cameras may be depth-reversed (180 deg off). Try more "
-                           "mapper_restarts or another seed", best["two_view_rotation_deg"])
-        if not models or models[0].num_reg_images() < 2:
-            reasons = {c: _failure_reason(c, diag[c], shared, conf, {}) for c in scene.camera_names}
-            raise ReconstructionError("no camera pair could be reconstructed: " +
-                                      "; ".join(f"{c}: {r}" for c, r in reasons.items()))
-        model = models[0]
-        for other in models[1:]:
-            names = sorted(other.image(i).name for i in other.reg_image_ids())
-            for n in names:
-                other_models.setdefault(n, [m for m in names if m != n])
+    mapped = map_cameras(scene, corr, pairs, db, work_dir / ".work", conf)
     lap("mapping_s")
-
-    stats = mapping.clean_model(model, image_keys, conf["max_reproj_error"] * noise, conf["min_track_length"],
-                                constant_poses=bool(fixed))
-    poses = mapping.registered_poses(model, image_ids)
-    if len(poses) < 2:
-        raise ReconstructionError(f"only {sorted(poses)} registered; nothing to reconstruct")
+    refined = mapping.refine_model(mapped.model, db.image_ids, db.image_keys, conf, constant_poses=mapped.fixed)
     lap("bundle_adjustment_s")
-
-    obs_skel = build_observations(scene, identities, joints=range(skeleton.NUM_JOINTS),
-                                  min_score=np.minimum(min_score_per_joint(conf["min_score"]),
-                                                       conf["skeleton_min_score"]))
-    skeletons, skel_stats = _skeletons_from(model, image_keys, obs_skel, scene.cameras, poses, conf)
-    skel_stats["joints_bone_outliers"] = smoothing.reject_bone_outliers(skeletons, conf["bone_outlier_rel"])
-    skel_stats["joints_interpolated"] = interpolate_gaps(skeletons, conf["max_gap_frames"])
-    skel_stats["joints_median_filtered"] = smoothing.median_filter(skeletons, conf["median_filter_frames"])
-    skel_stats["bone_length_cv"] = cv = smoothing.bone_length_cv(skeletons)
-    if cv is not None and conf["max_bone_length_cv"] is not None and cv > conf["max_bone_length_cv"] and not fixed:
-        raise ReconstructionError(
-            f"the reconstructed people are not rigid: their bones change length by {100 * cv:.0f}% over time "
-            f"(median; real people {100 * 0.05:.0f}% or less, max_bone_length_cv {conf['max_bone_length_cv']}): the "
-            f"cameras {sorted(poses)} probably do not see the same people, or the matching failed")
+    people = triangulate_people(scene, identities, mapped.model, db, refined.cam_from_world, conf)
     lap("triangulation_s")
-
-    # metric scale and world frame (the fixed poses are already metric, in their own world)
-    origin = conf["origin_camera"] or next(c for c in scene.camera_names if c in poses)
-    if origin not in poses:
-        raise ReconstructionError(f"origin camera {origin} did not register (registered: {sorted(poses)})")
-    if fixed:
-        factor, scale_info = 1.0, {"method": "fixed_cam_from_world"}
-        sim = Similarity()
-        frame_info = {"world_frame": "fixed_cam_from_world"}
-    else:
-        try:
-            if conf["camera_distance"] is not None:
-                a, b, metres = conf["camera_distance"]
-                factor, scale_info = scale.scale_from_camera_distance(poses, a, b, float(metres))
-            elif conf["lower_leg_m"] is not None:
-                factor, scale_info = scale.scale_from_lower_legs(skeletons, float(conf["lower_leg_m"]))
-            else:
-                factor, scale_info = scale.scale_from_statures(skeletons, float(conf["stature_m"]))
-        except ValueError as e:
-            raise ReconstructionError(f"metric scale: {e}") from None
-        frame_info = {"world_frame": conf["world_frame"], "origin_camera": origin}
-        if conf["world_frame"] == "floor":
-            try:
-                sim, info = scale.floor_frame(skeletons, poses[origin], factor, conf["ankle_height_m"])
-                frame_info.update(info)
-            except ValueError as e:
-                raise ReconstructionError(f"floor frame: {e}") from None
-        else:
-            sim = scale.camera_origin_frame(*poses[origin], factor)
-        model.transform(sim.to_pycolmap())
-        skeletons = {f: {p: sim.apply(j) for p, j in people.items()} for f, people in skeletons.items()}
-        poses = mapping.registered_poses(model, image_ids)
+    world = metric_world_frame(mapped.model, db.image_ids, refined.cam_from_world, people.skeletons,
+                               scene.camera_names, conf)
     lap("scale_s")
-
-    registered = [c for c in scene.camera_names if c in poses]
-    not_registered = {c: _failure_reason(c, diag[c], shared, conf, other_models)
-                      for c in scene.camera_names if c not in poses}
-    for c, why in not_registered.items():
-        logger.warning("camera %s not registered: %s", c, why)
-    report = {
-        "cameras_registered": registered,
-        "cameras_not_registered": not_registered,
-        "mapper": "fixed_cam_from_world" if fixed else conf["mapper"],
-        "mapper_runs": restarts,
-        "mapper_run_kept": None if best is None else best["seed"],
-        "mean_reprojection_error_px": float(model.compute_mean_reprojection_error()),
-        "num_points3D": int(model.num_points3D()),
-        "mean_track_length": float(model.compute_mean_track_length()) if model.num_points3D() else 0.0,
-        "num_keypoints": {c: int(len(obs.keys[c])) for c in obs.cameras},
-        "mapping_frames": {"rule": "every frame" if subset is None else
-                           f"{len(subset)} frames evenly spread (max_mapping_frames)",
-                           "frames": None if subset is None else [int(f) for f in subset]},
-        "pairs": {f"{a}-{b}": {"matches": int(len(m)),
-                               "inliers": int(geometries[(a, b)].inliers.sum()) if (a, b) in geometries else 0}
-                  for (a, b), m in raw_counts.items()},
-        "cameras": diag,
-        "scale_factor": float(factor),
-        "scale": scale_info,
-        "frame": frame_info,
-        "model_cleanup": stats,
-        "skeletons": {"num_frames": len(skeletons), **skel_stats},
-        "trc": trc_settings(scene, conf["fps"], frame_info["world_frame"]),
-        "timings_s": timings,
-        "scene_features": database.scene_feature_report(model, image_ids, sift, db_matches, db_geometries),
-    }
-    return Reconstruction(model=model, cam_from_world=poses, skeletons=skeletons, image_ids=image_ids,
-                          observations=obs, report=report, scene_rows=sift)
+    trc = export.trc_settings(scene, conf["fps"], world.world_frame)
+    report = export.report_of(scene, conf, corr, pairs, db, mapped, refined, people, world, trc, lap.timings)
+    return Reconstruction(model=mapped.model, cam_from_world=world.cam_from_world, skeletons=world.skeletons,
+                          image_ids=db.image_ids, observations=corr.observations, world_frame=world.world_frame,
+                          origin_camera=world.origin_camera, trc_fps=trc["fps"], report=report,
+                          scene_rows=db.scene_rows)
 
 
 # ----------------------------------------------------------------------------- the stage
-
-def scene_extent_m(poses) -> float:
-    centres = np.stack([camera_center(R, t) for R, t in poses.values()])
-    return float(np.linalg.norm(centres.max(0) - centres.min(0)))
-
-
-DEFAULT_FPS = 30.0
-
-
-def trc_settings(scene: Scene, fps: float | None, world_frame: str) -> dict:
-    """Frame rate and axes of the TRC files: ``fps``, else the videos' rate (when they agree), else
-    30; y up when the world frame is the floor's (OpenSim's convention), else the world frame as is."""
-    source = "option"
-    if fps is None:
-        from pme_sfm.media import open_media
-
-        rates = set()
-        for cam in scene.camera_names:
-            path = scene.media(cam)
-            if path is not None and path.is_file():
-                rate = open_media(path).info().fps
-                if rate:
-                    rates.add(round(float(rate), 3))
-        if len(rates) == 1:
-            fps, source = rates.pop(), "videos"
-        else:
-            fps, source = DEFAULT_FPS, "default (no single video frame rate; set --fps)"
-            logger.info("TRC files at %g fps: %s", fps, "the videos' rates differ" if rates else "no videos")
-    axes = "y up (floor frame, z up, turned to y up)" if world_frame == "floor" else f"as the world frame ({world_frame})"
-    return {"fps": float(fps), "fps_source": source, "axes": axes}
-
-
-def write_outputs(res: Reconstruction, cameras, out: Path, text: bool = False) -> None:
-    """Every output file of the stage into ``out`` (a temporary folder)."""
-    tic = time.perf_counter()
-    write_colmap_model(res.model, out / "sparse" / "0")
-    if text:
-        write_colmap_model(res.model, out / "sparse" / "0_text", text=True)
-    export.write_keypoints_index(out / "keypoints_index.npz", database.index_keys(res.observations.keys,
-                                                                                   res.scene_rows))
-    write_skeletons(out / "skeletons.jsonl", res.skeletons)
-    export.write_joints_ply(out / "joints.ply", res.skeletons)
-    depth = max(0.05, 0.1 * scene_extent_m(res.cam_from_world))
-    export.write_cameras_ply(out / "cameras.ply", cameras, res.cam_from_world, depth_m=depth)
-    from pme_sfm import pointcloud
-
-    pointcloud.write_reconstruction_views(out, res.model, res.skeletons, cameras, res.cam_from_world,
-                                          res.scene_rows, frustum_size_m=depth)
-    ref = res.report.get("frame", {}).get("origin_camera") or next(iter(res.cam_from_world))
-    write_json(out / "rig.json", export.rig_config(res.cam_from_world, ref), indent=2)
-    meta = {"adjusted": False, "error": res.report["mean_reprojection_error_px"], "units": "metres",
-            "source": "pme_sfm reconstruct"}
-    (out / "cameras.toml").write_text(export.calibration_toml(cameras, res.cam_from_world, meta))
-    trc = res.report["trc"]
-    rotation = export.YUP_FROM_ZUP if res.report["frame"]["world_frame"] == "floor" else None
-    export.write_trc_files(out / "trc", res.skeletons, trc["fps"], rotation)
-    res.report["timings_s"]["export_s"] = round(time.perf_counter() - tic, 3)
-    write_json(out / "report.json", res.report, indent=1)
-
 
 def main(scene_dir, identities_path, out_dir, config: dict | None = None) -> Path:
     """Reconstruct cameras and people into ``out_dir`` (each output appears complete, report.json
@@ -638,7 +317,7 @@ def main(scene_dir, identities_path, out_dir, config: dict | None = None) -> Pat
                         expected=["sparse", "skeletons.jsonl", "report.json"]) as tmp:
         res = run_reconstruction(scene, identities, tmp, conf)
         shutil.rmtree(tmp / ".work", ignore_errors=True)
-        write_outputs(res, scene.cameras, tmp, text=conf["text"])
+        export.write_outputs(res, scene.cameras, tmp, text=conf["text"])
     logger.info("reconstruct: %d/%d cameras registered, %d points, reprojection %.2f px, scale x%.4g, "
                 "%.1f s -> %s", len(res.report["cameras_registered"]), len(scene.camera_names),
                 res.report["num_points3D"], res.report["mean_reprojection_error_px"],

@@ -6,10 +6,14 @@ convention of ``pycolmap.Sim3d`` and ``Reconstruction.transform``.
 from __future__ import annotations
 
 import logging
+from dataclasses import dataclass
+
 import numpy as np
 
 from pme_sfm import skeleton
+from pme_sfm.errors import ReconstructionError
 from pme_sfm.geometry import Similarity, camera_center
+from pme_sfm.reconstruction import mapping
 
 logger = logging.getLogger(__name__)
 
@@ -152,3 +156,58 @@ def floor_frame(skeletons, origin_pose, scale: float, ankle_height_m: float = 0.
     origin = c - (c @ up - floor_h) * up  # the origin camera's foot point on the floor
     t = -scale * R @ origin
     return Similarity(scale, R, t), info
+
+
+# ----------------------------------------------------------------------------- the stage's step
+
+@dataclass
+class WorldFrame:
+    """Step 7 of ``reconstruct``: the output world frame, in metres (the model is transformed to it)."""
+
+    world_from_model: Similarity
+    scale_factor: float                               # metres per model unit
+    scale_info: dict                                  # how the scale was found (report.json "scale")
+    world_frame: str                                  # "camera", "floor" or "fixed_cam_from_world"
+    origin_camera: str | None                         # the camera at the origin (None with fixed poses)
+    frame_info: dict                                  # report.json "frame"
+    cam_from_world: dict[str, tuple[np.ndarray, np.ndarray]]  # registered poses in the world frame
+    skeletons: dict[int, dict[int, np.ndarray]]       # {frame: {id: [17 x 3]}} in the world frame
+
+
+def metric_scale(skeletons, poses, conf: dict) -> tuple[float, dict]:
+    """Metres per model unit from ``camera_distance``, else ``lower_leg_m``, else ``stature_m``."""
+    try:
+        if conf["camera_distance"] is not None:
+            a, b, metres = conf["camera_distance"]
+            return scale_from_camera_distance(poses, a, b, float(metres))
+        if conf["lower_leg_m"] is not None:
+            return scale_from_lower_legs(skeletons, float(conf["lower_leg_m"]))
+        return scale_from_statures(skeletons, float(conf["stature_m"]))
+    except ValueError as e:
+        raise ReconstructionError(f"metric scale: {e}") from None
+
+
+def metric_world_frame(model, image_ids: dict[str, int], poses, skeletons, camera_names: list[str],
+                       conf: dict) -> WorldFrame:
+    """Scale and move the model (in place), the poses and skeletons into the chosen world frame.
+    Fixed poses are already metric, in their own world: nothing moves."""
+    origin = conf["origin_camera"] or next(c for c in camera_names if c in poses)
+    if origin not in poses:
+        raise ReconstructionError(f"origin camera {origin} did not register (registered: {sorted(poses)})")
+    if conf["fixed_cam_from_world"]:
+        return WorldFrame(Similarity(), 1.0, {"method": "fixed_cam_from_world"}, "fixed_cam_from_world", None,
+                          {"world_frame": "fixed_cam_from_world"}, poses, skeletons)
+    factor, scale_info = metric_scale(skeletons, poses, conf)
+    frame_info = {"world_frame": conf["world_frame"], "origin_camera": origin}
+    if conf["world_frame"] == "floor":
+        try:
+            sim, info = floor_frame(skeletons, poses[origin], factor, conf["ankle_height_m"])
+            frame_info.update(info)
+        except ValueError as e:
+            raise ReconstructionError(f"floor frame: {e}") from None
+    else:
+        sim = camera_origin_frame(*poses[origin], factor)
+    model.transform(sim.to_pycolmap())
+    skeletons = {f: {p: sim.apply(j) for p, j in people.items()} for f, people in skeletons.items()}
+    return WorldFrame(sim, factor, scale_info, conf["world_frame"], origin, frame_info,
+                      mapping.registered_poses(model, image_ids), skeletons)
