@@ -97,7 +97,7 @@ class PairGeometry:
 
     E: [3 x 3] essential matrix, x_b^T E x_a = 0 on normalised coordinates; R [3 x 3], t [3]
     (|t| = 1, the scale is unknown): x_b = R x_a + t; inliers: [M] bool over the matches it was
-    estimated from (None when not kept). ``matching.geometric.TrackletPairGeometry`` adds the
+    estimated from (None when not kept). ``matching.tracklet_ransac.TrackletPairGeometry`` adds the
     counts of the tracklet-pair RANSAC.
     """
 

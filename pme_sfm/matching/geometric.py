@@ -2,7 +2,7 @@
 
 For users with keypoints only (e.g. Shelf: OpenPose detections, no images). Three steps:
 
-1. ``estimate_pair_geometries``: per camera pair, one essential matrix found by RANSAC over
+1. ``estimate_pair_geometries`` (``tracklet_ransac``): per camera pair, one essential matrix found by RANSAC over
    *tracklet pairs*. A hypothesis is a pair of long single-view tracks (camera a, camera b)
    overlapping in time; its joints over the common frames give an essential matrix
    (``cv2.findEssentialMat`` on normalised points, known intrinsics). The hypothesis scores
@@ -31,9 +31,10 @@ from dataclasses import dataclass, field
 import numpy as np
 from scipy.optimize import linear_sum_assignment
 
-from pme_sfm import skeleton
-from pme_sfm.geometry import PairGeometry, find_essential, skew, symmetric_epipolar_px
+from pme_sfm.geometry import PairGeometry, symmetric_epipolar_px
 from pme_sfm.matching.tracking import Track, track_camera
+from pme_sfm.matching.tracklet_ransac import (NormalisedKeypoints, TrackletPairGeometry, estimate_all, focal_px,
+                                              joint_mask, normalise_keypoints, track_maps)
 from pme_sfm.options import BOOL, COUNT, FRACTION, OBJECT, Number, merge_options
 from pme_sfm.scene import Camera, PoseFrame
 
@@ -61,20 +62,6 @@ default_conf = {
     "min_link_votes": 3,           # tracklets join one person when grouped together in >= this many frames
     "tracking": {"max_length": None, "max_gap_frames": 2},  # passed to track_camera
 }
-
-
-@dataclass
-class TrackletPairGeometry(PairGeometry):
-    """A ``geometry.PairGeometry`` (E, R, t: cam_b_from_cam_a, |t| = 1) found by the tracklet-pair RANSAC.
-
-    num_inliers: joint correspondences within the RANSAC threshold of E.
-    inlier_ratio: num_inliers / the correspondences E was refined on.
-    num_inlier_pairs: tracklet pairs (or labelled person pairs) that agree with E.
-    """
-
-    num_inliers: int = 0
-    inlier_ratio: float = 0.0
-    num_inlier_pairs: int = 0
 
 
 @dataclass
@@ -135,29 +122,6 @@ def _check_poses(cameras: dict[str, Camera], poses: dict) -> dict:
     return {cam: poses[cam] for cam in cameras if cam in poses}
 
 
-def _joint_mask(conf: dict) -> np.ndarray:
-    mask = np.zeros(skeleton.NUM_JOINTS, bool)
-    mask[list(range(skeleton.NUM_JOINTS) if conf["use_face_joints"] else skeleton.BODY_JOINTS)] = True
-    return mask
-
-
-def _focal(camera: Camera) -> float:
-    K = camera.K
-    return float((K[0, 0] + K[1, 1]) / 2)
-
-
-def _normalise(camera: Camera, kps: np.ndarray, min_score: float, joints: np.ndarray):
-    """Keypoints [P x 17 x 3] -> normalised xy [P x 17 x 2] and usable-joint mask [P x 17]."""
-    kps = np.asarray(kps, float)
-    if kps.size == 0:
-        kps = kps.reshape(0, skeleton.NUM_JOINTS, 3)
-    if kps.ndim != 3 or kps.shape[1:] != (skeleton.NUM_JOINTS, 3):
-        raise ValueError(f"{kps.shape=} but expected (P, {skeleton.NUM_JOINTS}, 3) COCO-17 keypoints.")
-    xy = camera.undistort_to_normalized(kps[..., :2].reshape(-1, 2)).reshape(len(kps), skeleton.NUM_JOINTS, 2)
-    seen = (kps[..., 2] > min_score) & joints[None]
-    return xy, seen
-
-
 def _cost_normalised(xa, sa, xb, sb, E, fa, fb, min_common_joints: int = 1) -> np.ndarray:
     """[Pa x Pb] mean symmetric epipolar distance (px) over shared joints; inf without enough."""
     out = np.full((len(xa), len(xb)), np.inf)
@@ -183,185 +147,14 @@ def epipolar_cost(camera_a: Camera, kps_a: np.ndarray, camera_b: Camera, kps_b: 
     see with score > min_score (body joints unless ``use_face_joints``); inf where they share
     fewer than ``min_common_joints``.
     """
-    joints = _joint_mask({"use_face_joints": use_face_joints})
-    xa, sa = _normalise(camera_a, kps_a, min_score, joints)
-    xb, sb = _normalise(camera_b, kps_b, min_score, joints)
-    return _cost_normalised(xa, sa, xb, sb, geometry.E, _focal(camera_a), _focal(camera_b),
+    joints = joint_mask({"use_face_joints": use_face_joints})
+    xa, sa = normalise_keypoints(camera_a, kps_a, min_score, joints)
+    xb, sb = normalise_keypoints(camera_b, kps_b, min_score, joints)
+    return _cost_normalised(xa, sa, xb, sb, geometry.E, focal_px(camera_a), focal_px(camera_b),
                             min_common_joints)
 
 
 # ----------------------------------------------------------------------------- pair geometry
-
-class _Normalised:
-    """Normalised keypoints of every detection, computed once: [(cam, frame)] -> (xy, seen)."""
-
-    def __init__(self, cameras, poses, conf):
-        joints = _joint_mask(conf)
-        self.data = {}
-        for cam, frames in poses.items():
-            if cam not in cameras:
-                continue
-            for f, pf in frames.items():
-                self.data[(cam, f)] = _normalise(cameras[cam], pf.keypoints, conf["min_joint_score"],
-                                                 joints)
-
-    def __getitem__(self, key):
-        return self.data[key]
-
-
-def _track_maps(tracks: dict[str, list[Track]]):
-    """{(cam, frame, det): track index in its camera} and per track {frame: det}."""
-    owner, per_track = {}, {}
-    for cam, tlist in tracks.items():
-        for k, t in enumerate(tlist):
-            per_track[(cam, k)] = dict(zip(t.frames, t.detections))
-            for f, d in zip(t.frames, t.detections):
-                owner[(cam, f, d)] = k
-    return owner, per_track
-
-
-@dataclass
-class _PairCorrespondences:
-    """All joint correspondences of all tracklet pairs of one camera pair, stacked."""
-
-    xa: np.ndarray          # [N x 2] normalised
-    xb: np.ndarray          # [N x 2]
-    group: np.ndarray       # [N] index of the (tracklet pair, frame) the correspondence belongs to
-    group_pair: np.ndarray  # [G] tracklet-pair index of each group
-    pair_groups: np.ndarray  # [T] number of groups (common frames) per tracklet pair
-    pair_slices: list        # per tracklet pair: slice into xa / xb
-    pairs: list              # per tracklet pair: (track a, track b)
-
-
-def _collect(cam_a, cam_b, tracks, norm, conf, detection_pairs=None) -> _PairCorrespondences | None:
-    """Correspondences of (tracklet a, tracklet b) pairs with enough common frames.
-
-    ``detection_pairs``: instead of tracklet pairs, a list of "pairs" each being a list of
-    (frame, det_a, det_b) (labelled correspondences).
-    """
-    if detection_pairs is None:
-        _, per_track = _track_maps({cam_a: tracks[cam_a], cam_b: tracks[cam_b]})
-        detection_pairs, pair_ids = [], []
-        for i, j in itertools.product(range(len(tracks[cam_a])), range(len(tracks[cam_b]))):
-            ma, mb = per_track[(cam_a, i)], per_track[(cam_b, j)]
-            common = sorted(set(ma) & set(mb))
-            if len(common) >= conf["min_common_frames"]:
-                detection_pairs.append([(f, ma[f], mb[f]) for f in common])
-                pair_ids.append((i, j))
-    else:
-        pair_ids = list(range(len(detection_pairs)))
-    xa, xb, group, group_pair, pair_groups, slices, pairs = [], [], [], [], [], [], []
-    n = g = 0
-    for pid, triples in zip(pair_ids, detection_pairs):
-        start, n_groups = n, 0
-        for f, da, db in triples:
-            (pa, sa), (pb, sb) = norm[(cam_a, f)], norm[(cam_b, f)]
-            both = sa[da] & sb[db]
-            k = int(both.sum())
-            if k < conf["min_common_joints"]:
-                continue
-            xa.append(pa[da][both]); xb.append(pb[db][both])
-            group.append(np.full(k, g)); group_pair.append(len(pairs))
-            g += 1; n += k; n_groups += 1
-        if n_groups:
-            slices.append(slice(start, n)); pairs.append(pid); pair_groups.append(n_groups)
-    if not pairs:
-        return None
-    return _PairCorrespondences(np.concatenate(xa), np.concatenate(xb), np.concatenate(group),
-                                np.array(group_pair), np.array(pair_groups), slices, pairs)
-
-
-def _spread(sel: np.ndarray, max_points: int) -> np.ndarray:
-    """At most ``max_points`` of the indices ``sel``, evenly spaced (deterministic)."""
-    if len(sel) <= max_points:
-        return sel
-    return sel[np.linspace(0, len(sel) - 1, max_points).round().astype(int)]
-
-
-def _refine_pose(xa, xb, R, t, fa, fb, scale_px):
-    """Robust least squares of the symmetric epipolar distance (px) over R, t (|t| = 1)."""
-    from scipy.optimize import least_squares
-    from scipy.spatial.transform import Rotation
-
-    def residuals(x):
-        E = skew(x[3:] / np.linalg.norm(x[3:])) @ Rotation.from_rotvec(x[:3]).as_matrix()
-        return symmetric_epipolar_px(E, xa, xb, fa, fb)
-
-    x0 = np.concatenate([Rotation.from_matrix(R).as_rotvec(), t / np.linalg.norm(t)])
-    sol = least_squares(residuals, x0, loss="soft_l1", f_scale=scale_px, max_nfev=100)
-    # the refinement must not make things worse (it can only fail on degenerate input)
-    if np.sum(np.minimum(sol.fun, 3 * scale_px)) > np.sum(np.minimum(residuals(x0), 3 * scale_px)):
-        return R, t / np.linalg.norm(t)
-    return Rotation.from_rotvec(sol.x[:3]).as_matrix(), sol.x[3:] / np.linalg.norm(sol.x[3:])
-
-
-def _agreement(E, corr: _PairCorrespondences, fa, fb, conf):
-    """Per tracklet pair: the fraction of its common frames that agree with E [T];
-    per (pair, frame) group: whether it agrees [G]."""
-    d = symmetric_epipolar_px(E, corr.xa, corr.xb, fa, fb)
-    n_groups = len(corr.group_pair)
-    frame_mean = (np.bincount(corr.group, weights=d, minlength=n_groups)
-                  / np.maximum(np.bincount(corr.group, minlength=n_groups), 1))
-    good = frame_mean < conf["agree_threshold_px"]
-    fraction = np.bincount(corr.group_pair, weights=good.astype(float),
-                           minlength=len(corr.pairs)) / corr.pair_groups
-    return fraction, good
-
-
-def _fit_pair(cam_a: Camera, cam_b: Camera, corr: _PairCorrespondences, conf,
-              hypotheses: list[np.ndarray]) -> TrackletPairGeometry | None:
-    """RANSAC over hypotheses (each: indices of the correspondences E is fitted on)."""
-    import cv2
-
-    fa, fb = _focal(cam_a), _focal(cam_b)
-    focal = (fa + fb) / 2
-    best, best_score = None, -1.0
-    for sel in hypotheses:
-        sel = _spread(sel, conf["max_fit_points"])
-        E, _ = find_essential(corr.xa[sel], corr.xb[sel], conf["ransac_threshold_px"] / focal, 0.999,
-                              conf["ransac_iterations"], min_points=8)
-        if E is None:
-            continue
-        agree = _agreement(E, corr, fa, fb, conf)[0] >= conf["agree_min_fraction"]
-        # score = common frames of agreeing pairs: long consistent overlaps count most
-        score = float(corr.pair_groups[agree].sum())
-        if score > best_score:
-            best, best_score = E, score
-    if best is None:
-        return None
-    E, sel = best, None
-    for _ in range(max(conf["refine_iterations"], 1)):
-        fraction, good = _agreement(E, corr, fa, fb, conf)
-        agree = fraction >= conf["agree_min_fraction"]
-        if agree.sum() < conf["min_agreeing_pairs"]:
-            return None
-        # refit on the agreeing frames of the agreeing pairs only
-        sel_new = np.flatnonzero(agree[corr.group_pair[corr.group]] & good[corr.group])
-        fit = _spread(sel_new, 5 * conf["max_fit_points"])
-        E_new, _ = find_essential(corr.xa[fit], corr.xb[fit], conf["ransac_threshold_px"] / focal, 0.999,
-                                  min_points=8)
-        if E_new is None:
-            break
-        E, sel = E_new, sel_new
-    agree = _agreement(E, corr, fa, fb, conf)[0] >= conf["agree_min_fraction"]
-    if sel is None or agree.sum() < conf["min_agreeing_pairs"]:
-        return None
-    d = symmetric_epipolar_px(E, corr.xa[sel], corr.xb[sel], fa, fb)
-    inl = sel[d < conf["ransac_threshold_px"]]
-    if len(inl) < 8:
-        return None
-    fit = _spread(inl, 5 * conf["max_fit_points"])
-    _, R, t, _ = cv2.recoverPose(E, corr.xa[fit], corr.xb[fit])
-    # RANSAC's E comes from a minimal sample: refine it on all agreeing correspondences
-    fit = _spread(sel, 5 * conf["max_fit_points"])
-    R, t = _refine_pose(corr.xa[fit], corr.xb[fit], R, t.ravel(), fa, fb, conf["ransac_threshold_px"])
-    E = skew(t) @ R
-    d = symmetric_epipolar_px(E, corr.xa[sel], corr.xb[sel], fa, fb)
-    inl = sel[d < conf["ransac_threshold_px"]]
-    agree = _agreement(E, corr, fa, fb, conf)[0] >= conf["agree_min_fraction"]
-    return TrackletPairGeometry(E=E, R=R, t=t, num_inliers=len(inl),
-                        inlier_ratio=len(inl) / len(sel), num_inlier_pairs=int(agree.sum()))
-
 
 def estimate_pair_geometries(cameras: dict[str, Camera], poses: dict[str, dict[int, PoseFrame]],
                              tracks: dict[str, list[Track]] | None = None, config: dict | None = None,
@@ -379,66 +172,7 @@ def estimate_pair_geometries(cameras: dict[str, Camera], poses: dict[str, dict[i
     poses = _check_poses(cameras, poses)
     if tracks is None and labels is None:
         tracks = _make_tracks(cameras, poses, conf)
-    return _estimate(cameras, poses, tracks, conf, _Normalised(cameras, poses, conf), labels)
-
-
-def _estimate(cameras, poses, tracks, conf, norm, labels=None):
-    names = [c for c in cameras if c in poses]
-    out = {}
-    for cam_a, cam_b in itertools.combinations(names, 2):
-        if labels is not None:
-            corr = _collect(cam_a, cam_b, None, norm, conf, _labelled_pairs(cam_a, cam_b, poses, labels))
-            pair_conf = {**conf, "min_agreeing_pairs": 1}  # one labelled person can suffice
-        else:
-            corr, pair_conf = _collect(cam_a, cam_b, tracks, norm, conf), conf
-        if corr is None:
-            logger.info("cameras %s-%s: no common tracklets", cam_a, cam_b)
-            continue
-        if labels is not None:
-            # the labelled correspondences are trusted: one hypothesis made of all of them
-            hyps = [np.arange(len(corr.xa))]
-        else:
-            hyps = _hypotheses(corr, conf)
-        geom = _fit_pair(cameras[cam_a], cameras[cam_b], corr, pair_conf, hyps)
-        if geom is None:
-            logger.info("cameras %s-%s: no consistent epipolar geometry", cam_a, cam_b)
-            continue
-        logger.info("cameras %s-%s: %d agreeing pairs, %d inlier joints (%.0f%%)", cam_a, cam_b,
-                    geom.num_inlier_pairs, geom.num_inliers, 100 * geom.inlier_ratio)
-        out[(cam_a, cam_b)] = geom
-    return out
-
-
-def _hypotheses(corr: _PairCorrespondences, conf) -> list[np.ndarray]:
-    """Correspondence index sets to fit E on: single tracklet pairs (longest overlap first),
-    then unions of two pairs of distinct people (a person standing still alone is a nearly
-    degenerate structure; two people apart constrain E much better)."""
-    order = np.argsort(-corr.pair_groups, kind="stable")
-    span = [np.arange(corr.pair_slices[p].start, corr.pair_slices[p].stop) for p in range(len(corr.pairs))]
-    hyps = [span[p] for p in order[:conf["max_hypotheses"]]]
-    top = order[:conf["max_pair_hypotheses"]]
-    for p, q in itertools.combinations(top, 2):
-        (ia, ib), (ja, jb) = corr.pairs[p], corr.pairs[q]
-        if ia != ja and ib != jb:
-            half = conf["max_fit_points"] // 2
-            hyps.append(np.concatenate([_spread(span[p], half), _spread(span[q], half)]))
-    return hyps
-
-
-def _labelled_pairs(cam_a, cam_b, poses, labels):
-    """Per person id, the (frame, det_a, det_b) where both cameras labelled that id."""
-    per_id: dict[int, list] = {}
-    for f in sorted(set(poses[cam_a]) & set(poses[cam_b])):
-        ia, ib = labels.get((cam_a, f)), labels.get((cam_b, f))
-        if ia is None or ib is None:
-            continue
-        for da, pid in enumerate(np.asarray(ia)):
-            if pid < 0:
-                continue
-            hits = np.flatnonzero(np.asarray(ib) == pid)
-            if len(hits) == 1:
-                per_id.setdefault(int(pid), []).append((f, da, int(hits[0])))
-    return [per_id[k] for k in sorted(per_id)]
+    return estimate_all(cameras, poses, tracks, conf, NormalisedKeypoints(cameras, poses, conf), labels)
 
 
 def make_tracks(cameras: dict[str, Camera], poses: dict[str, dict[int, PoseFrame]],
@@ -459,7 +193,7 @@ def _frame_costs(cameras, poses, geometries, norm, conf):
     """Raw per-frame costs {(cam_a, cam_b, frame): [Pa x Pb]} for the pairs with a geometry."""
     raw = {}
     for (cam_a, cam_b), geom in geometries.items():
-        fa, fb = _focal(cameras[cam_a]), _focal(cameras[cam_b])
+        fa, fb = focal_px(cameras[cam_a]), focal_px(cameras[cam_b])
         for f in sorted(set(poses[cam_a]) & set(poses[cam_b])):
             (xa, sa), (xb, sb) = norm[(cam_a, f)], norm[(cam_b, f)]
             raw[(cam_a, cam_b, f)] = _cost_normalised(xa, sa, xb, sb, geom.E, fa, fb,
@@ -548,38 +282,12 @@ def _cluster_tracklets(votes: dict, per_track: dict, min_votes: int) -> dict:
     return {t: index[root(t)] for t in per_track}
 
 
-def match_by_geometry(cameras: dict[str, Camera], poses: dict[str, dict[int, PoseFrame]],
-                      tracks: dict[str, list[Track]] | None = None,
-                      config: dict | None = None) -> GeometricMatching:
-    """Match people across cameras from keypoints and time alone.
-
-    cameras: {name: Camera} (intrinsics only); poses: {camera: {frame: PoseFrame}};
-    tracks: long tracklets per camera (made with ``config["tracking"]`` when None);
-    config: overrides of ``default_conf`` (unknown keys raise ValueError).
-    Returns a ``GeometricMatching``: ``.ids[(camera, frame)]`` holds one person id per pose
-    entry in file order (-1 = unmatched; ids are consistent over the sequence),
-    ``.geometries`` the camera-pair geometries, ``.tracks`` the tracklets, ``.info`` counts.
-    """
-    conf = _config(config)
-    poses = _check_poses(cameras, poses)
-    if tracks is None:
-        tracks = _make_tracks(cameras, poses, conf)
-    owner, per_track = _track_maps(tracks)
-    for cam, frames in poses.items():
-        for f, pf in frames.items():
-            for d in range(len(pf)):
-                if (cam, f, d) not in owner:
-                    raise ValueError(f"detection {d} of camera {cam!r} frame {f} is in no track; "
-                                     "tracks must cover every detection (see track_camera).")
-    norm = _Normalised(cameras, poses, conf)
-    geometries = _estimate(cameras, poses, tracks, conf, norm)
-    raw = _frame_costs(cameras, poses, geometries, norm, conf)
-
-    # 1. per-frame groups
-    all_frames = sorted({f for frames in poses.values() for f in frames})
+def _group_frames(poses, geometries, raw, owner, per_track, conf):
+    """Step 1: per frame, the groups of detections across cameras ({frame: [[(camera, det)]]}) and
+    the votes for tracklet links they cast ({((cam, k), (cam, k)): frames grouped together})."""
     groups_by_frame: dict[int, list[list[tuple[str, int]]]] = {}
     votes: dict = {}
-    for f in all_frames:
+    for f in sorted({f for frames in poses.values() for f in frames}):
         nodes = [(cam, d) for cam in poses if f in poses[cam] for d in range(len(poses[cam][f]))]
         index = {n: i for i, n in enumerate(nodes)}
         cost = np.full((len(nodes), len(nodes)), np.inf)
@@ -597,15 +305,17 @@ def match_by_geometry(cameras: dict[str, Camera], poses: dict[str, dict[int, Pos
             members = sorted((cam, owner[(cam, f, d)]) for cam, d in g)
             for ta, tb in itertools.combinations(members, 2):
                 votes[(ta, tb)] = votes.get((ta, tb), 0) + 1
+    return groups_by_frame, votes
 
-    # 2. tracklets -> people; each frame's groups take their tracklets' person ids
-    person_of = _cluster_tracklets(votes, per_track, conf["min_link_votes"])
+
+def _assign_ids(poses, groups_by_frame, person_of, owner):
+    """Step 2: each frame's groups take the person id of their tracklets (Hungarian assignment on
+    the votes); ids renumbered 0..K-1 by first appearance. Returns (ids, groups, fresh groups)."""
     next_id = max(person_of.values(), default=-1) + 1
     ids = {(cam, f): np.full(len(pf), -1, dtype=int) for cam, frames in poses.items()
            for f, pf in frames.items()}
     num_groups = num_fresh = 0
-    for f in all_frames:
-        groups = groups_by_frame[f]
+    for f, groups in groups_by_frame.items():
         if not groups:
             continue
         num_groups += len(groups)
@@ -628,13 +338,45 @@ def match_by_geometry(cameras: dict[str, Camera], poses: dict[str, dict[int, Pos
             if v >= 0 and v not in order:
                 order[v] = len(order)
     ids = {k: np.array([order.get(v, -1) for v in arr], dtype=int) for k, arr in ids.items()}
+    return ids, num_groups, num_fresh
+
+
+def match_by_geometry(cameras: dict[str, Camera], poses: dict[str, dict[int, PoseFrame]],
+                      tracks: dict[str, list[Track]] | None = None,
+                      config: dict | None = None) -> GeometricMatching:
+    """Match people across cameras from keypoints and time alone.
+
+    cameras: {name: Camera} (intrinsics only); poses: {camera: {frame: PoseFrame}};
+    tracks: long tracklets per camera (made with ``config["tracking"]`` when None);
+    config: overrides of ``default_conf`` (unknown keys raise ValueError).
+    Returns a ``GeometricMatching``: ``.ids[(camera, frame)]`` holds one person id per pose
+    entry in file order (-1 = unmatched; ids are consistent over the sequence),
+    ``.geometries`` the camera-pair geometries, ``.tracks`` the tracklets, ``.info`` counts.
+    """
+    conf = _config(config)
+    poses = _check_poses(cameras, poses)
+    if tracks is None:
+        tracks = _make_tracks(cameras, poses, conf)
+    owner, per_track = track_maps(tracks)
+    for cam, frames in poses.items():
+        for f, pf in frames.items():
+            for d in range(len(pf)):
+                if (cam, f, d) not in owner:
+                    raise ValueError(f"detection {d} of camera {cam!r} frame {f} is in no track; "
+                                     "tracks must cover every detection (see track_camera).")
+    norm = NormalisedKeypoints(cameras, poses, conf)
+    geometries = estimate_all(cameras, poses, tracks, conf, norm)
+    raw = _frame_costs(cameras, poses, geometries, norm, conf)
+    groups_by_frame, votes = _group_frames(poses, geometries, raw, owner, per_track, conf)
+    person_of = _cluster_tracklets(votes, per_track, conf["min_link_votes"])
+    ids, num_groups, num_fresh = _assign_ids(poses, groups_by_frame, person_of, owner)
     info = {
         "num_camera_pairs": len(list(itertools.combinations(poses, 2))),
         "num_camera_pairs_with_geometry": len(geometries),
         "num_tracks": sum(len(t) for t in tracks.values()),
         "num_groups": num_groups,
         "num_groups_without_track_person": num_fresh,
-        "num_people": len(order),
+        "num_people": len({v for arr in ids.values() for v in arr if v >= 0}),
         "num_matched_detections": int(sum((v >= 0).sum() for v in ids.values())),
         "num_detections": int(sum(len(v) for v in ids.values())),
     }

@@ -75,13 +75,13 @@ def triangulate_skeletons(obs: Observations, cameras: dict[str, Camera],
     """{frame: {id: [17 x 3]}} in the poses' frame: robust DLT of every joint from the adjusted poses
     (after relabelling left/right swaps with ``fix_left_right``); ``model_points`` ({packed key:
     xyz}, e.g. COLMAP's points) replace the DLT where given. Returns (skeletons, counts)."""
-    allk, X, used, _ = triangulate_keys(obs, cameras, poses, max_error_px, min_angle_deg)
+    allk, X, _, _ = triangulate_keys(obs, cameras, poses, max_error_px, min_angle_deg)
     swaps: dict[str, int] = {}
     if fix_left_right:
         ok = np.isfinite(X).all(1)
         obs, swaps = fix_left_right_swaps(obs, cameras, poses, dict(zip(allk[ok], X[ok])), max_error_px)
         if sum(swaps.values()):
-            allk, X, used, _ = triangulate_keys(obs, cameras, poses, max_error_px, min_angle_deg)
+            allk, X, _, _ = triangulate_keys(obs, cameras, poses, max_error_px, min_angle_deg)
     source = np.where(np.isfinite(X).all(1), 2, 0)  # 2 = DLT
     if model_points:
         mk = np.fromiter(model_points, np.int64)
