@@ -509,19 +509,25 @@ def _noise_scale(tracks_a, tracks_b, fps_a, fps_b, hyp, tau: float, conf: dict) 
     return float(max(tau, 2.0 * 1.4826 * np.median(e)))
 
 
-def _explained_pairs(tracks_a, tracks_b, fps_a, fps_b, k: float, E: np.ndarray, tau: float, conf: dict):
-    """Tracklet pairs of which E explains at least half the joints at offset k (the same people)."""
-    out = []
+def _sampson_at(tracks_a, tracks_b, fps_a, fps_b, offset: float, E: np.ndarray, conf: dict):
+    """For each tracklet pair with common joints at one offset: (a, b, xa, xb, valid, squared
+    Sampson errors under E)."""
     for a in tracks_a:
         for b in tracks_b:
-            c = _correspondences(a, b, fps_a, fps_b, np.array([k]), conf)
+            c = _correspondences(a, b, fps_a, fps_b, np.array([offset]), conf)
             if c is None:
                 continue
             xa, xb = c[0][0], c[1][0]
             valid = np.isfinite(xa).all(-1) & np.isfinite(xb).all(-1)
-            e2 = _sampson2(E, _homogeneous(xa, valid), _homogeneous(xb, valid))
-            if valid.sum() >= 16 and (valid & (e2 < 4 * tau ** 2)).sum() >= 0.5 * valid.sum():
-                out.append((a, b))
+            yield a, b, xa, xb, valid, _sampson2(E, _homogeneous(xa, valid), _homogeneous(xb, valid))
+
+
+def _explained_pairs(tracks_a, tracks_b, fps_a, fps_b, k: float, E: np.ndarray, tau: float, conf: dict):
+    """Tracklet pairs of which E explains at least half the joints at offset k (the same people)."""
+    out = []
+    for a, b, _, _, valid, e2 in _sampson_at(tracks_a, tracks_b, fps_a, fps_b, k, E, conf):
+        if valid.sum() >= 16 and (valid & (e2 < 4 * tau ** 2)).sum() >= 0.5 * valid.sum():
+            out.append((a, b))
     return out
 
 
@@ -608,18 +614,11 @@ def refine_essential(cam_a: Camera, cam_b: Camera, tracks_a, tracks_b, fps_a, fp
     (the right person pairs), with Cauchy reweighting."""
     tau = conf["threshold_px"] / _focal(cam_a, cam_b)
     xs_a, xs_b = [], []
-    for a in tracks_a:
-        for b in tracks_b:
-            c = _correspondences(a, b, fps_a, fps_b, np.array([offset_b_frames]), conf)
-            if c is None:
-                continue
-            xa, xb = c[0][0], c[1][0]
-            valid = np.isfinite(xa).all(-1) & np.isfinite(xb).all(-1)
-            e2 = _sampson2(E, _homogeneous(xa, valid), _homogeneous(xb, valid))
-            if (valid & (e2 < tau ** 2)).sum() >= 0.5 * max(valid.sum(), 1):
-                keep = valid & (e2 < 9 * tau ** 2)
-                xs_a.append(xa[keep])
-                xs_b.append(xb[keep])
+    for _, _, xa, xb, valid, e2 in _sampson_at(tracks_a, tracks_b, fps_a, fps_b, offset_b_frames, E, conf):
+        if (valid & (e2 < tau ** 2)).sum() >= 0.5 * max(valid.sum(), 1):
+            keep = valid & (e2 < 9 * tau ** 2)
+            xs_a.append(xa[keep])
+            xs_b.append(xb[keep])
     if not xs_a or sum(len(x) for x in xs_a) < 16:
         return E
     E2, _ = fit_essential(np.concatenate(xs_a)[None], np.concatenate(xs_b)[None], tau, iterations=5)

@@ -4,7 +4,6 @@ message without Ray."""
 from __future__ import annotations
 
 import logging
-import os
 import sys
 from pathlib import Path
 
@@ -16,18 +15,7 @@ from pme_sfm import detect_people
 from pme_sfm.detect_ray import CRASH_ENV, Chunk, merge_chunks, plan_chunks
 from pme_sfm.errors import InputError, StageError
 from pme_sfm.media import open_media
-from test_detect import VIDEO_SIZES, write_cameras
-
-
-@pytest.fixture
-def video_scene(tmp_path):
-    videos = shared_path("data", "pose2sim_single", "videos")
-    root = tmp_path / "scene"
-    (root / "videos").mkdir(parents=True)
-    for cam in VIDEO_SIZES:
-        os.symlink(videos / f"{cam}.mp4", root / "videos" / f"{cam}.mp4")
-    write_cameras(root, VIDEO_SIZES)
-    return root
+from test_detect import VIDEO_SIZES, video_scene, write_cameras  # noqa: F401 (video_scene: a fixture)
 
 
 def _positions(chunk: Chunk, n: int, every: int) -> list[int]:
