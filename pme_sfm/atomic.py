@@ -165,14 +165,11 @@ def staged_outputs(out_dir: str | Path, overwrite: bool = True, last: tuple[str,
     before the work starts, every written entry again at the end.
     """
     out_dir = Path(out_dir)
-    check_output_dir(out_dir, inputs, replace=False)
+    created = not out_dir.exists()
+    claim_output_dir(out_dir, inputs)  # an existing folder it may claim is empty or pme_sfm's already
     clashes = [n for n in expected if (out_dir / n).exists()]
     if clashes and not overwrite:
         raise FileExistsError(f"{out_dir} already holds {clashes} (use --overwrite to replace)")
-    created = not out_dir.exists()
-    out_dir.mkdir(parents=True, exist_ok=True)
-    if not (out_dir / MARKER).is_file():
-        _write_marker(out_dir)
     remove_stale_temporaries(out_dir, "stage")
     remove_stale_temporaries(out_dir.parent, out_dir.name)
     tmp = Path(tempfile.mkdtemp(prefix=f".tmp-stage-{os.getpid()}-", dir=out_dir))

@@ -21,6 +21,23 @@ def is_number(value) -> bool:
     return isinstance(value, (int, float)) and not isinstance(value, bool)
 
 
+def real_number(value) -> float | None:
+    """``value`` as a finite float if it is a number (not a bool), else None."""
+    if not is_number(value):
+        return None
+    try:
+        value = float(value)
+    except OverflowError:  # an integer like 10**400
+        return None
+    return value if math.isfinite(value) else None
+
+
+def whole_number(value) -> int | None:
+    """``value`` as an int if it is an integer (or a float with no fraction), else None."""
+    number = real_number(value)
+    return int(number) if number is not None and number == int(number) else None
+
+
 @dataclass(frozen=True)
 class Number:
     """A finite int or float (not a bool) in [low, high] (ends open when ``*_open``); ``integer``:
@@ -33,13 +50,8 @@ class Number:
     high_open: bool = False
 
     def accepts(self, value) -> bool:
-        if not is_number(value):
-            return False
-        try:
-            number = float(value)
-        except OverflowError:
-            return False
-        if not math.isfinite(number) or (self.integer and number != int(number)):
+        number = real_number(value)
+        if number is None or (self.integer and number != int(number)):
             return False
         if self.low is not None and (number <= self.low if self.low_open else number < self.low):
             return False

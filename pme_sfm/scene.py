@@ -19,7 +19,6 @@ from __future__ import annotations
 
 import json
 import logging
-import math
 import re
 import unicodedata
 from dataclasses import dataclass, field
@@ -30,6 +29,7 @@ import numpy as np
 from pme_sfm import skeleton
 from pme_sfm.atomic import atomic_dir, write_json, write_jsonl
 from pme_sfm.errors import InputError
+from pme_sfm.options import real_number, whole_number
 
 logger = logging.getLogger(__name__)
 
@@ -231,23 +231,6 @@ def check_camera_name(name, source) -> str:
     if len(name.encode("utf-8")) > 200:
         raise InputError(f"{source}: camera name {name[:20]!r}... is longer than 200 bytes")
     return name
-
-
-def real_number(value) -> float | None:
-    """``value`` as a finite float if it is a JSON number (not a bool), else None."""
-    if isinstance(value, bool) or not isinstance(value, (int, float)):
-        return None
-    try:
-        value = float(value)
-    except OverflowError:  # an integer like 10**400
-        return None
-    return value if math.isfinite(value) else None
-
-
-def whole_number(value) -> int | None:
-    """``value`` as an int if it is a JSON integer (or a float with no fraction), else None."""
-    number = real_number(value)
-    return int(number) if number is not None and number == int(number) else None
 
 
 def parse_camera(name: str, entry, source: Path) -> Camera:
