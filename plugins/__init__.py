@@ -8,13 +8,17 @@ Interfaces (all pixels in OpenCV's convention: the centre of the top-left pixel 
 
 A backend is one small file in this package that subclasses one of these and registers
 itself by name with ``@register("detector" | "pose" | "reid", "<name>")``; ``create`` finds it
-by name (every module of the package is imported on first look-up). Model files are explicit
+by name (every module of the package is imported on first look-up). A backend in another installed
+package registers through the entry point group ``pme_sfm.plugins`` (``[options.entry_points]
+pme_sfm.plugins = my_detector = my_package.my_detector`` in its setup.cfg): the module named is imported on
+first look-up and registers itself with the same decorator. Model files are explicit
 paths: ``resolve_model(conf, models_dir)`` looks for the file as given, then in ``models_dir``,
 then in ``$PME_SFM_MODELS``; nothing is ever downloaded.
 """
 from __future__ import annotations
 
 import importlib
+import importlib.metadata
 import logging
 import os
 import pkgutil
@@ -28,6 +32,7 @@ from pme_sfm.options import merge_options
 logger = logging.getLogger(__name__)
 
 MODELS_ENV = "PME_SFM_MODELS"
+ENTRY_POINT_GROUP = "pme_sfm.plugins"
 KINDS = ("detector", "pose", "reid")
 _REGISTRY: dict[str, dict[str, type]] = {kind: {} for kind in KINDS}
 _discovered = False
@@ -57,6 +62,12 @@ def _discover() -> None:
     for info in pkgutil.iter_modules(__path__):
         if not info.name.startswith("_"):
             importlib.import_module(f"{__name__}.{info.name}")
+    for entry in importlib.metadata.entry_points(group=ENTRY_POINT_GROUP):
+        try:
+            entry.load()
+        except Exception as e:  # a broken third-party backend must not take the built-in ones down
+            logger.warning("backend entry point %r (%s) of group %s failed to load and is ignored: %s: %s",
+                           entry.name, entry.value, ENTRY_POINT_GROUP, type(e).__name__, e)
     _discovered = True
 
 

@@ -3,7 +3,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from plugins import ReID, l2_normalize, register
+from pme_sfm.plugins import ReID, l2_normalize, register
 from pme_sfm.skeleton import JOINT_INDEX as J
 from pme_sfm.options import FRACTION, ListOf, Number
 

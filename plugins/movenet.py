@@ -5,7 +5,7 @@ from pathlib import Path
 
 import numpy as np
 
-from plugins import (PoseEstimator, apply_affine, crop_affine, fixed_hw, invert_affine, onnx_session,
+from pme_sfm.plugins import (PoseEstimator, apply_affine, crop_affine, fixed_hw, invert_affine, onnx_session,
                      register, resolve_model, run_batched)
 from pme_sfm.options import TEXT, Kind, Number
 

@@ -12,7 +12,7 @@ from pathlib import Path
 
 import numpy as np
 
-from plugins import PoseEstimator, register
+from pme_sfm.plugins import PoseEstimator, register
 from pme_sfm.errors import InputError
 from pme_sfm.scene import frame_index_from_name, read_openpose_json
 from pme_sfm.options import Kind, TEXT

@@ -5,7 +5,7 @@ from pathlib import Path
 
 import numpy as np
 
-from plugins import ReID, fixed_hw, l2_normalize, onnx_session, register, resolve_model, run_batched
+from pme_sfm.plugins import ReID, fixed_hw, l2_normalize, onnx_session, register, resolve_model, run_batched
 from pme_sfm.errors import InputError
 from pme_sfm.options import Kind, ListOf, Number, OBJECT, TEXT
 

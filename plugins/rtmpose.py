@@ -5,8 +5,8 @@ from pathlib import Path
 
 import numpy as np
 
-from plugins import PoseEstimator, fixed_hw, onnx_session, register, resolve_model
-from plugins.movenet import crop_people, crop_to_image
+from pme_sfm.plugins import PoseEstimator, fixed_hw, onnx_session, register, resolve_model
+from pme_sfm.plugins.movenet import crop_people, crop_to_image
 from pme_sfm.errors import InputError
 from pme_sfm.options import Kind, ListOf, Number, TEXT
 

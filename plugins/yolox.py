@@ -5,7 +5,7 @@ from pathlib import Path
 
 import numpy as np
 
-from plugins import Detector, fixed_hw, onnx_session, register, resolve_model
+from pme_sfm.plugins import Detector, fixed_hw, onnx_session, register, resolve_model
 from pme_sfm.options import FRACTION, Kind, Number, TEXT
 
 STRIDES = (8, 16, 32)

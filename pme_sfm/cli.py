@@ -24,13 +24,13 @@ COMMANDS = {
     "init": ("pme_sfm.init_scene", "a scene folder from videos: cameras.json (size, fps; intrinsics unknown or imported)"),
     "synth": ("pme_sfm.synth.synthesize", "write a synthetic scene folder with ground truth"),
     "convert": ("pme_sfm.datasets.convert", "turn a real dataset (Shelf, Panoptic, ...) into a scene folder"),
-    "detect": ("pme_sfm.detect_people", "people, 2D joints and re-ID features from videos or images"),
+    "detect": ("pme_sfm.detect.detect_people", "people, 2D joints and re-ID features from videos or images"),
     "sync": ("pme_sfm.synchronize", "time offsets between unsynchronised cameras -> OUT/sync.json, OUT/synced/"),
     "match": ("pme_sfm.matching.match_people", "match people across cameras (PME) -> identities.jsonl"),
     "reconstruct": ("pme_sfm.reconstruction.reconstruct", "cameras and 3D people with COLMAP"),
-    "overlays": ("pme_sfm.overlays", "draw each view's people in one colour per identity (a picture to check)"),
-    "merge": ("pme_sfm.merge_models", "align a scene (e.g. SIFT) model to the people's model and merge them"),
-    "models": ("pme_sfm.models", "check the ONNX model files detect can use (found, signature, sha256, sources)"),
+    "overlays": ("pme_sfm.export.overlays", "draw each view's people in one colour per identity (a picture to check)"),
+    "merge": ("pme_sfm.export.merge_models", "align a scene (e.g. SIFT) model to the people's model and merge them"),
+    "models": ("pme_sfm.detect.models", "check the ONNX model files detect can use (found, signature, sha256, sources)"),
     "view": ("pme_sfm.viewer", "a Rerun recording of cameras, views and people over time (OUT/recording.rrd)"),
 }
 

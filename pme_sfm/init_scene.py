@@ -100,7 +100,7 @@ def read_intrinsics(path: str | Path) -> dict[str, dict]:
 
 def main(scene_dir: str | Path, videos: list[str | Path], config: dict | None = None) -> Path:
     """Write SCENE (cameras.json, videos/) from ``videos``. Returns SCENE."""
-    from pme_sfm.media import VideoMedia
+    from pme_sfm.detect.media import VideoMedia
 
     conf = merge_options(config, default_conf, "init", option_constraints)
     if conf["camera_model"] not in CAMERA_MODELS:

@@ -19,7 +19,7 @@ logger = logging.getLogger(__name__)
 
 default_conf = {
     "overwrite": False,      # re-run stages whose outputs exist
-    "detect": {},            # options of pme_sfm.detect_people (used only when poses/ is missing)
+    "detect": {},            # options of pme_sfm.detect.detect_people (used only when poses/ is missing)
     "sync": {"sync": "none"},  # options of pme_sfm.synchronize; "sync": auto|none|FILE (time offsets)
     "intrinsics": {"mode": "known"},  # options of pme_sfm.intrinsics; "mode": known|refine|unknown
     "match": {},             # options of pme_sfm.matching.match_people
@@ -46,7 +46,8 @@ option_constraints = {"overwrite": BOOL, "detect": OBJECT, "sync": OBJECT, "intr
 
 def merge_conf(config: dict | None) -> dict:
     """``default_conf`` updated by ``config``, with every stage's options checked (InputError)."""
-    from pme_sfm import detect_people, intrinsics, synchronize
+    from pme_sfm import intrinsics, synchronize
+    from pme_sfm.detect import detect_people
     from pme_sfm.matching import match_people
     from pme_sfm.reconstruction import reconstruct
 
@@ -61,7 +62,7 @@ def merge_conf(config: dict | None) -> dict:
 
 def main(scene_dir: str | Path, out_dir: str | Path, config: dict | None = None) -> Path:
     """Run every applicable stage on ``scene_dir``; outputs go to ``out_dir``. Returns ``out_dir``."""
-    from pme_sfm import detect_people
+    from pme_sfm.detect import detect_people
     from pme_sfm.atomic import check_output_dir
     from pme_sfm.matching import match_people
     from pme_sfm.reconstruction import reconstruct
@@ -140,7 +141,7 @@ def main(scene_dir: str | Path, out_dir: str | Path, config: dict | None = None)
 
 
 def _draw_overlays(scene_dir: Path, identities_path: Path, overlays_dir: Path) -> None:
-    from pme_sfm import overlays
+    from pme_sfm.export import overlays
     from pme_sfm.scene import read_identities
 
     overlays.draw_overlays(scene_dir, read_identities(identities_path), overlays_dir, overwrite=True)
@@ -289,7 +290,7 @@ def add_demo_arguments(parser: argparse.ArgumentParser) -> None:
 
 def demo(out_dir: Path, preset: str = "default", seed: int = 0, frames: int | None = None) -> dict:
     """Synthesise a scene, run the pipeline on it, evaluate against its ground truth."""
-    from pme_sfm.evaluation import evaluate
+    from pme_sfm.evaluation.ground_truth import evaluate
     from pme_sfm.synth.synthesize import main as synthesize
 
     overrides = {"seed": seed} if frames is None else {"seed": seed, "num_frames": frames}
@@ -299,7 +300,7 @@ def demo(out_dir: Path, preset: str = "default", seed: int = 0, frames: int | No
 
 
 def demo_cli(args: argparse.Namespace) -> int:
-    from pme_sfm.evaluation import format_table
+    from pme_sfm.evaluation.ground_truth import format_table
 
     figures = demo(args.output, args.preset, args.seed, args.frames)
     print(f"synthetic scene: {args.output / 'scene'}\nresults: {args.output / 'result'}")

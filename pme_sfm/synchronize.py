@@ -65,7 +65,7 @@ def camera_fps(scene_dir: Path, cameras, default_fps: float) -> dict[str, float]
 
         media = find_media(scene_dir, name)
         if media is not None and media.is_file():
-            from pme_sfm.media import open_media
+            from pme_sfm.detect.media import open_media
 
             rate = open_media(media).info().fps
             if rate and rate > 0:

@@ -37,7 +37,7 @@ import numpy as np
 
 from pme_sfm.errors import InputError, StageError
 from pme_sfm.options import BOOL, COUNT, TEXT, Items, Number, merge_options
-from pme_sfm.palette import identity_rgb
+from pme_sfm.export.palette import identity_rgb
 from pme_sfm.skeleton import COCO17_BONES, NUM_JOINTS
 
 logger = logging.getLogger(__name__)
@@ -124,7 +124,7 @@ def _model_cameras(out_dir: Path) -> tuple[dict[str, tuple[object, tuple[np.ndar
     sparse = out_dir / "sparse" / "0"
     if not (sparse / "images.bin").is_file() and not (sparse / "images.txt").is_file():
         raise InputError(f"{sparse}: no COLMAP model here; run `pme-sfm run SCENE -o {out_dir}` first")
-    from pme_sfm.merge_models import read_model
+    from pme_sfm.export.merge_models import read_model
 
     rec = read_model(sparse)  # a corrupt model is one line, read first in a child with limits
     out = {}
@@ -150,7 +150,7 @@ def _scene_points(out_dir: Path, rec, scene) -> tuple[np.ndarray, np.ndarray] | 
     """Background SIFT points of the model (rows marked (-1, -1, -1) in keypoints_index.npz),
     coloured from each camera's first media frame when the scene has media, else the model's colours;
     statistical outliers removed as in scene_points.ply."""
-    from pme_sfm.pointcloud import clean_points, model_scene_points
+    from pme_sfm.export.pointcloud import clean_points, model_scene_points
 
     index = out_dir / "keypoints_index.npz"
     if not index.is_file():
@@ -182,7 +182,7 @@ def _scene_points(out_dir: Path, rec, scene) -> tuple[np.ndarray, np.ndarray] | 
 
 
 def _first_frame(media: Path) -> np.ndarray | None:
-    from pme_sfm.media import open_media
+    from pme_sfm.detect.media import open_media
 
     for _, image in open_media(media).frames(max_frames=1):
         return image
@@ -209,7 +209,7 @@ def _frame_rate(report: dict, scene) -> float | None:
     if trc.get("fps") and trc.get("fps_source") in ("option", "videos"):
         return float(trc["fps"])
     if scene is not None:
-        from pme_sfm.media import open_media
+        from pme_sfm.detect.media import open_media
 
         rates = {round(float(r), 3) for cam in scene.cameras if (p := scene.media(cam)) is not None and p.is_file()
                  and (r := open_media(p).info().fps)}
@@ -384,7 +384,7 @@ def blueprint(data: ViewData):
 
 def _media_frames(cam: ViewCamera, frames: list[int], every: int):
     """Yield (frame, BGR image) of the camera's media for the recorded frame span."""
-    from pme_sfm.media import ImageSequence, open_media
+    from pme_sfm.detect.media import ImageSequence, open_media
 
     media = open_media(cam.media)
     lo, hi = frames[0], frames[-1]

@@ -30,8 +30,8 @@ def textured(tmp_path_factory):
 
 
 def _gt_alignment(scene, out):
-    from pme_sfm.evaluation import read_poses
-    from pme_sfm.metrics import camera_errors
+    from pme_sfm.evaluation.ground_truth import read_poses
+    from pme_sfm.evaluation.metrics import camera_errors
     from pme_sfm.scene import read_gt
 
     gt = read_gt(scene)
@@ -66,7 +66,7 @@ def test_both_kinds_of_points_in_one_model(textured):
     assert kinds == {frozenset([True]), frozenset([False])}
 
     # the scene points lie on the rendered surfaces, the cameras are where they were rendered from
-    from pme_sfm.pointcloud import model_scene_points
+    from pme_sfm.export.pointcloud import model_scene_points
     from pme_sfm.synth.render import Plane, distance_to_planes
 
     gt, err = _gt_alignment(scene, out)

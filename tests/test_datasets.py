@@ -56,7 +56,7 @@ def test_shelf_scene_loads_with_5_cameras_and_301_frames(shelf_scene):
 
 
 def test_shelf_scene_gt_scores_pcp_100_against_itself(shelf_scene):
-    from pme_sfm.metrics import pcp
+    from pme_sfm.evaluation.metrics import pcp
 
     gt = read_gt(shelf_scene[1])
     scores = pcp(gt.joints3d, gt.joints3d, actors=tuple(gt.info["evaluated_actors"]),

@@ -11,9 +11,9 @@ import numpy as np
 import pytest
 
 from conftest import shared_path
-from pme_sfm import detect_people
+from pme_sfm.detect import detect_people
 from pme_sfm.errors import InputError
-from pme_sfm.media import open_media
+from pme_sfm.detect.media import open_media
 from pme_sfm.scene import load_scene
 
 VIDEO_SIZES = {"cam01": (1080, 1920), "cam03": (1088, 1920)}  # decoded (width, height)
@@ -80,8 +80,8 @@ def test_detect_videos_writes_poses_the_scene_reader_accepts(video_scene, models
 
 
 def test_detect_image_sequences_with_color_histogram_and_overlays(pizza_scene, models_dir, tmp_path):
-    from pme_sfm.overlays import draw_overlays
-    from pme_sfm.palette import identity_bgr
+    from pme_sfm.export.overlays import draw_overlays
+    from pme_sfm.export.palette import identity_bgr
 
     detect_people.main(pizza_scene, {"models_dir": models_dir, "reid": "color_histogram", "progress": False})
     scene = load_scene(pizza_scene)
@@ -181,7 +181,7 @@ def test_pose_nms_frac_is_checked(pizza_scene, frac):
 
 def test_default_detection_drops_a_repeated_pose(pizza_scene, models_dir):
     """In pizza's view_4 MoveNet puts two boxes' poses on one man; by default one of them is dropped."""
-    import plugins
+    from pme_sfm import plugins
 
     conf = {"models_dir": models_dir, "reid": "color_histogram", "progress": False, "cameras": ["view_4"]}
     detect_people.main(pizza_scene, {**conf, "pose_nms_frac": None})
@@ -278,7 +278,7 @@ def test_real_pizza_images_to_cameras_and_overlays(models_dir, tmp_path):
 
     from pme_sfm import pipeline
     from pme_sfm.datasets.convert import main as convert
-    from pme_sfm.evaluation import evaluate
+    from pme_sfm.evaluation.ground_truth import evaluate
     from pme_sfm.scene import read_gt, read_identities
 
     scene = convert("pizza", shared_path("data", "panoptic_pizza"), tmp_path / "scene")

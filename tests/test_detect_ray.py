@@ -11,10 +11,10 @@ import numpy as np
 import pytest
 
 from conftest import shared_path
-from pme_sfm import detect_people
-from pme_sfm.detect_ray import CRASH_ENV, Chunk, merge_chunks, plan_chunks
+from pme_sfm.detect import detect_people
+from pme_sfm.detect.ray_engine import CRASH_ENV, Chunk, merge_chunks, plan_chunks
 from pme_sfm.errors import InputError, StageError
-from pme_sfm.media import open_media
+from pme_sfm.detect.media import open_media
 from test_detect import VIDEO_SIZES, video_scene, write_cameras  # noqa: F401 (video_scene: a fixture)
 
 
@@ -116,7 +116,7 @@ def test_ray_engine_writes_the_local_poses_even_when_a_worker_dies(video_scene, 
 
     marker = tmp_path / "crashed"
     monkeypatch.setenv(CRASH_ENV, str(marker))
-    with caplog.at_level(logging.WARNING, logger="pme_sfm.detect_ray"):
+    with caplog.at_level(logging.WARNING, logger="pme_sfm.detect.ray_engine"):
         assert _pose_files(detect_people.main(video_scene, ray_conf)) == local
     assert marker.exists()  # a worker did exit mid-chunk
     died = [r.getMessage() for r in caplog.records if "worker died" in r.getMessage()]
@@ -162,7 +162,7 @@ def test_ray_engine_joins_a_running_cluster(video_scene, tmp_path, caplog):
         assert address, "the head process did not start Ray"
         conf = {"models_dir": models_dir, "max_frames": 6, "progress": False, "threads": 1}
         local = _pose_files(detect_people.main(video_scene, conf))
-        with caplog.at_level(logging.WARNING, logger="pme_sfm.detect_ray"):
+        with caplog.at_level(logging.WARNING, logger="pme_sfm.detect.ray_engine"):
             joined = detect_people.main(video_scene, {**conf, "engine": "ray", "ray_address": address,
                                                       "ray_workers": 3, "chunk_frames": 4, "overwrite": True})
         assert _pose_files(joined) == local
@@ -174,7 +174,7 @@ def test_ray_engine_joins_a_running_cluster(video_scene, tmp_path, caplog):
 
 
 def test_workers_get_absolute_paths_and_the_models_folder_of_the_environment(tmp_path, monkeypatch):
-    from pme_sfm.detect_ray import worker_conf
+    from pme_sfm.detect.ray_engine import worker_conf
 
     (tmp_path / "keypoints").mkdir()
     monkeypatch.chdir(tmp_path)
@@ -188,7 +188,7 @@ def test_workers_get_absolute_paths_and_the_models_folder_of_the_environment(tmp
 
 
 def test_a_workers_own_error_comes_back_as_that_error():
-    from pme_sfm.detect_ray import _task_error
+    from pme_sfm.detect.ray_engine import _task_error
 
     class FakeTaskError(Exception):  # what ray.get raises: the worker's exception as .cause
         def __init__(self, cause):

@@ -406,7 +406,7 @@ def test_mapper_time_limit_stops_the_run(synth_scene, tmp_path):
 def test_detect_on_a_real_video_with_empty_frames(shared_dir, tmp_path):
     import cv2
 
-    from pme_sfm import detect_people
+    from pme_sfm.detect import detect_people
     from pme_sfm.scene import load_scene
 
     src = cv2.VideoCapture(str(shared_dir / "data" / "pose2sim_single" / "videos" / "cam01.mp4"))
@@ -430,9 +430,10 @@ def test_detect_on_a_real_video_with_empty_frames(shared_dir, tmp_path):
 
 
 def _stage_tables():
-    import plugins
-    from pme_sfm import (detect_people, init_scene, intrinsics, merge_models, pipeline, scene_features, synchronize,
-                         timesync, viewer)
+    from pme_sfm import init_scene, intrinsics, pipeline, plugins, synchronize, timesync, viewer
+    from pme_sfm.detect import detect_people
+    from pme_sfm.export import merge_models
+    from pme_sfm.reconstruction import scene_features
     from pme_sfm.datasets import panoptic, pizza, pose2sim, shelf
     from pme_sfm.matching import geometric, match_people
 

@@ -184,7 +184,7 @@ def test_shelf_keypoints_only_high_f_score(tmp_path):
     if not (shelf / "openpose").is_dir():
         pytest.skip(f"real data not available: {shelf} is missing (set PME_SFM_SHARED)")
     from pme_sfm.datasets.shelf import convert
-    from pme_sfm.metrics import pooled_clustering_scores
+    from pme_sfm.evaluation.metrics import pooled_clustering_scores
     from pme_sfm.scene import load_scene, read_gt
 
     root = convert(shelf, tmp_path / "shelf")

@@ -222,7 +222,7 @@ def small_model(tmp_path_factory):
        cut=st.integers(0, 200), flips=st.lists(st.tuples(st.integers(0, 400), st.integers(0, 255)), max_size=6),
        garbage=st.binary(max_size=32))
 def test_colmap_model_for_merge_gives_a_model_or_one_line(tmp_path, small_model, which, cut, flips, garbage):
-    from pme_sfm.merge_models import read_model
+    from pme_sfm.export.merge_models import read_model
 
     folder = _fresh(tmp_path, "model")
     for name, data in small_model.items():

@@ -11,7 +11,7 @@ from pme_sfm import cli
 from pme_sfm.errors import InputError
 from pme_sfm.matching import match_people
 from pme_sfm.matching.identities import link_identities
-from pme_sfm.metrics import clustering_scores, pooled_clustering_scores
+from pme_sfm.evaluation.metrics import clustering_scores, pooled_clustering_scores
 from pme_sfm.scene import read_gt, read_identities
 
 

@@ -74,7 +74,7 @@ def models(tmp_path):
 
 
 def test_merge_recovers_the_similarity(models):
-    from pme_sfm.merge_models import main
+    from pme_sfm.export.merge_models import main
 
     tmp, truth, floor, human, scene, _, poses = models
     out = main(tmp / "human", tmp / "scene", tmp / "out")
@@ -103,7 +103,7 @@ def test_merge_recovers_the_similarity(models):
 
 
 def test_merge_with_two_shared_cameras_and_an_extra_one(models, tmp_path):
-    from pme_sfm.merge_models import main
+    from pme_sfm.export.merge_models import main
 
     tmp, truth, floor, human, scene, cams, poses = models
     # human model with only cam0 and cam1: cam2, cam3 come from the scene model
@@ -127,7 +127,7 @@ def test_merge_with_two_shared_cameras_and_an_extra_one(models, tmp_path):
 
 
 def test_merge_cli_and_bad_input(models, tmp_path):
-    from pme_sfm import merge_models
+    from pme_sfm.export import merge_models
 
     tmp = models[0]
     parser = argparse.ArgumentParser()

@@ -7,7 +7,7 @@ from scipy.spatial.transform import Rotation
 from sklearn.metrics import adjusted_rand_score, rand_score
 
 from pme_sfm.geometry import Similarity, camera_centers
-from pme_sfm.metrics import (PCP_LIMB_NAMES, camera_errors, clustering_scores, coco17_to_shelf14,
+from pme_sfm.evaluation.metrics import (PCP_LIMB_NAMES, camera_errors, clustering_scores, coco17_to_shelf14,
                              mpjpe, pcp, pooled_clustering_scores, rotation_error_deg)
 from pme_sfm.skeleton import JOINT_INDEX, LAYOUTS
 from pme_sfm.synth.rig import look_at

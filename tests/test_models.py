@@ -4,7 +4,8 @@ from __future__ import annotations
 
 import shutil
 
-from pme_sfm import cli, models
+from pme_sfm import cli
+from pme_sfm.detect import models
 
 
 def test_the_shared_models_are_the_tested_files(shared_dir, capsys):

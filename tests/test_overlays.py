@@ -7,8 +7,8 @@ import pytest
 
 from pme_sfm.cli import main
 from pme_sfm.errors import InputError
-from pme_sfm.overlays import BLANK_BGR, draw_overlays
-from pme_sfm.palette import identity_bgr
+from pme_sfm.export.overlays import BLANK_BGR, draw_overlays
+from pme_sfm.export.palette import identity_bgr
 from pme_sfm.scene import load_scene, read_gt
 
 

@@ -3,7 +3,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from pme_sfm.palette import PALETTE, UNMATCHED_RGB, identity_bgr, identity_rgb, identity_rgb_array
+from pme_sfm.export.palette import PALETTE, UNMATCHED_RGB, identity_bgr, identity_rgb, identity_rgb_array
 
 
 def test_identities_get_distinct_colours_and_unmatched_is_grey():
@@ -18,7 +18,7 @@ def test_identities_get_distinct_colours_and_unmatched_is_grey():
 def test_joints_ply_uses_the_shared_palette(tmp_path):
     import trimesh
 
-    from pme_sfm.reconstruction.export import write_joints_ply
+    from pme_sfm.export.outputs import write_joints_ply
 
     skeletons = {0: {3: np.zeros((17, 3)), 8: np.ones((17, 3))}}
     cloud = trimesh.load(write_joints_ply(tmp_path / "joints.ply", skeletons), process=False)

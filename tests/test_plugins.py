@@ -2,15 +2,17 @@
 from __future__ import annotations
 
 import json
+import logging
+from pathlib import Path
 
 import numpy as np
 import pytest
 
-import plugins
 from conftest import shared_path
+from pme_sfm import plugins
 from pme_sfm.errors import InputError
-from plugins.rtmpose import decode_simcc
-from plugins.yolox import decode_grid, nms
+from pme_sfm.plugins.rtmpose import decode_simcc
+from pme_sfm.plugins.yolox import decode_grid, nms
 
 # Hand-labelled person boxes (x1, y1, x2, y2) of the 4 people in the 5 pizza views, 960x512:
 # A = maroon shirt, B = blue plaid shirt, C = pink checked shirt, D = grey T-shirt.
@@ -84,6 +86,37 @@ def test_a_new_backend_is_one_registered_class(monkeypatch):
         plugins.register("detector", "whole_image")(type("Other", (plugins.Detector,), {}))
     with pytest.raises(InputError, match="unknown option.*'scor'"):
         plugins.create("detector", "whole_image", {"scor": 1})
+
+
+def _installed_distribution(site: Path, entry_points: str, modules: dict[str, str]) -> None:
+    """A package installed the way pip leaves one: modules plus a dist-info with entry_points.txt."""
+    for name, source in modules.items():
+        (site / f"{name}.py").write_text(source)
+    info = site / "pme_sfm_test_backend-0.1.dist-info"
+    info.mkdir()
+    (info / "METADATA").write_text("Metadata-Version: 2.1\nName: pme_sfm_test_backend\nVersion: 0.1\n")
+    (info / "entry_points.txt").write_text(entry_points)
+
+
+def test_a_backend_from_another_package_registers_through_the_entry_point(tmp_path, monkeypatch, caplog):
+    _installed_distribution(tmp_path, "[pme_sfm.plugins]\nflat = flat_detector\nbroken = broken_backend\n", {
+        "flat_detector": (
+            "import numpy as np\n"
+            "from pme_sfm import plugins\n"
+            "@plugins.register('detector', 'flat_field')\n"
+            "class FlatField(plugins.Detector):\n"
+            "    def __call__(self, image):\n"
+            "        return np.zeros((0, 5), np.float32)\n"),
+        "broken_backend": "raise RuntimeError('this backend needs a GPU')\n",
+    })
+    monkeypatch.syspath_prepend(str(tmp_path))
+    monkeypatch.setitem(plugins._REGISTRY, "detector", dict(plugins._REGISTRY["detector"]))
+    monkeypatch.setattr(plugins, "_discovered", False)
+    with caplog.at_level(logging.WARNING, logger=plugins.__name__):
+        assert "flat_field" in plugins.available("detector")
+    assert "yolox" in plugins.available("detector")
+    assert plugins.create("detector", "flat_field")(np.zeros((4, 4, 3), np.uint8)).shape == (0, 5)
+    assert "'broken'" in caplog.text and "this backend needs a GPU" in caplog.text
 
 
 # ----------------------------------------------------------------------------- model files
@@ -219,7 +252,7 @@ def test_rtmpose_simcc_decoding_synthetic():
     expect[0, 3] = 0.0
     np.testing.assert_allclose(out[..., 2], expect, atol=0.02)  # peaks fall between bins
     # Crop pixels back to the image through the same affine the backend uses.
-    from plugins.movenet import crop_to_image
+    from pme_sfm.plugins.movenet import crop_to_image
 
     box = np.array([300, 100, 400, 400, 1.0])
     M = plugins.crop_affine(box, (w, h), 1.25)
@@ -365,7 +398,7 @@ def test_precomputed_reads_openpose_and_coco(tmp_path):
 
 
 def test_movenet_joints_outside_their_box_are_flagged():
-    from plugins.movenet import joints_outside_boxes
+    from pme_sfm.plugins.movenet import joints_outside_boxes
 
     boxes = np.array([[100, 100, 200, 300, 0.9]])  # longer side 200 -> margin 20 px at 0.1
     joints = np.array([[[150, 200, 1], [215, 200, 1], [225, 200, 1], [150, 79, 1], [150, 321, 1]]], float)

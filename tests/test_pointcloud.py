@@ -26,8 +26,8 @@ def _scene_points(rng, n=2000):
 
 
 def test_point_cloud_colours_counts_and_outliers(tmp_path):
-    from pme_sfm.palette import identity_rgb
-    from pme_sfm.pointcloud import write_point_cloud
+    from pme_sfm.export.palette import identity_rgb
+    from pme_sfm.export.pointcloud import write_point_cloud
 
     rng = np.random.default_rng(0)
     pts, cols = _scene_points(rng)
@@ -54,8 +54,8 @@ def test_point_cloud_colours_counts_and_outliers(tmp_path):
 
 
 def test_preview_png(tmp_path):
-    from pme_sfm.palette import identity_bgr
-    from pme_sfm.preview import render_preview
+    from pme_sfm.export.palette import identity_bgr
+    from pme_sfm.export.preview import render_preview
 
     rng = np.random.default_rng(1)
     pts, cols = _scene_points(rng, 5000)
@@ -78,10 +78,10 @@ def test_reconstruction_views_split_scene_points_from_joints(tmp_path):
     """A model whose images hold SIFT rows first: scene points go to scene_points.ply in the image
     colour, joints in their person's colour, and a preview is written; joints only: preview only."""
     pycolmap = pytest.importorskip("pycolmap")
-    from pme_sfm.palette import identity_rgb
-    from pme_sfm.pointcloud import model_scene_points, write_reconstruction_views
+    from pme_sfm.export.palette import identity_rgb
+    from pme_sfm.export.pointcloud import model_scene_points, write_reconstruction_views
     from pme_sfm.reconstruction.database import SceneRows
-    from pme_sfm.scene_features import SceneFeatures
+    from pme_sfm.reconstruction.scene_features import SceneFeatures
 
     cams = _cameras()
     rng = np.random.default_rng(0)

@@ -10,9 +10,10 @@ import pytest
 
 from pme_sfm import atomic, skeleton
 from pme_sfm.errors import InputError
-from pme_sfm.evaluation import read_poses
-from pme_sfm.metrics import camera_errors, mpjpe
-from pme_sfm.reconstruction import export, reconstruct
+from pme_sfm.evaluation.ground_truth import read_poses
+from pme_sfm.evaluation.metrics import camera_errors, mpjpe
+from pme_sfm.reconstruction import reconstruct
+from pme_sfm.export import outputs
 from pme_sfm.scene import Scene, load_scene, read_gt, read_identities, read_skeletons, write_identities
 
 NUM_FRAMES = 40
@@ -102,7 +103,7 @@ def test_floor_world_frame(scene, gt, tmp_path):
     pid = min(skel[min(skel)])
     _, points = read_trc(out / "trc" / f"person_{pid}.trc")
     first = min(f for f, people in skel.items() if pid in people)
-    np.testing.assert_allclose(points[0][:17], skel[first][pid] @ export.YUP_FROM_ZUP.T, atol=1e-5)
+    np.testing.assert_allclose(points[0][:17], skel[first][pid] @ outputs.YUP_FROM_ZUP.T, atol=1e-5)
     np.testing.assert_allclose(points[0][:17, 1], skel[first][pid][:, 2], atol=1e-5)
 
 
@@ -175,7 +176,7 @@ def test_trc_files_hold_every_person_frame_by_frame(out):
     for pid in ids:
         header, points = read_trc(out / "trc" / f"person_{pid}.trc")
         frames = sorted(f for f, people in skel.items() if pid in people)
-        assert header["Markers"] == list(export.TRC_MARKERS) and header["Units"] == "m"
+        assert header["Markers"] == list(outputs.TRC_MARKERS) and header["Units"] == "m"
         assert float(header["DataRate"]) == 30.0
         assert header["NumFrames"] == len(points) == frames[-1] - frames[0] + 1
         assert header["Frame#"][0] == frames[0] + 1                    # TRC frames count from 1
@@ -191,7 +192,7 @@ def test_trc_gaps_and_unseen_joints_are_nan(tmp_path):
     joints = {f: rng.normal(size=(17, 3)) for f in (2, 5)}
     joints[5][3] = np.nan                                  # l_ear not triangulated in frame 5
     skel = {2: {7: joints[2]}, 5: {7: joints[5]}, 3: {}}    # person 7 missing in frames 3 and 4
-    paths = export.write_trc_files(tmp_path / "trc", skel, fps=25.0)
+    paths = outputs.write_trc_files(tmp_path / "trc", skel, fps=25.0)
     assert [p.name for p in paths] == ["person_7.trc"]
     header, points = read_trc(paths[0])
     assert header["Frame#"] == [3, 4, 5, 6] and header["NumFrames"] == 4
@@ -215,8 +216,8 @@ def test_trc_frame_rate_comes_from_the_videos(scene, tmp_path):
         writer.write(np.zeros((32, 32, 3), np.uint8))
         writer.release()
     with_videos = Scene(root=tmp_path, cameras=cameras)
-    assert export.trc_settings(with_videos, None, "camera")["fps"] == 12.0
-    assert export.trc_settings(with_videos, 50.0, "camera") == {
+    assert outputs.trc_settings(with_videos, None, "camera")["fps"] == 12.0
+    assert outputs.trc_settings(with_videos, 50.0, "camera") == {
         "fps": 50.0, "fps_source": "option", "axes": "as the world frame (camera)"}
 
 
@@ -368,7 +369,7 @@ def test_cli_help(capsys):
 
 
 def test_evaluation_reports_limbs_and_the_gt_leg_prior(out, scene):
-    from pme_sfm.evaluation import evaluate, format_limb_table, gt_lower_leg_m
+    from pme_sfm.evaluation.ground_truth import evaluate, format_limb_table, gt_lower_leg_m
 
     info = json.loads((scene / "gt" / "info.json").read_text())
     legs = sorted(info["lower_leg_m"].values())
@@ -388,7 +389,7 @@ def test_evaluation_of_two_registered_cameras_says_so_instead_of_failing(out, sc
 
     import pycolmap
 
-    from pme_sfm.evaluation import evaluate, format_table
+    from pme_sfm.evaluation.ground_truth import evaluate, format_table
 
     copy = tmp_path / "out"
     shutil.copytree(out, copy)

@@ -258,7 +258,7 @@ def test_median_filter_keeps_motion_and_removes_a_jump():
 
 
 def test_shelf_head_rules_mvpose_and_voxelpose():
-    from pme_sfm import metrics
+    from pme_sfm.evaluation import metrics
 
     pose = _walking_person(num_frames=1, noise_m=0.0)[0]
     J = skeleton.JOINT_INDEX

@@ -1,6 +1,8 @@
 """Background SIFT on rendered synthetic views: masking, matching, database rows, SIFT-only SfM."""
 from __future__ import annotations
 
+from pathlib import Path
+
 import numpy as np
 import pytest
 
@@ -64,7 +66,7 @@ def test_render_is_deterministic_and_matches_geometry(views):
 
 
 def test_sift_found_and_none_on_masked_people(views):
-    from pme_sfm.scene_features import extract_sift, people_mask
+    from pme_sfm.reconstruction.scene_features import extract_sift, people_mask
 
     cams, _, images = views
     cam = cams["cam0"]
@@ -94,7 +96,7 @@ def test_sift_found_and_none_on_masked_people(views):
 
 
 def test_matches_are_geometrically_correct(views):
-    from pme_sfm.scene_features import extract_sift, match_features
+    from pme_sfm.reconstruction.scene_features import extract_sift, match_features
 
     cams, poses, images = views
     feats = {n: extract_sift(images[n]) for n in ("cam0", "cam1")}
@@ -120,9 +122,8 @@ def _empty_database(path, cams):
     return image_ids
 
 
-def test_database_rows_then_joints_appended(views, tmp_path):
-    from pme_sfm.scene_features import (append_keypoints, append_matches, extract_sift, match_features,
-                                        write_scene_features)
+def test_sift_rows_in_the_database_pass_colmaps_verification(views, tmp_path):
+    from pme_sfm.reconstruction.scene_features import extract_sift, match_features, write_scene_features
 
     cams, _, images = views
     names = ["cam0", "cam1"]
@@ -144,26 +145,14 @@ def test_database_rows_then_joints_appended(views, tmp_path):
     with pytest.raises(ValueError, match="already has keypoints"):
         write_scene_features(db_path, image_ids, feats, {})
 
-    # joints after the SIFT rows: offset = number of SIFT rows
-    joints = {n: np.array([[100.0, 100.0], [200.5, 300.25], [400.0, 50.0]]) for n in names}
-    offsets = {n: append_keypoints(db_path, image_ids[n], joints[n]) for n in names}
-    assert offsets == {n: len(feats[n]) for n in names}
-    total = append_matches(db_path, 1, 2, np.array([[0, 0], [1, 1], [2, 2]]), offsets["cam0"], offsets["cam1"])
-    assert total == len(matches[("cam0", "cam1")]) + 3
-    with pycolmap.Database.open(str(db_path)) as db:
-        kp = np.asarray(db.read_keypoints(1))
-        np.testing.assert_allclose(kp[offsets["cam0"]:, :2] - 0.5, joints["cam0"], atol=1e-4)
-        np.testing.assert_allclose(kp[offsets["cam0"]:, 2:], [[1, 0, 0, 1]] * 3)
-        m = np.asarray(db.read_matches(1, 2))
-        assert m[-1].tolist() == [offsets["cam0"] + 2, offsets["cam1"] + 2]
-    # COLMAP's own verification runs over the mixed rows (UNDEFINED descriptors would abort here)
+    # COLMAP's own verification runs over the rows (UNDEFINED descriptors would abort here)
     pycolmap.geometric_verification(str(db_path))
     with pycolmap.Database.open(str(db_path)) as db:
         assert db.num_verified_image_pairs() == 1
 
 
 def test_background_median_removes_moving_people():
-    from pme_sfm.scene_features import background_image, select_frames
+    from pme_sfm.reconstruction.scene_features import background_image, select_frames
 
     rng = np.random.default_rng(0)
     bg = rng.integers(0, 256, (60, 80, 3), dtype=np.uint8)
@@ -195,14 +184,20 @@ def _write_scene(root, cams, poses, seed=3, people=True):
     return root
 
 
-def test_sift_only_reconstruction_registers_close_cameras(tmp_path):
-    from pme_sfm.metrics import camera_errors
-    from pme_sfm.scene_features import sift_only_reconstruction
+def test_the_sift_only_baseline_tool_registers_close_cameras(tmp_path):
+    import subprocess
+    import sys
+
+    from pme_sfm.evaluation.metrics import camera_errors
 
     cams, poses = arc_rig((0, 25, 50), width=640, height=360)
     root = _write_scene(tmp_path / "scene", cams, poses)
-    model = sift_only_reconstruction(root, tmp_path / "out")
-    assert model == tmp_path / "out" / "sparse" / "0"
+    tool = Path(__file__).resolve().parents[1] / "tools" / "sift_baseline.py"
+    proc = subprocess.run([sys.executable, str(tool), str(root), str(tmp_path / "out")], capture_output=True,
+                          text=True, timeout=600)
+    assert proc.returncode == 0, proc.stderr[-2000:]
+    model = tmp_path / "out" / "sparse" / "0"
+    assert proc.stdout.strip() == str(model)
     assert (tmp_path / "out" / "database.db").is_file()
     rec = pycolmap.Reconstruction(str(model))
     est = {img.name: (img.cam_from_world().rotation.matrix(), np.asarray(img.cam_from_world().translation))
@@ -221,7 +216,7 @@ def test_sift_only_reconstruction_registers_close_cameras(tmp_path):
 
 
 def test_scene_without_media_is_an_input_error(tmp_path):
-    from pme_sfm.scene_features import extract_scene_features
+    from pme_sfm.reconstruction.scene_features import extract_scene_features
 
     cams, poses = arc_rig((0, 30))
     write_scene(tmp_path / "scene", cams, {}, gt=GroundTruth(cam_from_world=poses))

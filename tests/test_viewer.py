@@ -16,7 +16,7 @@ import pytest
 
 from pme_sfm.cli import main as cli_main
 from pme_sfm.errors import InputError
-from pme_sfm.palette import identity_rgb
+from pme_sfm.export.palette import identity_rgb
 from pme_sfm.scene import load_scene, read_identities, read_skeletons
 
 rr = pytest.importorskip("rerun", reason="rerun-sdk is in the test extra: pip install -e '.[test]'")

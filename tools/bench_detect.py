@@ -25,8 +25,8 @@ import numpy as np
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))  # run from a checkout without installing
 
-from pme_sfm.detect_people import Models, default_conf  # noqa: E402
-from pme_sfm.media import open_media  # noqa: E402
+from pme_sfm.detect.detect_people import Models, default_conf  # noqa: E402
+from pme_sfm.detect.media import open_media  # noqa: E402
 
 logger = logging.getLogger("bench_detect")
 
@@ -92,7 +92,7 @@ def bench_engines(args, videos: list[Path]) -> int:
 
     import ray
 
-    from pme_sfm import detect_people
+    from pme_sfm.detect import detect_people
 
     frames = {v.stem: min(open_media(v).info().num_frames, args.frames or 10**9) for v in videos}
     n_frames = sum(frames.values())
@@ -107,7 +107,7 @@ def bench_engines(args, videos: list[Path]) -> int:
     rows = []
     load = [os.getloadavg()[0]]
     handler = StatsHandler()
-    logging.getLogger("pme_sfm.detect_ray").addHandler(handler)
+    logging.getLogger("pme_sfm.detect.ray_engine").addHandler(handler)
     try:
         with tempfile.TemporaryDirectory() as tmp:
             scene = make_scene(videos, Path(tmp) / "scene")

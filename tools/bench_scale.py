@@ -39,7 +39,7 @@ def main() -> int:
     parser.add_argument("--repeats", type=int, default=1, help="runs per setting (the median is shown)")
     parser.add_argument("--work", type=Path, default=None, help="keep the scenes and outputs here")
     args = parser.parse_args()
-    from pme_sfm.evaluation import evaluate
+    from pme_sfm.evaluation.ground_truth import evaluate
     from pme_sfm.matching import match_people
     from pme_sfm.synth.synthesize import main as synthesize
 

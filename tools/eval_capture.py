@@ -64,8 +64,8 @@ def run(scene: Path, out: Path, sync: str, intrinsics: str = "known") -> dict:
 
 def camera_diff(out: Path, ref_out: Path) -> dict:
     """Largest rotation / relative position difference between two runs' cameras (similarity-aligned)."""
-    from pme_sfm.evaluation import read_poses
-    from pme_sfm.metrics import camera_errors
+    from pme_sfm.evaluation.ground_truth import read_poses
+    from pme_sfm.evaluation.metrics import camera_errors
 
     est, ref = read_poses(out), read_poses(ref_out)
     if len(set(est) & set(ref)) < 3:
@@ -75,8 +75,8 @@ def camera_diff(out: Path, ref_out: Path) -> dict:
 
 
 def gt_errors(scene: Path, out: Path) -> dict:
-    from pme_sfm.evaluation import read_poses
-    from pme_sfm.metrics import camera_errors
+    from pme_sfm.evaluation.ground_truth import read_poses
+    from pme_sfm.evaluation.metrics import camera_errors
     from pme_sfm.scene import read_gt
 
     gt = read_gt(scene)
@@ -163,7 +163,7 @@ def cut_scene(scene_dir: Path, out: Path, cuts: dict[str, int]) -> Path:
 def detected_pose2sim(work: Path, scene: Path | None) -> Path:
     if scene is not None:
         return scene
-    from pme_sfm import detect_people
+    from pme_sfm.detect import detect_people
     from pme_sfm.datasets.convert import main as convert
 
     scene = work / "scene"
@@ -203,7 +203,7 @@ def part_synchronised(work: Path) -> str:
         scenes["panoptic"] = convert("panoptic", data / "panoptic" / "160906_band1", work / "panoptic" / "scene",
                                      {}, overwrite=True)
     if (data / "panoptic_pizza").is_dir():
-        from pme_sfm import detect_people
+        from pme_sfm.detect import detect_people
 
         pizza = work / "pizza" / "scene"
         if not (pizza / "poses").is_dir():

@@ -30,7 +30,7 @@ import numpy as np
 from pme_sfm.matching import match_people as mp
 from pme_sfm.matching.clustering import MultiStepClustering
 from pme_sfm.matching.track_features import detection_track_features
-from pme_sfm.metrics import clustering_scores, pooled_clustering_scores
+from pme_sfm.evaluation.metrics import clustering_scores, pooled_clustering_scores
 from pme_sfm.scene import load_scene, read_gt
 
 logger = logging.getLogger("eval_matching")

@@ -105,9 +105,10 @@ def run_scene(name: str, out: Path, models_dir: Path, data_dir: Path, every: int
               max_frames: int | None = None, workers: int = 1, overwrite: bool = False,
               tolerance_px: float = 25.0, detect_conf: dict | None = None) -> dict:
     """Convert, detect, run the pipeline and evaluate one real scene -> figures."""
-    from pme_sfm import detect_people, pipeline
+    from pme_sfm import pipeline
+    from pme_sfm.detect import detect_people
     from pme_sfm.datasets.convert import main as convert
-    from pme_sfm.evaluation import evaluate
+    from pme_sfm.evaluation.ground_truth import evaluate
     from pme_sfm.scene import load_scene, read_gt, read_identities
 
     scene_dir, result_dir = out / name / "scene", out / name / "result"
@@ -147,7 +148,7 @@ def write_figure(work: Path, path: Path) -> Path:
     """The matched people of every view on a blank canvas, tiled, as a PNG."""
     import cv2
 
-    from pme_sfm.overlays import render_views, views_sheet
+    from pme_sfm.export.overlays import render_views, views_sheet
     from pme_sfm.scene import read_identities
 
     frame, views = render_views(work / "scene", read_identities(work / "result" / "identities.jsonl"),
@@ -159,7 +160,7 @@ def write_figure(work: Path, path: Path) -> Path:
 
 
 def format_tables(results: dict[str, dict], tolerance_px: float) -> str:
-    from pme_sfm.evaluation import format_table
+    from pme_sfm.evaluation.ground_truth import format_table
 
     lines = ["Cameras (errors after a similarity alignment to the calibration):", "",
              format_table({n: r["figures"] for n, r in results.items()}), "",

@@ -26,7 +26,7 @@ import logging
 import sys
 from pathlib import Path
 
-from pme_sfm.evaluation import evaluate, format_limb_table, format_table, gt_lower_leg_m
+from pme_sfm.evaluation.ground_truth import evaluate, format_limb_table, format_table, gt_lower_leg_m
 from pme_sfm.scene import read_gt
 
 logger = logging.getLogger("eval_reconstruction")

@@ -22,7 +22,7 @@ sys.path.insert(0, str(Path(__file__).resolve().parents[1]))  # run from a check
 
 import pme_sfm  # noqa: E402,F401  (before pycolmap: see pme_sfm/__init__.py)
 from pme_sfm import pipeline  # noqa: E402
-from pme_sfm.evaluation import evaluate, gt_lower_leg_m  # noqa: E402
+from pme_sfm.evaluation.ground_truth import evaluate, gt_lower_leg_m  # noqa: E402
 from pme_sfm.reconstruction import reconstruct  # noqa: E402
 from pme_sfm.synth.synthesize import main as synthesize  # noqa: E402
 

@@ -5,12 +5,12 @@
         [--gt-identities] [--frames median|N] [--num-frames N]
 
 For each scene:
-(a) ``sift``: background SIFT only, as plain COLMAP (``pme_sfm.scene_features.sift_only_reconstruction``,
+(a) ``sift``: background SIFT only, as plain COLMAP (``tools/sift_baseline.py``,
     people masked when poses/ exist);
 (b) ``joints``: ``pme-sfm match`` then ``pme-sfm reconstruct --no-scene-features``;
 (c) ``both``: the same identities, ``pme-sfm reconstruct --scene-features`` (SIFT and joints in
     the same COLMAP images, one mapping and bundle adjustment).
-Camera errors after a similarity alignment on the camera centres (``pme_sfm.metrics.camera_errors``),
+Camera errors after a similarity alignment on the camera centres (``pme_sfm.evaluation.metrics.camera_errors``),
 MPJPE for (b, c) when the GT has COCO-17 joints, and for synthetic textured scenes (gt/info.json
 "background") the median distance of the scene points to the rendered surfaces.
 ``--gt-identities`` uses SCENE/gt/identities.jsonl instead of the match stage.
@@ -57,10 +57,10 @@ def evaluate(scene_dir: Path, work_dir: Path, config: dict) -> dict:
     import pycolmap
 
     from pme_sfm.errors import InputError
-    from pme_sfm.evaluation import model_poses
-    from pme_sfm.metrics import camera_errors
+    from pme_sfm.evaluation.ground_truth import model_poses
+    from pme_sfm.evaluation.metrics import camera_errors
     from pme_sfm.scene import read_cameras, read_gt
-    from pme_sfm.scene_features import sift_only_reconstruction
+    from sift_baseline import sift_only_reconstruction
 
     cameras = read_cameras(scene_dir / "cameras.json")
     gt = read_gt(scene_dir)
@@ -83,7 +83,7 @@ def evaluate(scene_dir: Path, work_dir: Path, config: dict) -> dict:
     elif gt is not None and len(set(est) & set(gt.cam_from_world)) == 2:
         # two cameras: no similarity to fit; compare the relative pose (rotation, baseline direction)
         a, b = sorted(set(est) & set(gt.cam_from_world))
-        from pme_sfm.metrics import rotation_error_deg
+        from pme_sfm.evaluation.metrics import rotation_error_deg
 
         def rel(poses):
             (Ra, ta), (Rb, tb) = poses[a], poses[b]
@@ -101,7 +101,7 @@ def scene_point_distances(scene_dir: Path, out: Path, similarity) -> dict:
     """Median / 90th-percentile distance (m) of the model's scene points to the rendered planes."""
     import pycolmap
 
-    from pme_sfm.pointcloud import model_scene_points
+    from pme_sfm.export.pointcloud import model_scene_points
     from pme_sfm.scene import read_gt
     from pme_sfm.synth.render import Plane, distance_to_planes
 
@@ -122,10 +122,10 @@ def scene_point_distances(scene_dir: Path, out: Path, similarity) -> dict:
 
 def evaluate_joints(scene_dir: Path, work_dir: Path, identities: Path, scene_features: bool,
                     sift_config: dict) -> dict:
-    """(b) joints only / (c) both: ``pme_sfm.reconstruction.reconstruct.main`` scored by ``pme_sfm.evaluation``."""
+    """(b) joints only / (c) both: ``pme_sfm.reconstruction.reconstruct.main`` scored by ``pme_sfm.evaluation.ground_truth``."""
     from pme_sfm.errors import InputError
-    from pme_sfm.evaluation import read_poses
-    from pme_sfm.metrics import camera_errors
+    from pme_sfm.evaluation.ground_truth import read_poses
+    from pme_sfm.evaluation.metrics import camera_errors
     from pme_sfm.reconstruction import reconstruct
     from pme_sfm.scene import read_cameras, read_gt
 
@@ -154,7 +154,7 @@ def evaluate_joints(scene_dir: Path, work_dir: Path, identities: Path, scene_fea
     row.update({k: err[k] for k in ("rotation_deg_median", "rotation_deg_max", "position_m_median",
                                     "position_m_max", "position_rel_max", "scale_error_rel")})
     try:
-        from pme_sfm.evaluation import evaluate as evaluate_output
+        from pme_sfm.evaluation.ground_truth import evaluate as evaluate_output
 
         figures = evaluate_output(scene_dir, out)
         if "mpjpe_mm" in figures:

@@ -32,7 +32,7 @@ sys.path.insert(0, str(Path(__file__).resolve().parents[1]))  # run from a check
 
 import pme_sfm  # noqa: E402,F401  (before pycolmap: see pme_sfm/__init__.py)
 from pme_sfm.errors import InputError  # noqa: E402
-from pme_sfm.metrics import HEAD_RULES, PCP_LIMB_GROUPS, coco17_to_shelf14, pcp  # noqa: E402
+from pme_sfm.evaluation.metrics import HEAD_RULES, PCP_LIMB_GROUPS, coco17_to_shelf14, pcp  # noqa: E402
 from pme_sfm.geometry import linear_triangulation  # noqa: E402
 from pme_sfm.scene import load_scene, read_gt  # noqa: E402
 from pme_sfm.skeleton import JOINT_INDEX, LAYOUTS  # noqa: E402

@@ -34,7 +34,7 @@ logger = logging.getLogger(__name__)
 
 @dataclass
 class SceneRows:
-    """Background SIFT of the scene for the database (see ``pme_sfm.scene_features``).
+    """Background SIFT of the scene for the database (see ``pme_sfm.reconstruction.scene_features``).
 
     features: {camera: SceneFeatures}; matches: {(a, b): [M x 2] rows of features[a], features[b]};
     images: {camera: BGR background image} (point colours).
@@ -67,7 +67,7 @@ def scene_feature_rows(scene: Scene, mode, options: dict | None = None) -> Scene
         if mode is True:
             raise InputError(f"{scene.root}: scene_features is on but no camera has videos/ or images/")
         return None
-    from pme_sfm.scene_features import extract_scene_features
+    from pme_sfm.reconstruction.scene_features import extract_scene_features
 
     features, matches, images = extract_scene_features(scene.root, options)
     logger.info("scene features: %s SIFT keypoints, %s matches",

@@ -27,7 +27,7 @@ driver of named steps, each returning a typed result that holds what later steps
 5. ``mapping.refine_model`` -> ``Refinement`` (merged tracks, bundle adjustment, pruned points)
 6. ``triangulate_people`` -> ``People`` (``skeletons``: DLT, left/right repair, clean-up, rigidity check)
 7. ``scale.metric_world_frame`` -> ``WorldFrame`` (metric scale, world frame, origin camera)
-8. ``export.report_of`` / ``export.write_outputs`` (report.json written from the results)
+8. ``outputs.report_of`` / ``outputs.write_outputs`` (report.json written from the results)
 """
 from __future__ import annotations
 
@@ -46,7 +46,8 @@ from pme_sfm.atomic import staged_outputs
 from pme_sfm.errors import InputError, ReconstructionError
 from pme_sfm.options import (BOOL, FRACTION, OBJECT, POSITIVE, TEXT, Items, ListOf, Number, OneOf,
                              merge_options)
-from pme_sfm.reconstruction import export, mapping
+from pme_sfm.reconstruction import mapping
+from pme_sfm.export import outputs
 from pme_sfm.reconstruction.correspondences import Observations, build_observations, min_score_per_joint
 from pme_sfm.reconstruction.database import build_database
 from pme_sfm.reconstruction.pairs import find_correspondences, verify_pairs
@@ -121,7 +122,7 @@ default_conf = {
     "global_options": {},             # overrides for pycolmap.GlobalPipelineOptions (nested dict)
     "overwrite": True,                # replace an existing output folder
     "scene_features": "auto",         # background SIFT in the same images: True, False, "auto" (= when media exist)
-    "scene_feature_options": {},      # options of pme_sfm.scene_features (frames, num_frames, max_error_px, ...)
+    "scene_feature_options": {},      # options of pme_sfm.reconstruction.scene_features (frames, num_frames, max_error_px, ...)
 }
 
 
@@ -181,7 +182,7 @@ class Reconstruction:
     observations: Observations                      # the keypoints in the database
     world_frame: str = "camera"                     # "camera", "floor" or "fixed_cam_from_world"
     origin_camera: str | None = None                # the camera at the origin (None with fixed poses)
-    trc_fps: float = export.DEFAULT_FPS             # frame rate of the TRC files
+    trc_fps: float = outputs.DEFAULT_FPS             # frame rate of the TRC files
     report: dict = field(default_factory=dict)      # report.json, written from the steps' results
     scene_rows: object = None                       # database.SceneRows when background SIFT was used
 
@@ -198,7 +199,7 @@ def merge_conf(config: dict | None) -> dict:
     """``default_conf`` updated by ``config``, every value checked against ``option_constraints``
     and the pycolmap overrides against pycolmap's own options (InputError before any work)."""
     conf = merge_options(config, default_conf, "reconstruct", option_constraints)
-    from pme_sfm import scene_features
+    from pme_sfm.reconstruction import scene_features
 
     scene_features.merge_conf(conf["scene_feature_options"])
     for key in ("incremental_options", "global_options"):
@@ -293,8 +294,8 @@ def run_reconstruction(scene: Scene, identities: dict[tuple[str, int], np.ndarra
     world = metric_world_frame(mapped.model, db.image_ids, refined.cam_from_world, people.skeletons,
                                scene.camera_names, conf)
     lap("scale_s")
-    trc = export.trc_settings(scene, conf["fps"], world.world_frame)
-    report = export.report_of(scene, conf, corr, pairs, db, mapped, refined, people, world, trc, lap.timings)
+    trc = outputs.trc_settings(scene, conf["fps"], world.world_frame)
+    report = outputs.report_of(scene, conf, corr, pairs, db, mapped, refined, people, world, trc, lap.timings)
     return Reconstruction(model=mapped.model, cam_from_world=world.cam_from_world, skeletons=world.skeletons,
                           image_ids=db.image_ids, observations=corr.observations, world_frame=world.world_frame,
                           origin_camera=world.origin_camera, trc_fps=trc["fps"], report=report,
@@ -317,7 +318,7 @@ def main(scene_dir, identities_path, out_dir, config: dict | None = None) -> Pat
                         expected=["sparse", "skeletons.jsonl", "report.json"]) as tmp:
         res = run_reconstruction(scene, identities, tmp, conf)
         shutil.rmtree(tmp / ".work", ignore_errors=True)
-        export.write_outputs(res, scene.cameras, tmp, text=conf["text"])
+        outputs.write_outputs(res, scene.cameras, tmp, text=conf["text"])
     logger.info("reconstruct: %d/%d cameras registered, %d points, reprojection %.2f px, scale x%.4g, "
                 "%.1f s -> %s", len(res.report["cameras_registered"]), len(scene.camera_names),
                 res.report["num_points3D"], res.report["mean_reprojection_error_px"],

@@ -15,7 +15,7 @@ import numpy as np
 
 from pme_sfm import geometry
 from pme_sfm.atomic import write_colmap_model, write_json
-from pme_sfm.palette import PALETTE, identity_rgb
+from pme_sfm.export.palette import PALETTE, identity_rgb
 from pme_sfm.reconstruction.database import index_keys, scene_feature_report
 from pme_sfm.reconstruction.pairs import failure_reason
 from pme_sfm.scene import Camera, Scene, write_skeletons
@@ -229,7 +229,7 @@ def trc_settings(scene: Scene, fps: float | None, world_frame: str) -> dict:
     30; y up when the world frame is the floor's (OpenSim's convention), else the world frame as is."""
     source = "option"
     if fps is None:
-        from pme_sfm.media import open_media
+        from pme_sfm.detect.media import open_media
 
         rates = set()
         for cam in scene.camera_names:

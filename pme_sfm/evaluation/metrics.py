@@ -13,9 +13,9 @@ from typing import Iterable
 
 import numpy as np
 
-from .alignment import fit_similarity, line_spread
-from .geometry import Similarity, camera_centers
-from .skeleton import JOINT_INDEX, LAYOUTS
+from pme_sfm.alignment import fit_similarity, line_spread
+from pme_sfm.geometry import Similarity, camera_centers
+from pme_sfm.skeleton import JOINT_INDEX, LAYOUTS
 
 logger = logging.getLogger(__name__)
 

@@ -10,8 +10,8 @@ structure where views overlap. This module
 3. extracts SIFT with pycolmap (``extract_sift``) and matches every camera pair
    (``match_features``: nearest neighbours with Lowe's ratio test and a mutual check, then an
    essential-matrix RANSAC on the known intrinsics);
-4. writes the rows into a COLMAP database (``write_scene_features``) so that the joints can be
-   appended after them (``append_keypoints`` / ``append_matches``).
+4. writes the rows into a COLMAP database (``write_scene_features``); the reconstruction's database step
+   (``pme_sfm.reconstruction.database``) writes the joints' rows after them.
 
 Data layout (the API of this module):
 
@@ -30,7 +30,6 @@ Joint keypoints of camera c appended afterwards start at row ``len(features[c].k
 from __future__ import annotations
 
 import logging
-import tempfile
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -149,12 +148,12 @@ def media_frame_indices(media: Path) -> list[int]:
 def read_frames(media: Path, frames: list[int]) -> dict[int, np.ndarray]:
     """BGR uint8 images of the given frame indices of a video file or an image folder.
 
-    Uses ``pme_sfm.media`` when it offers ``read_frames`` (shared frame reading), else cv2.
+    Uses ``pme_sfm.detect.media`` when it offers ``read_frames`` (shared frame reading), else cv2.
     """
     import cv2
 
     try:  # the package's own frame reader, when present
-        from pme_sfm import media as media_mod
+        from pme_sfm.detect import media as media_mod
         if hasattr(media_mod, "read_frames"):
             return dict(media_mod.read_frames(media, frames))
     except ImportError:
@@ -441,8 +440,7 @@ def write_scene_features(database_path: str | Path, image_ids: dict[str, int],
     The cameras and images (``image_ids`` {camera: image id}) must already be in the database and
     must have no keypoints yet. Keypoints go in as 6-column rows (COLMAP pixels, affine shape),
     descriptors as type SIFT. No two-view geometry is written: estimate it after the joints are
-    appended (``append_keypoints`` / ``append_matches``), on all matches of a pair (e.g.
-    ``pycolmap.geometric_verification``). Joint rows of camera c then start at row
+    written, on all matches of a pair (``pme_sfm.reconstruction.database``). Joint rows of camera c then start at row
     ``len(features[c])``.
     """
     import pycolmap
@@ -464,135 +462,3 @@ def write_scene_features(database_path: str | Path, image_ids: dict[str, int],
         for (a, b), m in matches.items():
             if a in image_ids and b in image_ids and len(m):
                 db.write_matches(int(image_ids[a]), int(image_ids[b]), np.ascontiguousarray(m, dtype=np.uint32))
-
-
-def append_keypoints(database_path: str | Path, image_id: int, xy: np.ndarray) -> int:
-    """Append keypoints (e.g. joints, [K x 2] OpenCV pixels) after an image's rows; returns the offset.
-
-    Appended rows have an identity affine shape and no descriptors (nothing matches them by
-    appearance; their matches come from ``append_matches``). Returns the row of the first appended point.
-    """
-    import pycolmap
-
-    xy = np.asarray(xy, dtype=np.float64).reshape(-1, 2)
-    new = np.zeros((len(xy), 6), np.float32)
-    new[:, :2] = opencv_to_colmap_px(xy)
-    new[:, 2] = new[:, 5] = 1.0
-    with pycolmap.Database.open(str(database_path)) as db:
-        if db.exists_keypoints(image_id):
-            old = np.asarray(db.read_keypoints(image_id), np.float32)
-            if old.shape[1] == 2:
-                old = np.hstack([old, np.tile([1, 0, 0, 1], (len(old), 1)).astype(np.float32)])
-            elif old.shape[1] == 4:  # x, y, scale, orientation
-                s, o = old[:, 2], old[:, 3]
-                old = np.stack([old[:, 0], old[:, 1], s * np.cos(o), -s * np.sin(o),
-                                s * np.sin(o), s * np.cos(o)], axis=1).astype(np.float32)
-            db.update_keypoints(image_id, np.ascontiguousarray(np.vstack([old, new])))
-            return len(old)
-        db.write_keypoints(image_id, new)
-        return 0
-
-
-def append_matches(database_path: str | Path, image_id1: int, image_id2: int, matches: np.ndarray,
-                   offset1: int = 0, offset2: int = 0) -> int:
-    """Add matches [M x 2] (rows offset by offset1 / offset2) to those of an image pair; returns the total.
-
-    Any two-view geometry of the pair is deleted: re-estimate it on all matches afterwards.
-    """
-    import pycolmap
-
-    new = np.asarray(matches, dtype=np.int64).reshape(-1, 2) + [int(offset1), int(offset2)]
-    with pycolmap.Database.open(str(database_path)) as db:
-        if db.exists_matches(image_id1, image_id2):
-            old = np.asarray(db.read_matches(image_id1, image_id2), np.int64).reshape(-1, 2)
-            db.delete_matches(image_id1, image_id2)
-            new = np.vstack([old, new])
-        if db.exists_two_view_geometry(image_id1, image_id2):
-            db.delete_two_view_geometry(image_id1, image_id2)
-        db.write_matches(image_id1, image_id2, np.ascontiguousarray(new, dtype=np.uint32))
-    return len(new)
-
-
-# ----------------------------------------------------------------------------- SIFT-only SfM
-
-def point_colors(rec, images: dict[str, np.ndarray]) -> None:
-    """Colour every 3D point of a pycolmap Reconstruction from the first track element's image (RGB)."""
-    by_id = {img_id: images.get(img.name) for img_id, img in rec.images.items()}
-    for pid, pt in rec.points3D.items():
-        for el in pt.track.elements:
-            img = by_id.get(el.image_id)
-            if img is None:
-                continue
-            x, y = rec.images[el.image_id].points2D[el.point2D_idx].xy - 0.5
-            xi = int(np.clip(round(x), 0, img.shape[1] - 1))
-            yi = int(np.clip(round(y), 0, img.shape[0] - 1))
-            pt.color = img[yi, xi, ::-1].astype(np.uint8)
-            break
-
-
-def sift_only_reconstruction(scene_dir: str | Path, out_dir: str | Path, config: dict | None = None) -> Path:
-    """Background SIFT only, as plain COLMAP would do it: what the people add is measured against this.
-
-    SIFT on each camera's background image (people masked when poses exist), all pairs matched,
-    two-view geometry by ``pycolmap.geometric_verification``, incremental mapping with the
-    intrinsics of cameras.json held fixed. Writes ``out_dir/database.db`` and the largest model to
-    ``out_dir/sparse/0`` (images named after the cameras, point colours from the images).
-    Returns the model folder. Raises InputError when nothing can be reconstructed.
-    ``config`` keys: those of ``default_conf`` plus ``"mapper"`` (dict of
-    ``pycolmap.IncrementalPipelineOptions`` fields).
-    """
-    import pycolmap
-
-    from pme_sfm.atomic import atomic_dir, write_colmap_model
-    from pme_sfm.scene import read_cameras
-
-    config = dict(config or {})
-    mapper_overrides = config.pop("mapper", {}) or {}
-    conf = merge_conf(config)
-    scene_dir, out_dir = Path(scene_dir), Path(out_dir)
-    cameras = read_cameras(scene_dir / "cameras.json")
-    features, matches, images = extract_scene_features(scene_dir, conf)
-    with atomic_dir(out_dir, inputs=[scene_dir]) as tmp:
-        db_path = tmp / "database.db"
-        image_ids = {name: i + 1 for i, name in enumerate(features)}
-        with pycolmap.Database.open(str(db_path)) as db:
-            for name, image_id in image_ids.items():
-                db.write_camera(cameras[name].to_pycolmap(camera_id=image_id), use_camera_id=True)
-                db.write_image(pycolmap.Image(name=name, camera_id=image_id, image_id=image_id),
-                               use_image_id=True)
-        write_scene_features(db_path, image_ids, features, matches)
-        tvg_opts = pycolmap.TwoViewGeometryOptions()
-        tvg_opts.ransac.max_error = float(conf["max_error_px"])
-        tvg_opts.min_num_inliers = int(conf["min_num_matches"])
-        tvg_opts.compute_relative_pose = True  # the mapper initialises from the stored pose; without it: "bad initial pair"
-        pycolmap.set_random_seed(int(conf["seed"]))
-        pycolmap.geometric_verification(str(db_path), two_view_geometry_options=tvg_opts)
-        opts = pycolmap.IncrementalPipelineOptions()
-        opts.extract_colors = False  # no image files named like the images; coloured below
-        opts.ba_refine_focal_length = opts.ba_refine_principal_point = opts.ba_refine_extra_params = False
-        opts.mapper.abs_pose_refine_focal_length = opts.mapper.abs_pose_refine_extra_params = False
-        opts.random_seed = int(conf["seed"])
-        opts.min_model_size = 2
-        # with few, widely spaced cameras most background features are seen by two cameras only;
-        # COLMAP's default ignores such tracks and then no initial pair triangulates anything
-        opts.triangulation.ignore_two_view_tracks = False
-        for key, value in mapper_overrides.items():
-            target = opts
-            *path, last = key.split(".")
-            for part in path:
-                target = getattr(target, part)
-            if not hasattr(target, last):
-                raise InputError(f"unknown mapper option {key!r}")
-            setattr(target, last, value)
-        with tempfile.TemporaryDirectory() as empty, tempfile.TemporaryDirectory() as work:
-            recs = pycolmap.incremental_mapping(str(db_path), empty, work, opts)
-        if not recs:
-            raise InputError(f"{scene_dir}: SIFT-only reconstruction failed: no initial pair among "
-                             f"{len(matches)} matched camera pair(s) "
-                             f"({ {f'{a}-{b}': len(m) for (a, b), m in matches.items()} })")
-        rec = max(recs.values(), key=lambda r: (r.num_reg_images(), r.num_points3D()))
-        point_colors(rec, images)
-        write_colmap_model(rec, tmp / "sparse" / "0")
-        logger.info("SIFT only: %d of %d cameras registered, %d points", rec.num_reg_images(),
-                    len(cameras), rec.num_points3D())
-    return out_dir / "sparse" / "0"

@@ -39,7 +39,7 @@ default_conf = {
     "workers": 1,           # cameras processed in parallel processes (engine local)
     "threads": 0,           # onnxruntime threads per process (0 = CPU cores / workers; engine ray: 1)
     "engine": "local",      # local: this machine's processes; ray: chunks of frames on Ray workers
-                            # (pme_sfm/detect_ray.py; needs the ray extra)
+                            # (pme_sfm/detect/ray_engine.py; needs the ray extra)
     "ray_address": None,    # engine ray: the cluster to join ("auto", "HOST:6379");
                             # None = start a local Ray
     "ray_workers": None,    # engine ray: workers (one CPU and one set of sessions each); None = the
@@ -82,7 +82,7 @@ def choose_reid(conf: dict) -> str:
     """The re-ID backend: as configured, or reid_onnx when its model file exists, else color_histogram."""
     if conf["reid"]:
         return conf["reid"]
-    import plugins
+    from pme_sfm import plugins
 
     cls = plugins.get("reid", "reid_onnx")
     try:
@@ -98,7 +98,7 @@ class Models:
     """The backends of one process, created once and reused for every frame and camera."""
 
     def __init__(self, conf: dict, num_threads: int = 0):
-        import plugins
+        from pme_sfm import plugins
 
         kw = {"models_dir": conf["models_dir"], "num_threads": num_threads}
         self.pose = plugins.create("pose", conf["pose"], conf["pose_conf"], **kw)
@@ -112,7 +112,7 @@ class Models:
         """Detect + pose + re-ID on one image -> PoseFrame (keypoints [P x 17 x 3], features [P x D])."""
         import time
 
-        import plugins
+        from pme_sfm import plugins
 
         t0 = time.perf_counter()
         if self.pose.provides_people:
@@ -144,7 +144,7 @@ def detect_camera(camera: str, media_path: Path, conf: dict, models: Models | No
     """All processed frames of one camera -> {frame: PoseFrame}. Decodes each frame once."""
     from pme_sfm.progress import bar
 
-    from pme_sfm.media import open_media
+    from pme_sfm.detect.media import open_media
 
     media = open_media(media_path)
     info = media.info()
@@ -181,11 +181,11 @@ def _worker(args):
 
 def main(scene_dir: str | Path, config: dict | None = None) -> Path:
     """Detect people in every camera of ``scene_dir`` -> the written ``scene_dir/poses`` folder."""
-    from pme_sfm.media import check_alignment, open_media, scene_media
+    from pme_sfm.detect.media import check_alignment, open_media, scene_media
 
     conf = merge_conf(config)
     if conf["engine"] == "ray":
-        from pme_sfm.detect_ray import import_ray
+        from pme_sfm.detect.ray_engine import import_ray
 
         import_ray()  # the install line before any work
     root = Path(scene_dir)
@@ -223,10 +223,10 @@ def main(scene_dir: str | Path, config: dict | None = None) -> Path:
     results: dict[str, dict[int, PoseFrame]] = {}
     workers = min(conf["workers"], len(media))
     if conf["engine"] == "ray":
-        from pme_sfm import detect_ray
+        from pme_sfm.detect import ray_engine
 
         del models  # each Ray worker builds its own sessions
-        results = detect_ray.detect(media, {cam: info.num_frames for cam, info in infos.items()}, conf)
+        results = ray_engine.detect(media, {cam: info.num_frames for cam, info in infos.items()}, conf)
     elif workers == 1:
         for cam, path in media.items():
             results[cam] = detect_camera(cam, path, conf, models, position=0, size_wh=sizes[cam])

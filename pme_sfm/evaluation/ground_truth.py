@@ -12,7 +12,7 @@ from pathlib import Path
 import numpy as np
 
 from pme_sfm.errors import InputError
-from pme_sfm.metrics import PCP_LIMB_NAMES, camera_errors, mpjpe, pcp
+from pme_sfm.evaluation.metrics import PCP_LIMB_NAMES, camera_errors, mpjpe, pcp
 from pme_sfm.scene import read_gt, read_skeletons
 from pme_sfm.skeleton import BODY_JOINTS, COCO17_JOINTS, LAYOUTS
 

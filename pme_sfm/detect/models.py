@@ -61,7 +61,7 @@ def sha256_of(path: Path) -> str:
 
 def check_model(models_dir: Path, model: KnownModel) -> dict:
     """{file, role, status, detail} for one known model in ``models_dir``."""
-    import plugins
+    from pme_sfm import plugins
 
     path = models_dir / model.file
     cls = plugins.get(model.kind, model.backend)

@@ -118,8 +118,8 @@ def render_preview(out_png: str | Path, points: np.ndarray, colors=None,
     import cv2
 
     from pme_sfm.atomic import atomic_file
-    from pme_sfm.palette import identity_bgr
-    from pme_sfm.pointcloud import _as_rgb_uint8, frustum_corners
+    from pme_sfm.export.palette import identity_bgr
+    from pme_sfm.export.pointcloud import _as_rgb_uint8, frustum_corners
     from pme_sfm.skeleton import COCO17_BONES
 
     w, h = int(size[0]), int(size[1])

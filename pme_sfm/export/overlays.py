@@ -7,7 +7,7 @@ from pathlib import Path
 import numpy as np
 
 from pme_sfm.errors import InputError
-from pme_sfm.palette import identity_bgr
+from pme_sfm.export.palette import identity_bgr
 from pme_sfm.scene import load_scene
 from pme_sfm.skeleton import COCO17_BONES
 
@@ -43,7 +43,7 @@ def draw_people(image: np.ndarray, keypoints: np.ndarray, ids: np.ndarray | None
 
 
 def _read_frame(media_path: Path, frame: int) -> np.ndarray | None:
-    from pme_sfm.media import ImageSequence, open_media
+    from pme_sfm.detect.media import ImageSequence, open_media
 
     media = open_media(media_path)
     if isinstance(media, ImageSequence):

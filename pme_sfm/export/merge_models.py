@@ -1,7 +1,7 @@
 """`pme-sfm merge HUMAN_MODEL SCENE_MODEL -o OUT`: bring a background (SIFT) model into the people's metric frame.
 
 The human-based model (cameras from joints, ``pme-sfm reconstruct``) and a separately built scene
-model (e.g. ``scene_features.sift_only_reconstruction``, or any COLMAP model of the same cameras)
+model (e.g. the SIFT-only model of ``tools/sift_baseline.py``, or any COLMAP model of the same cameras)
 share images: one image per static camera, matched by name (a file extension such as ``.png``
 is ignored, so ``cam0`` and ``cam0.png`` are the same image). A similarity scene->human is fitted
 on the shared images: with 3 or more non-collinear shared camera centres by
@@ -269,7 +269,7 @@ def main(human_model: str | Path, scene_model: str | Path, out_dir: str | Path,
     """Merge ``scene_model`` into ``human_model``'s frame; writes OUT/sparse/0, OUT/points.ply,
     OUT/merge.json. Returns ``out_dir``."""
     from pme_sfm.atomic import atomic_dir, write_colmap_model, write_json
-    from pme_sfm.pointcloud import write_point_cloud
+    from pme_sfm.export.pointcloud import write_point_cloud
 
     conf = merge_options(config, default_conf, "merge", option_constraints)
     human_model, scene_model, out_dir = Path(human_model), Path(scene_model), Path(out_dir)

@@ -78,7 +78,7 @@ def plan_chunks(num_frames: dict[str, int], every: int, max_frames: int | None,
 
 def detect_chunk(models, chunk: Chunk, media_path: Path, every: int) -> dict:
     """Detect + pose + re-ID on the frames of one chunk -> {frame: PoseFrame}."""
-    from pme_sfm.media import open_media
+    from pme_sfm.detect.media import open_media
 
     frames = open_media(media_path).frames(every, first=chunk.first, last=chunk.last)
     return {frame: models.people(chunk.camera, frame, image) for frame, image in frames}
@@ -97,7 +97,7 @@ class ChunkWorker:
         import cv2
         import ray
 
-        from pme_sfm.detect_people import Models
+        from pme_sfm.detect.detect_people import Models
 
         cv2.setNumThreads(self.threads)
         self.models = Models(self.conf, num_threads=self.threads)

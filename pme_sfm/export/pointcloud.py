@@ -1,7 +1,7 @@
 """One PLY of the scene points and the people's joints, and camera frustums as a mesh (Open3D, trimesh).
 
 Colours: scene points keep their own (RGB, e.g. from the COLMAP model); joints get one colour per
-person id from ``pme_sfm.palette.identity_rgb`` (as in the overlays and the viewer). Outlier removal and
+person id from ``pme_sfm.export.palette.identity_rgb`` (as in the overlays and the viewer). Outlier removal and
 down-sampling apply to the scene points only: joints are few and each one matters.
 """
 from __future__ import annotations
@@ -12,7 +12,7 @@ from pathlib import Path
 
 import numpy as np
 
-from pme_sfm.palette import identity_rgb
+from pme_sfm.export.palette import identity_rgb
 from pme_sfm.scene import Camera
 
 logger = logging.getLogger(__name__)
@@ -160,7 +160,7 @@ def write_reconstruction_views(out_dir: str | Path, model, skeletons: dict[int, 
 
     scene_rows: ``pme_sfm.reconstruction.database.SceneRows`` or None. Returns the paths written.
     """
-    from pme_sfm.preview import render_preview
+    from pme_sfm.export.preview import render_preview
 
     out_dir = Path(out_dir)
     written = []
