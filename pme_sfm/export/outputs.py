@@ -287,7 +287,7 @@ def report_of(scene: Scene, conf: dict, corr, pairs, db, mapped, refined, people
 def write_outputs(res, cameras: dict[str, Camera], out: Path, text: bool = False) -> None:
     """Every output file of the stage into ``out`` (a temporary folder). ``res``: a
     ``reconstruct.Reconstruction``, whose world frame, origin camera and TRC settings decide."""
-    from pme_sfm import pointcloud  # open3d, imported when needed
+    from pme_sfm.export import pointcloud  # open3d, imported when needed
 
     tic = time.perf_counter()
     write_colmap_model(res.model, out / "sparse" / "0")
