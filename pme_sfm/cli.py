@@ -6,11 +6,13 @@ from __future__ import annotations
 
 import argparse
 import importlib
+import json
 import logging
 import os
 import signal
 import sys
 import threading
+from pathlib import Path
 
 from pme_sfm import __version__
 from pme_sfm.errors import InputError, StageError
@@ -33,6 +35,10 @@ COMMANDS = {
     "models": ("pme_sfm.detect.models", "check the ONNX model files detect can use (found, signature, sha256, sources)"),
     "view": ("pme_sfm.viewer", "a Rerun recording of cameras, views and people over time (OUT/recording.rrd)"),
 }
+
+
+# Commands whose options (each stage's default_conf) can also come from --config FILE.json and --set KEY=VALUE.
+CONFIGURABLE = ("run", "init", "convert", "detect", "sync", "match", "reconstruct", "overlays", "merge", "view")
 
 
 class _HelpFormatter(argparse.HelpFormatter):
@@ -61,8 +67,42 @@ def build_parser() -> argparse.ArgumentParser:
         p = sub.add_parser(name, help=help_text, description=help_text,
                            formatter_class=_HelpFormatter)
         getattr(module, f"add_{name}_arguments", module.add_arguments)(p)
+        if name in CONFIGURABLE:
+            add_option_arguments(p, name, getattr(module, "default_conf", None))
         p.set_defaults(_run=getattr(module, f"{name}_cli", getattr(module, "cli", None)))
     return parser
+
+
+def add_option_arguments(parser: argparse.ArgumentParser, name: str, default_conf: dict | None) -> None:
+    """--config and --set for a command, and the flags' defaults (to tell the flags a user typed)."""
+    if name == "run":
+        parser.add_argument("--set", action="append", metavar="STAGE.KEY=VALUE",
+                            help="one option of one stage (detect, sync, intrinsics, match, reconstruct), dotted "
+                                 "for nested options, VALUE in JSON or a plain string, e.g. "
+                                 "match.geometric.agree_threshold_px=20 (repeatable; wins over --config, "
+                                 "the flags above win over it)")
+    else:
+        if not any(action.dest == "config" for action in parser._actions):
+            parser.add_argument("--config", type=Path, default=None,
+                                help="JSON file with this command's options (the keys listed below)")
+        parser.add_argument("--set", action="append", metavar="KEY=VALUE",
+                            help="one option (the keys listed below; dotted for nested options), VALUE in JSON "
+                                 "or a plain string (repeatable; wins over --config, the flags above win over it)")
+        if default_conf:
+            shown = ", ".join(f"{key}={json.dumps(value)}" for key, value in default_conf.items()
+                              if _jsonable(value))
+            parser.epilog = f"options (--set KEY=VALUE, --config FILE.json) and their defaults: {shown}"
+    parser.set_defaults(_flag_defaults={action.dest: action.default for action in parser._actions
+                                        if action.option_strings and action.default is not argparse.SUPPRESS
+                                        and action.dest not in ("help", "config", "set")})
+
+
+def _jsonable(value) -> bool:
+    try:
+        json.dumps(value)
+        return True
+    except (TypeError, ValueError):
+        return False
 
 
 def setup_logging(verbose: int, quiet: bool) -> None:

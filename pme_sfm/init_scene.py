@@ -163,9 +163,15 @@ def add_arguments(parser) -> None:
     parser.add_argument("--overwrite", action="store_true", help="replace SCENE if it exists")
 
 
+def options_from_flags(args) -> dict:
+    return {"camera_model": args.camera_model, "media": args.media,
+            "intrinsics_from": str(args.intrinsics_from) if args.intrinsics_from else None,
+            "overwrite": args.overwrite}
+
+
 def cli(args) -> int:
-    out = main(args.scene, args.videos, {"camera_model": args.camera_model, "media": args.media,
-                                        "intrinsics_from": str(args.intrinsics_from) if args.intrinsics_from else None,
-                                        "overwrite": args.overwrite})
+    from pme_sfm.options import command_line_options
+
+    out = main(args.scene, args.videos, command_line_options(args, options_from_flags))
     print(f"scene written: {out}")
     return 0

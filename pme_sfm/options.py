@@ -203,3 +203,62 @@ def parse_key_values(items: list[str] | None, option: str) -> dict:
         except (json.JSONDecodeError, RecursionError):
             out[key] = value  # a bare string
     return out
+
+
+# ----------------------------------------------------------------------------- --config and --set
+
+def parse_set_items(items: list[str] | None, option: str = "--set") -> dict:
+    """["a.b=1", "c=x", ...] -> {"a": {"b": 1}, "c": "x"}: a dotted key reaches a nested option."""
+    out: dict = {}
+    for key, value in parse_key_values(items, option).items():
+        parts = key.split(".")
+        if not all(part.strip() for part in parts):
+            raise InputError(f"{option}: {key!r} is not an option name (KEY or STAGE.KEY, dotted for nested options)")
+        node = out
+        for part in parts[:-1]:
+            node = node.setdefault(part, {})
+            if not isinstance(node, dict):
+                raise InputError(f"{option}: {key!r} sets an option inside {part!r}, which is given a value too")
+        if isinstance(node.get(parts[-1]), dict):
+            raise InputError(f"{option}: {key!r} is given a value and nested options too")
+        node[parts[-1]] = value
+    return out
+
+
+def deep_merge(base: dict, update: dict) -> dict:
+    """A copy of ``base`` with ``update`` merged in; nested objects are merged key by key."""
+    out = copy.deepcopy(base)
+    for key, value in update.items():
+        if isinstance(value, dict) and isinstance(out.get(key), dict):
+            out[key] = deep_merge(out[key], value)
+        else:
+            out[key] = copy.deepcopy(value)
+    return out
+
+
+def read_options_file(path) -> dict:
+    """A --config file: a JSON object of options (checked by the stage like any other options)."""
+    from pme_sfm.scene import load_json
+
+    data = load_json(path, "a JSON object of options")
+    if not isinstance(data, dict):
+        raise InputError(f"{path}: expected a JSON object of options, got {type(data).__name__}")
+    return data
+
+
+def command_line_options(args, options_from_flags, read_file=read_options_file) -> dict:
+    """The options a command runs with: the flags' defaults < ``--config FILE`` < ``--set KEY=VALUE`` < the
+    flags the user typed (a typed flag wins when it changes its option from the default; typing a flag's
+    default value leaves the option to --config / --set).
+
+    ``options_from_flags(args)`` turns a parsed command line into options; called once more with every flag
+    at its default (``args._flag_defaults``, set by the CLI), it tells which options the typed flags changed.
+    """
+    typed = options_from_flags(args)
+    defaults = getattr(args, "_flag_defaults", None)
+    untouched = typed if defaults is None else options_from_flags(type(args)(**{**vars(args), **defaults}))
+    changed = {key: value for key, value in typed.items() if key not in untouched or untouched[key] != value}
+    config_path = getattr(args, "config", None)
+    from_file = read_file(config_path) if config_path is not None else {}
+    conf = deep_merge(deep_merge(untouched, from_file), parse_set_items(getattr(args, "set", None)))
+    return deep_merge(conf, changed)

@@ -218,27 +218,34 @@ def read_run_config(path: Path) -> dict:
     from pme_sfm.scene import load_json
 
     data = load_json(Path(path), "a JSON object of stage options")
-    stages = ("detect", "sync", "intrinsics", "match", "reconstruct")
-    if not isinstance(data, dict) or set(data) - set(stages) - {"overlays"}:
-        raise InputError(f"{path}: expected an object with keys among {list(stages) + ['overlays']}, "
-                         f"got {sorted(data) if isinstance(data, dict) else type(data).__name__}")
-    for stage in stages:
-        if not isinstance(data.get(stage, {}), dict):
-            raise InputError(f"{path}: {stage!r} must be an object of {stage} options")
     try:
+        _check_run_keys(data, "expected")
         merge_conf(data)  # every option checked now, and the error names the file
     except InputError as e:
         raise InputError(f"{path}: {e}") from None
     return data
 
 
-def _run_config(args: argparse.Namespace) -> dict:
-    file_conf = read_run_config(args.config) if args.config is not None else {}
-    conf: dict = {"overwrite": args.overwrite, **{k: v for k, v in file_conf.items() if k == "overlays"}}
+RUN_STAGES = ("detect", "sync", "intrinsics", "match", "reconstruct")
+
+
+def _check_run_keys(data, what: str) -> None:
+    allowed = set(RUN_STAGES) | {"overlays", "overwrite", "view"}
+    if not isinstance(data, dict) or set(data) - allowed:
+        raise InputError(f"{what} an object with keys among {list(RUN_STAGES) + ['overlays']}, "
+                         f"got {sorted(data) if isinstance(data, dict) else type(data).__name__}")
+    for stage in RUN_STAGES:
+        if not isinstance(data.get(stage, {}), dict):
+            raise InputError(f"{stage!r} must be an object of {stage} options")
+
+
+def run_options_from_flags(args: argparse.Namespace) -> dict:
+    """The flags of `run` as its options: {"overwrite", "view", "detect": {...}, ..., "reconstruct": {...}}."""
+    conf: dict = {"overwrite": args.overwrite}
     if args.view:
         conf["view"] = True
-    for stage in ("detect", "sync", "intrinsics", "match", "reconstruct"):
-        conf[stage] = dict(file_conf.get(stage, {}))
+    for stage in RUN_STAGES:
+        conf[stage] = {}
     if args.intrinsics is not None:
         conf["intrinsics"]["mode"] = args.intrinsics
     if args.sync is not None:
@@ -263,6 +270,20 @@ def _run_config(args: argparse.Namespace) -> dict:
         from pme_sfm.reconstruction.reconstruct import parse_camera_distance
 
         conf["reconstruct"]["camera_distance"] = parse_camera_distance(args.camera_distance)
+    return conf
+
+
+def _run_config(args: argparse.Namespace) -> dict:
+    """Defaults < --config FILE < --set STAGE.KEY=VALUE < the flags typed; every option checked now."""
+    from pme_sfm.options import command_line_options
+
+    conf = command_line_options(args, run_options_from_flags, read_file=read_run_config)
+    if getattr(args, "set", None):
+        try:
+            _check_run_keys(conf, "--set")
+            merge_conf(conf)
+        except InputError as e:
+            raise InputError(f"--set: {e}") from None
     return conf
 
 

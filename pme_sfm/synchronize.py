@@ -32,7 +32,7 @@ import numpy as np
 from pme_sfm import timesync
 from pme_sfm.atomic import atomic_dir, staged_outputs, write_json
 from pme_sfm.errors import InputError
-from pme_sfm.options import BOOL, OBJECT, TEXT, Number, is_number, merge_options
+from pme_sfm.options import BOOL, OBJECT, TEXT, Number, command_line_options, is_number, merge_options
 from pme_sfm.scene import load_json, load_scene, write_cameras, write_pose_frames
 
 logger = logging.getLogger(__name__)
@@ -245,13 +245,17 @@ def add_arguments(parser) -> None:
     parser.add_argument("--overwrite", action="store_true", help="replace existing outputs")
 
 
-def cli(args) -> int:
+def options_from_flags(args) -> dict:
     est = {}
     if args.reference_camera:
         est["reference_camera"] = args.reference_camera
     if args.max_offset_s is not None:
         est["max_offset_s"] = args.max_offset_s
-    synced = main(args.scene, args.output, {"sync": args.sync, "estimate": est, "overwrite": args.overwrite})
+    return {"sync": args.sync, "estimate": est, "overwrite": args.overwrite}
+
+
+def cli(args) -> int:
+    synced = main(args.scene, args.output, command_line_options(args, options_from_flags))
     print(f"synchronised scene: {synced}\noffsets: {args.output / 'sync.json'}")
     return 0
 

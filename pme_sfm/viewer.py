@@ -710,7 +710,9 @@ def view_config(args: argparse.Namespace) -> dict:
 
 
 def cli(args: argparse.Namespace) -> int:
-    path, data = _write(args.output_dir, args.scene, merge_conf(view_config(args)))
+    from pme_sfm.options import command_line_options
+
+    path, data = _write(args.output_dir, args.scene, merge_conf(command_line_options(args, view_config)))
     return show(path, args.serve, args.spawn, args.port, args.grpc_port, data)
 
 

@@ -106,7 +106,9 @@ def config_from_args(args: argparse.Namespace) -> dict:
 
 
 def cli(args: argparse.Namespace) -> int:
-    config = config_from_args(args)
+    from pme_sfm.options import command_line_options
+
+    config = command_line_options(args, config_from_args)
     _, default_conf = CONVERTERS[args.dataset]
     wrong = sorted(set(config) - set(default_conf))
     if wrong:

@@ -287,8 +287,8 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--no-progress", action="store_true", help="no progress bars")
 
 
-def cli(args: argparse.Namespace) -> int:
-    config = {
+def options_from_flags(args: argparse.Namespace) -> dict:
+    return {
         "models_dir": args.models_dir, "detector": args.detector, "pose": args.pose, "reid": args.reid,
         "detector_conf": parse_key_values(args.detector_conf, "--detector-conf"),
         "pose_conf": parse_key_values(args.pose_conf, "--pose-conf"),
@@ -299,6 +299,11 @@ def cli(args: argparse.Namespace) -> int:
         "cameras": args.cameras, "overwrite": args.overwrite, "progress": not args.no_progress,
         "pose_nms_frac": args.pose_nms_frac or None,
     }
-    out = main(args.scene, config)
+
+
+def cli(args: argparse.Namespace) -> int:
+    from pme_sfm.options import command_line_options
+
+    out = main(args.scene, command_line_options(args, options_from_flags))
     logger.info("poses written to %s", out)
     return 0

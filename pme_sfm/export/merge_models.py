@@ -323,9 +323,14 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                         help="replace OUT if it exists (only a folder pme_sfm wrote)")
 
 
+def options_from_flags(args: argparse.Namespace) -> dict:
+    return {"max_center_error_rel": args.max_center_error_rel, "ply_voxel_size": args.voxel_size,
+            "overwrite": args.overwrite}
+
+
 def cli(args: argparse.Namespace) -> int:
-    out = main(args.human_model, args.scene_model, args.output,
-               {"max_center_error_rel": args.max_center_error_rel, "ply_voxel_size": args.voxel_size,
-                "overwrite": args.overwrite})
+    from pme_sfm.options import command_line_options
+
+    out = main(args.human_model, args.scene_model, args.output, command_line_options(args, options_from_flags))
     logger.info("merged model: %s", out / "sparse" / "0")
     return 0

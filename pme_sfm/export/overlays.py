@@ -192,8 +192,13 @@ def add_arguments(parser) -> None:
                         help="replace OUT if it exists (only a folder pme_sfm wrote)")
 
 
+def options_from_flags(args) -> dict:
+    return {"frame": args.frame, "background": args.background, "overwrite": args.overwrite}
+
+
 def cli(args) -> int:
-    out = main(args.scene, args.identities, args.output, {"frame": args.frame, "background": args.background,
-                                                            "overwrite": args.overwrite})
+    from pme_sfm.options import command_line_options
+
+    out = main(args.scene, args.identities, args.output, command_line_options(args, options_from_flags))
     logger.info("overlays: %s (all views: %s)", out, out / "all_views.jpg")
     return 0

@@ -30,7 +30,7 @@ import numpy as np
 from pme_sfm.atomic import staged_outputs, write_json
 from pme_sfm.errors import InputError
 from pme_sfm.matching.track_features import TRACK_FEATURE_METHODS
-from pme_sfm.options import BOOL, FRACTION, OBJECT, POSITIVE, Number, OneOf, merge_options
+from pme_sfm.options import BOOL, FRACTION, OBJECT, POSITIVE, Number, OneOf, command_line_options, merge_options
 from pme_sfm.progress import bar
 from pme_sfm.scene import PoseFrame, Scene, load_scene, write_identities
 
@@ -567,9 +567,11 @@ def add_arguments(parser) -> None:
     parser.add_argument("--overwrite", action="store_true", help="replace existing outputs")
 
 
+def options_from_flags(args) -> dict:
+    return {"num_people": args.num_people, "track_feature": "none" if args.no_tracking else args.track_feature,
+            "track_length": args.track_length, "cues": args.cues, "overwrite": args.overwrite}
+
+
 def cli(args) -> int:
-    config = {"num_people": args.num_people,
-              "track_feature": "none" if args.no_tracking else args.track_feature,
-              "track_length": args.track_length, "cues": args.cues, "overwrite": args.overwrite}
-    main(args.scene, args.output, config)
+    main(args.scene, args.output, command_line_options(args, options_from_flags))
     return 0

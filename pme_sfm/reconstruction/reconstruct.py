@@ -44,7 +44,7 @@ import numpy as np
 from pme_sfm import skeleton
 from pme_sfm.atomic import staged_outputs
 from pme_sfm.errors import InputError, ReconstructionError
-from pme_sfm.options import (BOOL, FRACTION, OBJECT, POSITIVE, TEXT, Items, ListOf, Number, OneOf,
+from pme_sfm.options import (BOOL, command_line_options, FRACTION, OBJECT, POSITIVE, TEXT, Items, ListOf, Number, OneOf,
                              merge_options)
 from pme_sfm.reconstruction import mapping
 from pme_sfm.export import outputs
@@ -380,8 +380,7 @@ def parse_camera_distance(values: list[str]) -> list:
         raise InputError(f"--camera-distance: {metres!r} is not a distance in metres") from None
 
 
-def cli(args) -> int:
-    identities = args.identities or args.scene / "identities.jsonl"
+def options_from_flags(args) -> dict:
     config = {"mapper": args.mapper, "joint_noise_px": args.joint_noise_px, "min_score": args.min_score,
               "stature_m": args.stature_m, "lower_leg_m": args.lower_leg_m, "world_frame": args.world_frame,
               "origin_camera": args.origin_camera, "seed": args.seed, "text": args.text, "fps": args.fps,
@@ -394,6 +393,12 @@ def cli(args) -> int:
         config["camera_distance"] = parse_camera_distance(args.camera_distance)
     if args.fixed_cameras:
         config["fixed_cam_from_world"] = read_fixed_cameras(args.fixed_cameras)
+    return config
+
+
+def cli(args) -> int:
+    identities = args.identities or args.scene / "identities.jsonl"
+    config = command_line_options(args, options_from_flags)
     try:
         out = main(args.scene, identities, args.output, config)
     except ReconstructionError as e:
