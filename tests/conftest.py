@@ -10,6 +10,41 @@ REPO = Path(__file__).resolve().parents[1]
 SHARED = Path(os.environ.get("PME_SFM_SHARED", REPO.parent / "shared"))
 
 
+# ----------------------------------------------------------------------------- test tiers
+# `./run tests -m "not slow"` is the quick tier: every test that runs COLMAP's mapper (itself or through a
+# fixture it needs) must carry @pytest.mark.slow. The mapper always runs through child_process.call; the
+# wrapper below counts those calls per test and fails a test that is not marked (the mapper still runs).
+_mapper_runs: dict[str, int] = {}
+_current_test: list = [None]
+
+
+def pytest_configure(config):
+    from pme_sfm import child_process
+    from pme_sfm.reconstruction import mapping
+
+    real_call = child_process.call
+
+    def counting_call(fn, *args, **kwargs):
+        if fn is mapping.map_to_disk and _current_test[0] is not None:
+            _mapper_runs[_current_test[0]] = _mapper_runs.get(_current_test[0], 0) + 1
+        return real_call(fn, *args, **kwargs)
+
+    child_process.call = counting_call
+
+
+@pytest.hookimpl(tryfirst=True)
+def pytest_runtest_setup(item):
+    _current_test[0] = item.nodeid
+
+
+def pytest_runtest_teardown(item):
+    runs = _mapper_runs.pop(item.nodeid, 0)
+    _current_test[0] = None
+    if runs and item.get_closest_marker("slow") is None:
+        pytest.fail(f"{item.nodeid} runs COLMAP's mapper ({runs}x, in the test or a fixture it needs): "
+                    "mark it @pytest.mark.slow", pytrace=False)
+
+
 def shared_path(*parts: str) -> Path:
     """A path under ../shared; skips the test with a clear reason when it is absent."""
     path = SHARED.joinpath(*parts)

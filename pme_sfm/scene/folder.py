@@ -1,0 +1,127 @@
+"""The scene folder as a whole: ``load_scene`` reads and validates cameras.json and poses/; media lookup."""
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+
+from pme_sfm.atomic import atomic_dir
+from pme_sfm.errors import InputError
+from pme_sfm.scene.cameras import Camera, read_cameras, write_cameras
+from pme_sfm.scene.detections import PoseFrame, frame_index_from_name, read_openpose_json, write_pose_frames
+from pme_sfm.scene.ground_truth import GroundTruth, write_gt
+
+
+VIDEO_EXTENSIONS = (".mp4", ".avi", ".mov", ".mkv", ".webm", ".m4v")
+
+
+IMAGE_EXTENSIONS = (".jpg", ".jpeg", ".png", ".bmp", ".tif", ".tiff")
+
+
+@dataclass
+class Scene:
+    root: Path
+    cameras: dict[str, Camera]
+    poses: dict[str, dict[int, PoseFrame]] = field(default_factory=dict)
+
+    @property
+    def camera_names(self) -> list[str]:
+        return list(self.cameras)
+
+    @property
+    def frames(self) -> list[int]:
+        """All frame indices seen by any camera, sorted."""
+        return sorted({f for per_cam in self.poses.values() for f in per_cam})
+
+    @property
+    def has_features(self) -> bool:
+        return any(pf.features is not None for per_cam in self.poses.values()
+                   for pf in per_cam.values() if len(pf))
+
+    def media(self, camera: str) -> Path | None:
+        """The camera's video file or image folder, if the scene has one."""
+        return find_media(self.root, camera)
+
+
+def find_media(root: Path, camera: str) -> Path | None:
+    for ext in VIDEO_EXTENSIONS:
+        p = root / "videos" / f"{camera}{ext}"
+        if p.is_file():
+            return p
+    p = root / "images" / camera
+    return p if p.is_dir() else None
+
+
+def load_scene(root: str | Path, require_poses: bool = True) -> Scene:
+    """Read and validate a scene folder. Raises ``InputError`` naming the file at fault."""
+    root = Path(root)
+    if not root.is_dir():
+        raise InputError(f"{root}: scene folder not found")
+    cameras_path = root / "cameras.json"
+    if not cameras_path.is_file():
+        raise InputError(f"{cameras_path}: missing; a scene needs cameras.json with the intrinsics")
+    cameras = read_cameras(cameras_path)
+    scene = Scene(root=root, cameras=cameras)
+    poses_dir = root / "poses"
+    if not poses_dir.is_dir():
+        if require_poses:
+            raise InputError(f"{poses_dir}: missing; run `pme-sfm detect {root}` on the videos or "
+                             "images first, or add OpenPose JSON files")
+        return scene
+    feature_dims: dict[int, Path] = {}
+    without_features: Path | None = None  # a file whose people carry no feature
+    for cam_dir in sorted(p for p in poses_dir.iterdir() if p.is_dir() and not p.name.startswith(".")):
+        if cam_dir.name not in cameras:
+            raise InputError(f"{cam_dir}: camera {cam_dir.name!r} is not in {cameras_path} "
+                             f"(cameras there: {sorted(cameras)})")
+        camera = cameras[cam_dir.name]
+        per_cam: dict[int, PoseFrame] = {}
+        origin: dict[int, Path] = {}
+        for path in sorted(cam_dir.glob("*.json")):
+            f = frame_index_from_name(path)
+            if f in per_cam:
+                raise InputError(f"{path}: frame {f} already read from {origin[f]}")
+            pf = read_openpose_json(path)
+            check_inside_image(path, pf, camera)
+            if pf.features is not None:
+                feature_dims.setdefault(pf.features.shape[1], path)
+            elif len(pf):
+                without_features = without_features or path
+            per_cam[f], origin[f] = pf, path
+        scene.poses[cam_dir.name] = per_cam
+    if len(feature_dims) > 1:
+        raise InputError(f"features of different lengths in {sorted(map(str, feature_dims.values()))}")
+    if feature_dims and without_features is not None:
+        raise InputError(f"{without_features}: its people carry no \"feature\" but those of "
+                         f"{next(iter(feature_dims.values()))} do; a scene's people all have features or none do")
+    if require_poses and not any(scene.poses.values()):
+        raise InputError(f"{poses_dir}: no pose files (expected poses/<camera>/*.json)")
+    return scene
+
+
+def check_inside_image(path: Path, frame: PoseFrame, camera: Camera) -> None:
+    """Joints with a score lie within one image size around the camera's image; further out they
+    are not this camera's detections (wrong camera, wrong units, a corrupt file)."""
+    if not len(frame):
+        return
+    xy, seen = frame.keypoints[..., :2], frame.keypoints[..., 2] > 0
+    size = np.array([camera.width, camera.height], float)
+    outside = seen & ((xy < -size) | (xy > 2 * size)).any(-1)
+    if outside.any():
+        person, joint = map(int, np.argwhere(outside)[0])
+        raise InputError(f"{path}: person {person} joint {joint} at {xy[person, joint].round(1).tolist()} px is "
+                         f"far outside camera {camera.name!r}'s {camera.width}x{camera.height} image")
+
+
+def write_scene(root: str | Path, cameras: dict[str, Camera], poses: dict[str, dict[int, PoseFrame]],
+                gt: "GroundTruth | None" = None, overwrite: bool = True) -> Path:
+    """Write a complete scene folder atomically (it appears only when complete)."""
+    root = Path(root)
+    with atomic_dir(root, overwrite=overwrite) as tmp:
+        write_cameras(tmp / "cameras.json", cameras)
+        for cam, frames in poses.items():
+            write_pose_frames(tmp / "poses" / cam, frames)
+        if gt is not None:
+            write_gt(tmp / "gt", gt)
+    return root
