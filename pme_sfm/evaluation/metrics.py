@@ -13,8 +13,8 @@ from typing import Iterable
 
 import numpy as np
 
-from pme_sfm.alignment import fit_similarity, line_spread
-from pme_sfm.geometry import Similarity, camera_centers
+# camera errors live in camera_metrics.py; offered here too, next to every other metric
+from pme_sfm.evaluation.camera_metrics import camera_errors, rotation_error_deg  # noqa: F401
 from pme_sfm.skeleton import JOINT_INDEX, LAYOUTS
 
 logger = logging.getLogger(__name__)
@@ -272,34 +272,51 @@ def pcp(pred: dict, gt: dict, actors: Iterable[int] = (0, 1, 2), alpha: float = 
                   else np.zeros((0, 14, 3)))
         any_scored = False
         for actor in actors:
-            if actor not in people:
+            g = _gt_actor14(people, actor, frame, gt_layout, head_rule)
+            if g is None:
                 continue
-            joints = np.asarray(people[actor], dtype=float)
-            layout = gt_layout or {14: "SHELF14", 15: "SHELF15", 17: "COCO17"}.get(joints.shape[0])
-            if layout is None:
-                raise ValueError(f"gt frame {frame} actor {actor}: {joints.shape=} but expected 14 "
-                                 "(SHELF14), 15 (SHELF15) or 17 (COCO17) joints; or pass gt_layout.")
-            g = _to_shelf14(joints, layout, "gt", head_rule)
-            if not np.isfinite(g).any():
-                continue
-            gt_ends = _limb_endpoints(g)                        # [10 x 2 x 3]
-            gt_len = np.linalg.norm(gt_ends[:, 0] - gt_ends[:, 1], axis=-1)
-            has_limb = np.isfinite(gt_len)
+            has_limb, ok, best_error = _score_limbs(pred14, g, alpha)
             counted[actor] += has_limb
+            correct[actor] += ok
+            matched += best_error < recall_threshold
             any_scored = True
             scored += 1
-            if len(pred14) == 0:
-                continue
-            errors = _mean_joint_error(pred14, g)
-            best = int(np.argmin(errors))
-            matched += errors[best] < recall_threshold
-            pred_ends = _limb_endpoints(pred14[best])
-            end_err = np.linalg.norm(pred_ends - gt_ends, axis=-1).mean(axis=-1)   # [10]
-            with np.errstate(invalid="ignore"):
-                ok = has_limb & (end_err <= alpha * gt_len)                        # NaN -> False
-            correct[actor] += ok
         frames_scored += any_scored
+    return {**_pcp_summary(correct, counted, actors),
+            "recall": float(matched / scored) if scored else float("nan"), "num_frames": frames_scored}
 
+
+def _gt_actor14(people: dict, actor: int, frame, gt_layout: str | None, head_rule: str) -> np.ndarray | None:
+    """One GT actor of a frame as Shelf-14 joints, or None when the actor is absent (no finite joint)."""
+    if actor not in people:
+        return None
+    joints = np.asarray(people[actor], dtype=float)
+    layout = gt_layout or {14: "SHELF14", 15: "SHELF15", 17: "COCO17"}.get(joints.shape[0])
+    if layout is None:
+        raise ValueError(f"gt frame {frame} actor {actor}: {joints.shape=} but expected 14 "
+                         "(SHELF14), 15 (SHELF15) or 17 (COCO17) joints; or pass gt_layout.")
+    g = _to_shelf14(joints, layout, "gt", head_rule)
+    return g if np.isfinite(g).any() else None
+
+
+def _score_limbs(pred14: np.ndarray, g: np.ndarray, alpha: float) -> tuple[np.ndarray, np.ndarray, float]:
+    """(limbs counted, limbs correct, mean joint error of the closest prediction) of one GT actor."""
+    gt_ends = _limb_endpoints(g)                        # [10 x 2 x 3]
+    gt_len = np.linalg.norm(gt_ends[:, 0] - gt_ends[:, 1], axis=-1)
+    has_limb = np.isfinite(gt_len)
+    if len(pred14) == 0:
+        return has_limb, np.zeros(len(has_limb), bool), float("inf")
+    errors = _mean_joint_error(pred14, g)
+    best = int(np.argmin(errors))
+    pred_ends = _limb_endpoints(pred14[best])
+    end_err = np.linalg.norm(pred_ends - gt_ends, axis=-1).mean(axis=-1)   # [10]
+    with np.errstate(invalid="ignore"):
+        ok = has_limb & (end_err <= alpha * gt_len)                        # NaN -> False
+    return has_limb, ok, float(errors[best])
+
+
+def _pcp_summary(correct: dict, counted: dict, actors: tuple) -> dict:
+    """per_actor, average, per_limb and per_limb_group percentages from the limb counts."""
     def pct(c, n):
         return float(100.0 * c / n) if n > 0 else float("nan")
 
@@ -314,102 +331,5 @@ def pcp(pred: dict, gt: dict, actors: Iterable[int] = (0, 1, 2), alpha: float = 
     per_limb = {name: pct(all_correct[i], all_counted[i]) for name, i in index.items()}
     per_group = {g: pct(sum(all_correct[index[n]] for n in names), sum(all_counted[index[n]] for n in names))
                  for g, names in PCP_LIMB_GROUPS.items()}
-    return dict(per_actor=per_actor,
-                average=float(np.mean(present)) if present else float("nan"),
-                per_limb=per_limb, per_limb_group=per_group,
-                recall=float(matched / scored) if scored else float("nan"),
-                num_frames=frames_scored)
-
-
-# ----------------------------------------------------------------------------- cameras
-
-def rotation_error_deg(R_a: np.ndarray, R_b: np.ndarray) -> float:
-    """Angle of the relative rotation R_a R_b^T, degrees in [0, 180]. R_a, R_b: [3 x 3]."""
-    R_rel = np.asarray(R_a, dtype=float) @ np.asarray(R_b, dtype=float).T
-    # atan2 of sine and cosine parts: arccos alone loses precision near 0 deg (~1e-6 deg floor).
-    cos = (np.trace(R_rel) - 1.0) / 2.0
-    sin = 0.5 * np.linalg.norm([R_rel[2, 1] - R_rel[1, 2], R_rel[0, 2] - R_rel[2, 0], R_rel[1, 0] - R_rel[0, 1]])
-    return float(np.degrees(np.arctan2(sin, cos)))
-
-
-def camera_errors(est: dict, gt: dict, align: str = "similarity",
-                  points_est: np.ndarray | None = None, points_gt: np.ndarray | None = None) -> dict:
-    """Camera pose errors of an estimate against GT, after an optional similarity alignment.
-
-    est, gt: {camera name: (R [3 x 3], t [3])} world->camera (x_cam = R X + t); GT in metres.
-    align: "similarity" fits est->GT world (``fit_similarity`` with scale) on the camera centres of
-    the cameras in both, or — when ``points_est`` / ``points_gt`` ([N x 3] corresponding world
-    points, e.g. triangulated and GT joints; rows with NaN are dropped) are given — on those
-    points instead (needed when the centres are (nearly) collinear: the rotation about their line
-    is then undetermined). "none" compares the poses as they are.
-
-    Returns dict: per_camera {name: {rotation_deg, position_m}} for cameras in both; rotation_deg_max,
-    rotation_deg_median, position_m_max, position_m_median (GT units); position_rel_max/median
-    (position error / scene size, scene size = max distance between any two GT camera centres);
-    scale (fitted similarity scale; est lengths times scale = GT lengths, 1 = metric scale right;
-    1 for align="none"); scale_error_rel = |1/scale - 1| (relative error of est lengths);
-    scene_size_m; similarity (the fitted est->GT ``Similarity``, apply it to est 3D points);
-    registered (sorted names in both est and gt), missing (GT names absent from est), extra (est
-    names absent from gt). Statistics are NaN when no camera is registered. Raises ValueError when
-    the similarity cannot be fitted (fewer than 3 cameras/points, collinear centres without points).
-    """
-    registered = sorted(set(est) & set(gt))
-    missing = sorted(set(gt) - set(est))
-    extra = sorted(set(est) - set(gt))
-    centers_est = camera_centers({n: est[n] for n in registered})
-    centers_gt_all = camera_centers(gt)
-    gt_c = np.array(list(centers_gt_all.values())).reshape(-1, 3)
-    scene_size = float(np.max(np.linalg.norm(gt_c[:, None] - gt_c[None], axis=-1))) if len(gt_c) > 1 else 0.0
-
-    if align == "none":
-        sim = Similarity.identity()
-    elif align == "similarity":
-        if (points_est is None) != (points_gt is None):
-            raise ValueError("pass both points_est and points_gt, or neither.")
-        if points_est is not None:
-            src = np.asarray(points_est, dtype=float)
-            dst = np.asarray(points_gt, dtype=float)
-            if src.ndim != 2 or src.shape[1:] != (3,) or src.shape != dst.shape:
-                raise ValueError(f"{src.shape=} (points_est) and {dst.shape=} (points_gt) but expected "
-                                 "both (N, 3) with the same N.")
-            keep = np.isfinite(src).all(axis=1) & np.isfinite(dst).all(axis=1)
-            sim = fit_similarity(src[keep], dst[keep])
-        else:
-            src = np.array([centers_est[n] for n in registered]).reshape(-1, 3)
-            dst = np.array([centers_gt_all[n] for n in registered]).reshape(-1, 3)
-            if len(src) >= 3 and line_spread(dst) < 1e-2:
-                logger.warning("camera centres are nearly collinear (spread ratio %.1e): the alignment "
-                               "rotation is ill-determined; pass points_est/points_gt", line_spread(dst))
-            try:
-                sim = fit_similarity(src, dst)
-            except ValueError as e:
-                raise ValueError(f"cannot align on the camera centres of {registered}: {e} "
-                                 "Pass corresponding points (points_est, points_gt) instead.") from None
-    else:
-        raise ValueError(f"align must be 'similarity' or 'none', got {align!r}.")
-
-    per_camera = {}
-    for name in registered:
-        R_al, t_al = sim.apply_to_camera(*est[name])
-        R_gt = np.asarray(gt[name][0], dtype=float).reshape(3, 3)
-        center_al = -R_al.T @ t_al
-        per_camera[name] = {
-            "rotation_deg": rotation_error_deg(R_al, R_gt),
-            "position_m": float(np.linalg.norm(center_al - centers_gt_all[name])),
-        }
-    rot = np.array([v["rotation_deg"] for v in per_camera.values()])
-    pos = np.array([v["position_m"] for v in per_camera.values()])
-
-    def stat(f, x):
-        return float(f(x)) if len(x) else float("nan")
-
-    rel = pos / scene_size if scene_size > 0 else np.full_like(pos, np.nan)
-    return dict(
-        per_camera=per_camera,
-        rotation_deg_max=stat(np.max, rot), rotation_deg_median=stat(np.median, rot),
-        position_m_max=stat(np.max, pos), position_m_median=stat(np.median, pos),
-        position_rel_max=stat(np.max, rel), position_rel_median=stat(np.median, rel),
-        scale=sim.scale, scale_error_rel=abs(1.0 / sim.scale - 1.0),
-        scene_size_m=scene_size, similarity=sim,
-        registered=registered, missing=missing, extra=extra,
-    )
+    return dict(per_actor=per_actor, average=float(np.mean(present)) if present else float("nan"),
+                per_limb=per_limb, per_limb_group=per_group)
