@@ -169,6 +169,29 @@ class ImageSequence(Media):
             taken += 1
 
 
+def frame_indices(media: Media) -> list[int]:
+    """The frame indices a camera's media holds (a video's positions, an image sequence's file numbers)."""
+    if isinstance(media, ImageSequence):
+        return list(media.files)
+    return list(range(media.info().num_frames))
+
+
+def read_frames(media: Media, frames: list[int]) -> dict[int, np.ndarray]:
+    """BGR uint8 images of a few chosen frames (seeking to each; for the frames of a pass use ``frames``)."""
+    out: dict[int, np.ndarray] = {}
+    for f in sorted(set(frames)):
+        if isinstance(media, ImageSequence):
+            if f not in media.files:
+                raise InputError(f"{media.path}: no image for frame {f}")
+            out[f] = media.read(media.files[f])
+            continue
+        got = next(media.frames(first=f, last=f), None)
+        if got is None or got[0] != f:
+            raise InputError(f"{media.path}: cannot read frame {f}")
+        out[f] = got[1]
+    return out
+
+
 def open_media(path: str | Path) -> Media:
     """A video file or an image folder -> Media."""
     path = Path(path)

@@ -37,8 +37,7 @@ import numpy as np
 
 from pme_sfm.errors import InputError
 from pme_sfm.options import BOOL, FRACTION, POSITIVE, Number, OneOf, merge_options
-from pme_sfm.scene import (IMAGE_EXTENSIONS, Camera, PoseFrame, find_media, frame_index_from_name,
-                           opencv_to_colmap_px)
+from pme_sfm.scene import Camera, PoseFrame, find_media, opencv_to_colmap_px
 
 logger = logging.getLogger(__name__)
 
@@ -117,75 +116,6 @@ option_constraints = {
 
 def merge_conf(config: dict | None) -> dict:
     return merge_options(config, default_conf, "scene features", option_constraints)
-
-
-# ----------------------------------------------------------------------------- media
-
-def _image_files(folder: Path) -> dict[int, Path]:
-    files = {}
-    for p in sorted(folder.iterdir()):
-        if p.suffix.lower() in IMAGE_EXTENSIONS:
-            files[frame_index_from_name(p)] = p
-    return files
-
-
-def media_frame_indices(media: Path) -> list[int]:
-    """Frame indices available in a video file or an image folder."""
-    import cv2
-
-    if media.is_dir():
-        return sorted(_image_files(media))
-    cap = cv2.VideoCapture(str(media))
-    try:
-        if not cap.isOpened():
-            raise InputError(f"{media}: cannot open the video")
-        n = int(cap.get(cv2.CAP_PROP_FRAME_COUNT))
-    finally:
-        cap.release()
-    return list(range(max(n, 0)))
-
-
-def read_frames(media: Path, frames: list[int]) -> dict[int, np.ndarray]:
-    """BGR uint8 images of the given frame indices of a video file or an image folder.
-
-    Uses ``pme_sfm.detect.media`` when it offers ``read_frames`` (shared frame reading), else cv2.
-    """
-    import cv2
-
-    try:  # the package's own frame reader, when present
-        from pme_sfm.detect import media as media_mod
-        if hasattr(media_mod, "read_frames"):
-            return dict(media_mod.read_frames(media, frames))
-    except ImportError:
-        pass
-    out: dict[int, np.ndarray] = {}
-    if media.is_dir():
-        files = _image_files(media)
-        for f in frames:
-            if f not in files:
-                raise InputError(f"{media}: no image for frame {f}")
-            img = cv2.imread(str(files[f]), cv2.IMREAD_COLOR)
-            if img is None:
-                raise InputError(f"{files[f]}: cannot read the image")
-            out[f] = img
-        return out
-    wanted = sorted(set(frames))
-    cap = cv2.VideoCapture(str(media))
-    try:
-        if not cap.isOpened():
-            raise InputError(f"{media}: cannot open the video")
-        pos = 0
-        for f in wanted:
-            if f != pos:  # seeking is exact enough for the few far-apart frames used here
-                cap.set(cv2.CAP_PROP_POS_FRAMES, f)
-            ok, img = cap.read()
-            if not ok:
-                raise InputError(f"{media}: cannot read frame {f}")
-            out[f] = img
-            pos = f + 1
-    finally:
-        cap.release()
-    return out
 
 
 def select_frames(available: list[int], conf: dict) -> list[int]:
@@ -375,19 +305,22 @@ def match_features(features: dict[str, SceneFeatures], cameras: dict[str, Camera
 def scene_background_images(scene_dir: str | Path, cameras: dict[str, Camera],
                             config: dict | None = None) -> tuple[dict[str, np.ndarray], dict[str, list[int]]]:
     """One background image per camera that has media -> ({camera: BGR image}, {camera: frames used})."""
+    from pme_sfm.detect.media import frame_indices, open_media, read_frames
+
     conf = merge_conf(config)
     scene_dir = Path(scene_dir)
     images, used = {}, {}
     for name, cam in cameras.items():
-        media = find_media(scene_dir, name)
-        if media is None:
+        path = find_media(scene_dir, name)
+        if path is None:
             logger.info("scene features: camera %s has no media, skipped", name)
             continue
-        frames = select_frames(media_frame_indices(media), conf)
+        media = open_media(path)
+        frames = select_frames(frame_indices(media), conf)
         imgs = read_frames(media, frames)
         img = background_image([imgs[f] for f in frames])
         if img.shape[:2] != (cam.height, cam.width):
-            raise InputError(f"{media}: images are {img.shape[1]}x{img.shape[0]} but cameras.json says "
+            raise InputError(f"{path}: images are {img.shape[1]}x{img.shape[0]} but cameras.json says "
                              f"{cam.width}x{cam.height} for camera {name!r}")
         images[name], used[name] = img, frames
     return images, used
