@@ -37,12 +37,18 @@ def pytest_runtest_setup(item):
     _current_test[0] = item.nodeid
 
 
-def pytest_runtest_teardown(item):
+@pytest.hookimpl(hookwrapper=True)
+def pytest_runtest_makereport(item, call):
+    outcome = yield
+    report = outcome.get_result()
+    if call.when != "teardown":
+        return
     runs = _mapper_runs.pop(item.nodeid, 0)
     _current_test[0] = None
-    if runs and item.get_closest_marker("slow") is None:
-        pytest.fail(f"{item.nodeid} runs COLMAP's mapper ({runs}x, in the test or a fixture it needs): "
-                    "mark it @pytest.mark.slow", pytrace=False)
+    if runs and item.get_closest_marker("slow") is None and report.passed:
+        report.outcome = "failed"
+        report.longrepr = (f"{item.nodeid} runs COLMAP's mapper ({runs}x, in the test or a fixture it needs): "
+                           "mark it @pytest.mark.slow")
 
 
 def shared_path(*parts: str) -> Path:

@@ -39,6 +39,7 @@ def _gt_alignment(scene, out):
     return gt, camera_errors(est, gt.cam_from_world)
 
 
+@pytest.mark.slow
 def test_synth_writes_background_images_and_planes(textured):
     scene, _ = textured
     import cv2
@@ -50,6 +51,7 @@ def test_synth_writes_background_images_and_planes(textured):
         assert img is not None and img.shape == (360, 640, 3) and img.std() > 20
 
 
+@pytest.mark.slow
 def test_both_kinds_of_points_in_one_model(textured):
     scene, out = textured
     report = json.loads((out / "report.json").read_text())
@@ -82,6 +84,7 @@ def test_both_kinds_of_points_in_one_model(textured):
     assert np.median(d / depth) < 0.01, np.median(d)
 
 
+@pytest.mark.slow
 def test_joint_rows_map_back_to_frame_person_joint(textured):
     """Database row offset + r is joint row r; keypoints_index.npz names every database row."""
     from pme_sfm.scene import load_scene, read_identities
@@ -111,6 +114,7 @@ def test_joint_rows_map_back_to_frame_person_joint(textured):
                 assert np.allclose(kp[row, :2], pf.keypoints[entry, j, :2] + 0.5, atol=1e-3)
 
 
+@pytest.mark.slow
 def test_joint_points_are_at_the_true_joints(textured):
     """Model points named by their rows' (frame, person, joint) sit at that GT joint."""
     scene, out = textured

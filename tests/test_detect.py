@@ -54,6 +54,7 @@ def models_dir():
     return shared_path("models")
 
 
+@pytest.mark.slow
 def test_detect_videos_writes_poses_the_scene_reader_accepts(video_scene, models_dir):
     out = detect_people.main(video_scene, {"models_dir": models_dir, "max_frames": 2, "every": 3,
                                            "progress": False})
@@ -79,6 +80,7 @@ def test_detect_videos_writes_poses_the_scene_reader_accepts(video_scene, models
         detect_people.main(video_scene, {"models_dir": models_dir, "max_frames": 1})
 
 
+@pytest.mark.slow
 def test_detect_image_sequences_with_color_histogram_and_overlays(pizza_scene, models_dir, tmp_path):
     from pme_sfm.export.overlays import draw_overlays
     from pme_sfm.export.palette import identity_bgr
@@ -118,6 +120,7 @@ def test_detect_precomputed_keypoints_adds_features(pizza_scene, models_dir, tmp
     assert pf.features.shape == (1, 256)
 
 
+@pytest.mark.slow
 def test_parallel_workers_give_the_serial_result(video_scene, models_dir, tmp_path):
     conf = {"models_dir": models_dir, "max_frames": 1, "progress": False}
     serial = load_scene(detect_people.main(video_scene, conf).parent)
@@ -194,6 +197,7 @@ def test_default_detection_drops_a_repeated_pose(pizza_scene, models_dir):
     np.testing.assert_allclose(kept, every_pose[~repeated])
 
 
+@pytest.mark.slow
 def test_different_frame_counts_warn_and_align_by_index(pizza_scene, models_dir, caplog):
     views = shared_path("data", "panoptic_pizza")
     os.symlink(views / "view_1.jpg", pizza_scene / "images" / "view_0" / "000001.jpg")

@@ -48,6 +48,7 @@ def test_merge_chunks_refuses_a_missing_or_doubled_frame():
         merge_chunks(chunks, {0: {0: "x"}, 1: {0: "x"}})
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("cam", sorted(VIDEO_SIZES))
 def test_a_chunk_decodes_the_frames_of_a_sequential_pass(cam):
     """Workers seek to their chunk: the pixels must be those of decoding from frame 0."""

@@ -175,6 +175,7 @@ def finished_run(small_scene, tmp_path_factory):
     return out
 
 
+@pytest.mark.slow
 def test_merge_onto_its_input_is_refused(finished_run, caplog):
     before = tree(finished_run)
     for argv in (["merge", finished_run, finished_run, "-o", finished_run, "--overwrite"],
@@ -185,6 +186,7 @@ def test_merge_onto_its_input_is_refused(finished_run, caplog):
     assert tree(finished_run) == before, "the inputs are untouched"
 
 
+@pytest.mark.slow
 def test_a_folder_pme_sfm_did_not_write_is_never_replaced(finished_run, tmp_path, caplog):
     mine = tmp_path / "my_documents"
     mine.mkdir()
@@ -205,6 +207,7 @@ def test_output_inside_the_scene_is_refused(small_scene, tmp_path, caplog):
     assert tree(scene) == before
 
 
+@pytest.mark.slow
 def test_existing_outputs_are_refused_before_the_work(finished_run, small_scene, caplog):
     t0 = time.perf_counter()
     code, errors = run_cli(["reconstruct", small_scene, "--identities", finished_run / "identities.jsonl",
@@ -213,6 +216,7 @@ def test_existing_outputs_are_refused_before_the_work(finished_run, small_scene,
     assert time.perf_counter() - t0 < 30  # refused up front, not after mapping
 
 
+@pytest.mark.slow
 def test_identities_of_another_scene_are_refused(finished_run, small_scene, tmp_path, caplog):
     bad = tmp_path / "ids.jsonl"
     rows = [json.loads(line) for line in (finished_run / "identities.jsonl").read_text().splitlines()]
@@ -278,6 +282,7 @@ def test_cameras_that_share_no_person_are_not_matched_or_registered(tmp_path, ca
     assert not (tmp_path / "out" / "report.json").exists()
 
 
+@pytest.mark.slow
 def test_people_who_are_not_rigid_are_not_reported_as_a_reconstruction(tmp_path, caplog):
     """Two cameras from different scenes whose joints happen to fit an essential matrix (inlier
     ratio 0.79, so matching keeps them): the 'people' they give change their bone lengths by more
@@ -289,6 +294,7 @@ def test_people_who_are_not_rigid_are_not_reported_as_a_reconstruction(tmp_path,
     assert not (tmp_path / "out" / "report.json").exists() and not (tmp_path / "out" / "sparse").exists()
 
 
+@pytest.mark.slow
 def test_crowded_views_are_capped(small_scene, tmp_path):
     """A view with more people than max_people_per_view: its least confident stay unmatched."""
     from pme_sfm.matching import match_people
@@ -403,6 +409,7 @@ def test_mapper_time_limit_stops_the_run(synth_scene, tmp_path):
 
 # ----------------------------------------------------------------------------- real video with empty frames
 
+@pytest.mark.slow
 def test_detect_on_a_real_video_with_empty_frames(shared_dir, tmp_path):
     import cv2
 

@@ -93,6 +93,7 @@ def pairwise_f1(ids, truth):
     return 2 * tp / max(2 * tp + fp + fn, 1)
 
 
+@pytest.mark.slow
 def test_pair_geometries_recover_relative_poses(scene):
     cameras, poses, truth, extr = scene
     geoms = estimate_pair_geometries(cameras, poses)
@@ -135,6 +136,7 @@ def test_epipolar_cost_small_for_true_pairs_large_for_wrong(scene):
                                   poses["cam1"][0].keypoints, geom)).all()
 
 
+@pytest.mark.slow
 def test_match_by_geometry_recovers_identities(scene):
     cameras, poses, truth, extr = scene
     result = match_by_geometry(cameras, poses)

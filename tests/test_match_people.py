@@ -57,6 +57,7 @@ def test_no_tracking_and_appearance_only(scene, tmp_path):
     assert scores(scene, out)[0]["adjusted_rand_index"] >= 0.7
 
 
+@pytest.mark.slow
 def test_geometry_only_when_the_scene_has_no_features(synth_scene, tmp_path):
     scene = synth_scene("default", num_frames=40, features=False)
     out = match_people.main(scene, tmp_path, {})

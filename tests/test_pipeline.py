@@ -17,6 +17,7 @@ def run_out(synth_scene, tmp_path_factory):
     return scene, out
 
 
+@pytest.mark.slow
 def test_run_writes_every_output(run_out):
     _, out = run_out
     for name in ("identities.jsonl", "matching.json", "database.db", "keypoints_index.npz",
@@ -30,6 +31,7 @@ def test_run_writes_every_output(run_out):
     assert json.loads((out / "matching.json").read_text())["cues"] == ["appearance", "geometry"]
 
 
+@pytest.mark.slow
 def test_run_skips_finished_stages(run_out, caplog):
     scene, out = run_out
     before = (out / "report.json").stat().st_mtime_ns
@@ -39,6 +41,7 @@ def test_run_skips_finished_stages(run_out, caplog):
     assert "exists, skipped" in caplog.text
 
 
+@pytest.mark.slow
 def test_demo_prints_the_figures(tmp_path, capsys):
     assert main(["-q", "demo", "-o", str(tmp_path / "demo"), "--frames", "30"]) == 0
     out = capsys.readouterr().out
@@ -46,6 +49,7 @@ def test_demo_prints_the_figures(tmp_path, capsys):
     assert (tmp_path / "demo" / "result" / "skeletons.jsonl").is_file()
 
 
+@pytest.mark.slow
 def test_run_takes_stage_options_from_a_config_file(synth_scene, tmp_path):
     scene = synth_scene("easy", num_frames=20)
     config = tmp_path / "run.json"
@@ -68,6 +72,7 @@ def test_failed_run_leaves_no_output_folder(tmp_path):
     assert not (tmp_path / "out").exists()
 
 
+@pytest.mark.slow
 def test_run_scale_flags_reach_the_reconstruction(synth_scene, tmp_path):
     scene = synth_scene("easy", num_frames=20)
     out = tmp_path / "out"

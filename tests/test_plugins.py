@@ -344,6 +344,7 @@ def _cross_view_similarity(reid, movenet, pizza):
     return sim[cross & same].mean(), sim[cross & ~same].mean(), np.mean(hits)
 
 
+@pytest.mark.slow
 def test_reid_onnx_same_person_more_similar_across_views(models_dir, movenet, pizza):
     reid = plugins.create("reid", "reid_onnx", models_dir=models_dir)
     same, diff, nn = _cross_view_similarity(reid, movenet, pizza)

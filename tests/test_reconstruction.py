@@ -47,6 +47,7 @@ def aligned_mpjpe(out: Path, gt, errors) -> float:
     return mpjpe(np.stack(pred), np.stack(truth))
 
 
+@pytest.mark.slow
 def test_all_cameras_registered_and_accurate(out, gt):
     report = json.loads((out / "report.json").read_text())
     assert report["cameras_registered"] == sorted(gt.cam_from_world)
@@ -63,6 +64,7 @@ def test_all_cameras_registered_and_accurate(out, gt):
     assert aligned_mpjpe(out, gt, err) < 0.025
 
 
+@pytest.mark.slow
 def test_metric_scale_makes_the_median_person_the_default_stature(out):
     from pme_sfm.reconstruction.reconstruct import default_conf
     from pme_sfm.reconstruction.scale import person_statures
@@ -75,6 +77,7 @@ def test_metric_scale_makes_the_median_person_the_default_stature(out):
     assert report["scale"]["method"] == "stature_from_legs"
 
 
+@pytest.mark.slow
 def test_metric_scale_from_camera_distance(scene, gt, tmp_path):
     (Ra, ta), (Rb, tb) = gt.cam_from_world["cam0"], gt.cam_from_world["cam2"]
     d = float(np.linalg.norm(-Ra.T @ ta + Rb.T @ tb))
@@ -87,6 +90,7 @@ def test_metric_scale_from_camera_distance(scene, gt, tmp_path):
     np.testing.assert_allclose(t1, 0, atol=1e-9)
 
 
+@pytest.mark.slow
 def test_floor_world_frame(scene, gt, tmp_path):
     out = reconstruct.main(scene, scene / "gt" / "identities.jsonl", tmp_path / "out",
                            {"world_frame": "floor", "ankle_height_m": 0.0})
@@ -107,6 +111,7 @@ def test_floor_world_frame(scene, gt, tmp_path):
     np.testing.assert_allclose(points[0][:17, 1], skel[first][pid][:, 2], atol=1e-5)
 
 
+@pytest.mark.slow
 def test_outputs_are_readable(out, scene, gt):
     import pycolmap
     import trimesh
@@ -166,6 +171,7 @@ def read_trc(path: Path) -> tuple[dict, np.ndarray]:
     return data, points
 
 
+@pytest.mark.slow
 def test_trc_files_hold_every_person_frame_by_frame(out):
     """trc/person_<id>.trc: OpenSim markers read back by another reader equal skeletons.jsonl."""
     skel = read_skeletons(out / "skeletons.jsonl")
@@ -221,6 +227,7 @@ def test_trc_frame_rate_comes_from_the_videos(scene, tmp_path):
         "fps": 50.0, "fps_source": "option", "axes": "as the world frame (camera)"}
 
 
+@pytest.mark.slow
 def test_keypoint_index_maps_database_rows(out, scene):
     """Row r of the database's keypoints of a camera is the joint named by keypoints_index.npz."""
     import pycolmap
@@ -242,6 +249,7 @@ def test_keypoint_index_maps_database_rows(out, scene):
             assert not np.isin(keys[:, 2], skeleton.FACE_JOINTS).any()  # face joints off by default
 
 
+@pytest.mark.slow
 def test_fixed_cameras_keep_the_gt_poses(scene, gt, tmp_path):
     fixed = {n: [R.tolist(), t.tolist()] for n, (R, t) in gt.cam_from_world.items()}
     out = reconstruct.main(scene, scene / "gt" / "identities.jsonl", tmp_path / "out",
@@ -260,6 +268,7 @@ def test_fixed_cameras_keep_the_gt_poses(scene, gt, tmp_path):
 
 # ----------------------------------------------------------------------------- failures
 
+@pytest.mark.slow
 def test_camera_sharing_no_one_is_reported(scene, tmp_path):
     ids = read_identities(scene / "gt" / "identities.jsonl")
     lonely = {k: (np.where(v >= 0, v + 100, v) if k[0] == "cam3" else v) for k, v in ids.items()}
@@ -272,6 +281,7 @@ def test_camera_sharing_no_one_is_reported(scene, tmp_path):
     assert len(rigs[0]["cameras"]) == 4
 
 
+@pytest.mark.slow
 def test_nothing_registered_fails_and_writes_nothing(scene, tmp_path, caplog):
     from pme_sfm import cli
 
@@ -290,6 +300,7 @@ def test_nothing_registered_fails_and_writes_nothing(scene, tmp_path, caplog):
     assert "cam0: shares no matched people" in caplog.text
 
 
+@pytest.mark.slow
 def test_no_run_agreeing_with_the_pairs_is_said_and_still_exported(scene, tmp_path, caplog):
     """With a limit no model can meet, every restart is made, the best run is kept and a warning says why."""
     import logging
@@ -303,6 +314,7 @@ def test_no_run_agreeing_with_the_pairs_is_said_and_still_exported(scene, tmp_pa
     assert len(read_poses(out)) == len(load_scene(scene).cameras)
 
 
+@pytest.mark.slow
 def test_interrupted_export_leaves_no_output(scene, tmp_path, monkeypatch):
     (tmp_path / "out").mkdir()
     (tmp_path / "out" / "old.txt").write_text("previous run")
@@ -344,6 +356,7 @@ def test_missing_identities_file(scene, tmp_path):
 
 # ----------------------------------------------------------------------------- CLI
 
+@pytest.mark.slow
 def test_cli_runs_and_refuses_to_overwrite(scene, tmp_path):
     from pme_sfm import cli
 
@@ -368,6 +381,7 @@ def test_cli_help(capsys):
     assert "--camera-distance" in capsys.readouterr().out
 
 
+@pytest.mark.slow
 def test_evaluation_reports_limbs_and_the_gt_leg_prior(out, scene):
     from pme_sfm.evaluation.ground_truth import evaluate, format_limb_table, gt_lower_leg_m
 
@@ -383,6 +397,7 @@ def test_evaluation_reports_limbs_and_the_gt_leg_prior(out, scene):
     assert set(report["skeletons"]["left_right_relabelled"]) <= set(report["cameras"])
 
 
+@pytest.mark.slow
 def test_evaluation_of_two_registered_cameras_says_so_instead_of_failing(out, scene, tmp_path):
     """Two cameras cannot be aligned with the GT by a similarity: the figures say what registered."""
     import shutil

@@ -46,6 +46,7 @@ def epipolar_errors_px(cam_a, pose_a, cam_b, pose_b, xy_a, xy_b):
     return np.abs(np.sum(lines * hb, axis=1)) / np.linalg.norm(lines[:, :2], axis=1)
 
 
+@pytest.mark.slow
 def test_render_is_deterministic_and_matches_geometry(views):
     cams, poses, images = views
     cam = cams["cam0"]
@@ -65,6 +66,7 @@ def test_render_is_deterministic_and_matches_geometry(views):
     assert distance_to_planes(X[ok], default_planes()).max() < 1e-3
 
 
+@pytest.mark.slow
 def test_sift_found_and_none_on_masked_people(views):
     from pme_sfm.reconstruction.scene_features import extract_sift, people_mask
 
@@ -95,6 +97,7 @@ def test_sift_found_and_none_on_masked_people(views):
     assert np.all(masked.scales > 0)
 
 
+@pytest.mark.slow
 def test_matches_are_geometrically_correct(views):
     from pme_sfm.reconstruction.scene_features import extract_sift, match_features
 
@@ -122,6 +125,7 @@ def _empty_database(path, cams):
     return image_ids
 
 
+@pytest.mark.slow
 def test_sift_rows_in_the_database_pass_colmaps_verification(views, tmp_path):
     from pme_sfm.reconstruction.scene_features import extract_sift, match_features, write_scene_features
 
@@ -184,6 +188,7 @@ def _write_scene(root, cams, poses, seed=3, people=True):
     return root
 
 
+@pytest.mark.slow
 def test_the_sift_only_baseline_tool_registers_close_cameras(tmp_path):
     import subprocess
     import sys

@@ -42,6 +42,7 @@ def test_synth_frame_rates(tmp_path):
         synthesize(tmp_path / "t", preset="easy", overrides={"camera_time_offsets_s": [1, 0, 0, 0]})
 
 
+@pytest.mark.slow
 def test_auto_recovers_synthetic_offsets(unsynced, tmp_path):
     synced = synchronize.main(unsynced, tmp_path, {"sync": "auto", "estimate": {"max_offset_s": 1.2}})
     report = json.loads((tmp_path / "sync.json").read_text())
@@ -60,6 +61,7 @@ def test_auto_recovers_synthetic_offsets(unsynced, tmp_path):
     assert min(view.poses["cam2"]) == 0 and max(view.poses["cam2"]) <= 149 - 21
 
 
+@pytest.mark.slow
 def test_file_offsets_are_applied(unsynced, tmp_path):
     path = tmp_path / "offsets.json"
     path.write_text(json.dumps({"cam1": 12, "cam2": -22, "cam3": 33}))

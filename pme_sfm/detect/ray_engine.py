@@ -191,101 +191,121 @@ def detect(media: dict[str, Path], num_frames: dict[str, int], conf: dict) -> di
     from pme_sfm.progress import bar as progress_bar
 
     ray = import_ray()
+    chunks = plan_chunks(num_frames, int(conf["every"]), conf["max_frames"], int(conf["chunk_frames"]))
+    started = _connect(ray, conf)
+    pool = None
+    try:
+        pool = WorkerPool(ray, conf, _worker_count(ray, conf, len(chunks)))
+        logger.info("detect (ray): %d chunk(s) of <= %d frames over %d camera(s) on %d worker(s), "
+                    "%d onnxruntime thread(s) each", len(chunks), conf["chunk_frames"], len(media),
+                    len(pool.actors), pool.threads)
+        total = sum(_planned_frames(c, num_frames[c.camera], conf) for c in chunks)
+        bar = progress_bar(None, conf["progress"], total=total, desc="detect (ray)", unit="frame")
+        t0 = time.perf_counter()
+        paths = {camera: os.path.abspath(path) for camera, path in media.items()}
+        results, cpu_s = _run_chunks(ray, pool, chunks, paths, bar)
+        bar.close()
+        _log_throughput(sum(len(frames) for frames in results.values()), time.perf_counter() - t0, cpu_s,
+                        len(pool.actors))
+    finally:
+        if pool is not None:
+            pool.close()
+        if started:
+            ray.shutdown()
+    return merge_chunks(chunks, results)
+
+
+def _worker_count(ray, conf: dict, num_chunks: int) -> int:
+    cpus = max(1, int(ray.cluster_resources().get("CPU", 1)))
+    n_workers = conf["ray_workers"] or cpus
+    if n_workers > cpus:  # workers that find no CPU would wait for one forever
+        logger.warning("detect (ray): %d worker(s) asked for but the cluster has %d CPU(s); using %d",
+                       n_workers, cpus, cpus)
+        n_workers = cpus
+    return min(n_workers, num_chunks)
+
+
+class WorkerPool:
+    """One ``ChunkWorker`` actor per slot; a dead one is replaced by a new actor in the same slot."""
+
+    def __init__(self, ray, conf: dict, n_workers: int):
+        self.ray, self.threads = ray, int(conf["threads"]) or 1
+        # max_restarts=0: a dead worker is replaced by the driver, which also resubmits its chunk, so
+        # a chunk is never run twice at once and its result is taken exactly once.
+        self.remote = ray.remote(num_cpus=1, max_restarts=0, max_task_retries=0)(ChunkWorker)
+        self.worker_conf = worker_conf(conf)
+        self.actors: list = []
+        t0 = time.perf_counter()
+        ready = []
+        for _ in range(n_workers):
+            actor = self.remote.remote(self.worker_conf, self.threads)
+            self.actors.append(actor)
+            ready.append(actor.start.remote())
+        nodes = [_get(ray, r) for r in ready]
+        logger.info("detect (ray): %d worker(s) ready on %d node(s) in %.1f s", n_workers, len(set(nodes)),
+                    time.perf_counter() - t0)
+
+    def replace(self, slot: int) -> None:
+        _kill(self.ray, self.actors[slot])
+        actor = self.remote.remote(self.worker_conf, self.threads)
+        _get(self.ray, actor.start.remote())
+        self.actors[slot] = actor
+
+    def close(self) -> None:
+        for actor in self.actors:
+            _kill(self.ray, actor)
+
+
+def _run_chunks(ray, pool: WorkerPool, chunks: list[Chunk], paths: dict[str, str], bar) -> tuple[dict, float]:
+    """Every chunk once, on the idle workers; a chunk whose worker died runs again (at most
+    MAX_CHUNK_ATTEMPTS times). Returns ({chunk index: frames}, CPU-seconds the workers used)."""
     from ray.exceptions import ObjectLostError, RayActorError, RayTaskError, WorkerCrashedError
 
     # A dead worker, or its node gone with the chunk's result on it: run the chunk again.
     died = (RayActorError, WorkerCrashedError, ObjectLostError)
+    queue, idle = deque(chunks), list(range(len(pool.actors)))
+    pending: dict = {}  # ObjectRef -> (chunk, worker slot)
+    attempts: dict[int, int] = {}
+    results: dict[int, dict] = {}
+    cpu_s = 0.0
+    while queue or pending:
+        while queue and idle:
+            slot, chunk = idle.pop(), queue.popleft()
+            attempts[chunk.index] = attempts.get(chunk.index, 0) + 1
+            pending[pool.actors[slot].run.remote(chunk, paths[chunk.camera])] = (chunk, slot)
+        done, _ = ray.wait(list(pending), num_returns=1)
+        for ref in done:
+            chunk, slot = pending.pop(ref)
+            idle.append(slot)
+            try:
+                index, frames, cpu = ray.get(ref)
+            except died as e:
+                if attempts[chunk.index] >= MAX_CHUNK_ATTEMPTS:
+                    raise StageError(f"detect (ray): the worker died on chunk {chunk} "
+                                     f"{attempts[chunk.index]} times; last: {_first_line(e)}") from None
+                logger.warning("detect (ray): a worker died on camera %s, frames %d..%s; running the chunk "
+                               "again on a new worker", chunk.camera, chunk.first,
+                               "end" if chunk.last is None else chunk.last)
+                pool.replace(slot)
+                queue.appendleft(chunk)
+                continue
+            except RayTaskError as e:
+                raise _task_error(e) from None
+            if index != chunk.index or index in results:  # cannot happen; never write doubles
+                raise StageError(f"detect (ray): chunk {chunk} returned twice or as {index}")
+            results[index] = frames
+            cpu_s += cpu
+            bar.update(len(frames))
+    return results, cpu_s
 
-    chunks = plan_chunks(num_frames, int(conf["every"]), conf["max_frames"], int(conf["chunk_frames"]))
-    started = _connect(ray, conf)
-    actors: list = []
-    try:
-        cpus = max(1, int(ray.cluster_resources().get("CPU", 1)))
-        n_workers = conf["ray_workers"] or cpus
-        if n_workers > cpus:  # workers that find no CPU would wait for one forever
-            logger.warning("detect (ray): %d worker(s) asked for but the cluster has %d CPU(s); using %d",
-                           n_workers, cpus, cpus)
-            n_workers = cpus
-        n_workers = min(n_workers, len(chunks))
-        threads = int(conf["threads"]) or 1
-        # max_restarts=0: a dead worker is replaced by the driver, which also resubmits its chunk, so
-        # a chunk is never run twice at once and its result is taken exactly once.
-        remote = ray.remote(num_cpus=1, max_restarts=0, max_task_retries=0)(ChunkWorker)
-        wconf = worker_conf(conf)
-        paths = {camera: os.path.abspath(path) for camera, path in media.items()}
 
-        def new_worker():
-            actor = remote.remote(wconf, threads)
-            return actor, actor.start.remote()
-
-        def started_worker():
-            actor, ready = new_worker()
-            _get(ray, ready)
-            return actor
-
-        t0 = time.perf_counter()
-        actors, ready = zip(*[new_worker() for _ in range(n_workers)])
-        actors = list(actors)
-        nodes = [_get(ray, r) for r in ready]
-        logger.info("detect (ray): %d worker(s) ready on %d node(s) in %.1f s", n_workers, len(set(nodes)),
-                    time.perf_counter() - t0)
-        logger.info("detect (ray): %d chunk(s) of <= %d frames over %d camera(s) on %d worker(s), "
-                    "%d onnxruntime thread(s) each", len(chunks), conf["chunk_frames"], len(media),
-                    n_workers, threads)
-        total = sum(_planned_frames(c, num_frames[c.camera], conf) for c in chunks)
-        bar = progress_bar(None, conf["progress"], total=total, desc="detect (ray)", unit="frame")
-        queue = deque(chunks)
-        idle = list(range(n_workers))
-        pending: dict = {}  # ObjectRef -> (chunk, worker slot)
-        attempts: dict[int, int] = {}
-        results: dict[int, dict] = {}
-        cpu_s, n_done, t0 = 0.0, 0, time.perf_counter()
-        while queue or pending:
-            while queue and idle:
-                slot, chunk = idle.pop(), queue.popleft()
-                attempts[chunk.index] = attempts.get(chunk.index, 0) + 1
-                ref = actors[slot].run.remote(chunk, paths[chunk.camera])
-                pending[ref] = (chunk, slot)
-            done, _ = ray.wait(list(pending), num_returns=1)
-            for ref in done:
-                chunk, slot = pending.pop(ref)
-                try:
-                    index, frames, cpu = ray.get(ref)
-                except died as e:
-                    if attempts[chunk.index] >= MAX_CHUNK_ATTEMPTS:
-                        raise StageError(f"detect (ray): the worker died on chunk {chunk} "
-                                         f"{attempts[chunk.index]} times; last: {_first_line(e)}") from None
-                    logger.warning("detect (ray): a worker died on camera %s, frames %d..%s; "
-                                   "running the chunk again on a new worker", chunk.camera, chunk.first,
-                                   "end" if chunk.last is None else chunk.last)
-                    _kill(ray, actors[slot])
-                    actors[slot] = started_worker()
-                    queue.appendleft(chunk)
-                    idle.append(slot)
-                    continue
-                except RayTaskError as e:
-                    raise _task_error(e) from None
-                if index != chunk.index or index in results:  # cannot happen; never write doubles
-                    raise StageError(f"detect (ray): chunk {chunk} returned twice or as {index}")
-                results[index] = frames
-                cpu_s += cpu
-                n_done += len(frames)
-                bar.update(len(frames))
-                idle.append(slot)
-        bar.close()
-        wall_s = time.perf_counter() - t0
-        # Cores used on average: far below the worker count means the workers wait for CPU (a shared
-        # or oversubscribed machine), not for each other.
-        logger.info("detect (ray): %d frames in %.1f s (%.1f frames/s); the workers used %.1f CPU-seconds, "
-                    "%.2f cores on average", n_done, wall_s, n_done / max(wall_s, 1e-9), cpu_s,
-                    cpu_s / max(wall_s, 1e-9), extra={"ray_stats": {"frames": n_done, "wall_s": wall_s,
-                                                                     "cpu_s": cpu_s, "workers": n_workers}})
-    finally:
-        for actor in actors:
-            _kill(ray, actor)
-        if started:
-            ray.shutdown()
-    return merge_chunks(chunks, results)
+def _log_throughput(n_done: int, wall_s: float, cpu_s: float, n_workers: int) -> None:
+    # Cores used on average: far below the worker count means the workers wait for CPU (a shared
+    # or oversubscribed machine), not for each other.
+    logger.info("detect (ray): %d frames in %.1f s (%.1f frames/s); the workers used %.1f CPU-seconds, "
+                "%.2f cores on average", n_done, wall_s, n_done / max(wall_s, 1e-9), cpu_s,
+                cpu_s / max(wall_s, 1e-9), extra={"ray_stats": {"frames": n_done, "wall_s": wall_s,
+                                                                 "cpu_s": cpu_s, "workers": n_workers}})
 
 
 def merge_chunks(chunks: list[Chunk], results: dict[int, dict]) -> dict[str, dict]:

@@ -23,6 +23,7 @@ from __future__ import annotations
 
 import argparse
 import logging
+from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
@@ -193,75 +194,92 @@ def merge_reconstructions(human, scene, sim: Similarity):
     import pycolmap
 
     merged = pycolmap.Reconstruction()
-
-    def copy_camera(cam, camera_id):
-        new = pycolmap.Camera(model=cam.model_name, width=cam.width, height=cam.height,
-                              params=np.asarray(cam.params), camera_id=camera_id)
-        new.has_prior_focal_length = cam.has_prior_focal_length
-        merged.add_camera_with_trivial_rig(new)
-
     for cam_id, cam in human.cameras.items():
-        copy_camera(cam, cam_id)
-    by_key = {image_key(img.name): iid for iid, img in human.images.items() if img.has_pose}
-    scene_to_merged: dict[int, int] = {}
-    offsets: dict[int, int] = {}      # merged image id -> first appended scene point2D row
-    extra_xy: dict[int, np.ndarray] = {}
-    next_image = max(human.images, default=0) + 1
-    next_camera = max(human.cameras, default=0) + 1
-    scene_cam_map: dict[int, int] = {}
-    scene_only = []
-    for sid, simg in scene.images.items():
-        if not simg.has_pose:
-            continue
-        xy = np.array([p.xy for p in simg.points2D], float).reshape(-1, 2)
-        hid = by_key.get(image_key(simg.name))
-        if hid is not None:
-            scene_to_merged[sid] = hid
-            extra_xy[hid] = xy
-        else:
-            if simg.camera_id not in scene_cam_map:
-                scene_cam_map[simg.camera_id] = next_camera
-                copy_camera(scene.cameras[simg.camera_id], next_camera)
-                next_camera += 1
-            scene_to_merged[sid] = next_image
-            scene_only.append((sid, next_image))
-            extra_xy[next_image] = xy
-            next_image += 1
-
-    for hid, himg in human.images.items():
-        if not himg.has_pose:
-            continue
-        own = [pycolmap.Point2D(np.asarray(p.xy, float)) for p in himg.points2D]
-        offsets[hid] = len(own)
-        own += [pycolmap.Point2D(xy) for xy in extra_xy.get(hid, np.zeros((0, 2)))]
-        img = pycolmap.Image(name=himg.name, camera_id=himg.camera_id, image_id=hid)
-        img.points2D = own
-        merged.add_image_with_trivial_frame(img, himg.cam_from_world())
-    for sid, mid in scene_only:
-        simg = scene.images[sid]
-        R, t = sim.apply_to_camera(*_pose(simg))
-        img = pycolmap.Image(name=simg.name, camera_id=scene_cam_map[simg.camera_id], image_id=mid)
-        img.points2D = [pycolmap.Point2D(xy) for xy in extra_xy[mid]]
-        offsets[mid] = 0
-        merged.add_image_with_trivial_frame(img, pycolmap.Rigid3d(pycolmap.Rotation3d(R), t))
-
+        _copy_camera(merged, cam, cam_id)
+    plan = _plan_scene_images(merged, human, scene)
+    offsets = _add_images(merged, human, scene, sim, plan)
     for pt in human.points3D.values():
         track = pycolmap.Track()
         for el in pt.track.elements:
             if el.image_id in offsets:
                 track.add_element(el.image_id, el.point2D_idx)
         merged.add_point3D(np.asarray(pt.xyz, float), track, np.asarray(pt.color, np.uint8))
-    n_scene = 0
     for pt in scene.points3D.values():
         track = pycolmap.Track()
         for el in pt.track.elements:
-            mid = scene_to_merged.get(el.image_id)
+            mid = plan.scene_to_merged.get(el.image_id)
             if mid is not None:
                 track.add_element(mid, offsets[mid] + el.point2D_idx)
         merged.add_point3D(sim.apply(np.asarray(pt.xyz, float)), track, np.asarray(pt.color, np.uint8))
-        n_scene += 1
-    return merged, {"scene_image_ids": scene_to_merged, "num_scene_points": n_scene,
+    return merged, {"scene_image_ids": plan.scene_to_merged, "num_scene_points": scene.num_points3D(),
                     "num_human_points": human.num_points3D()}
+
+
+def _copy_camera(merged, cam, camera_id: int) -> None:
+    import pycolmap
+
+    new = pycolmap.Camera(model=cam.model_name, width=cam.width, height=cam.height,
+                          params=np.asarray(cam.params), camera_id=camera_id)
+    new.has_prior_focal_length = cam.has_prior_focal_length
+    merged.add_camera_with_trivial_rig(new)
+
+
+@dataclass
+class _ScenePlan:
+    scene_to_merged: dict[int, int]      # scene image id -> merged image id
+    extra_xy: dict[int, np.ndarray]      # merged image id -> the scene image's 2D points, appended
+    scene_only: list[tuple[int, int]]    # (scene id, merged id) of images the human model lacks
+    scene_cameras: dict[int, int]        # scene camera id -> merged camera id (scene-only images)
+
+
+def _plan_scene_images(merged, human, scene) -> _ScenePlan:
+    """Where each posed scene image goes: onto the human image of the same camera, or a new image
+    (its camera copied into ``merged``)."""
+    by_key = {image_key(img.name): iid for iid, img in human.images.items() if img.has_pose}
+    plan = _ScenePlan({}, {}, [], {})
+    next_image = max(human.images, default=0) + 1
+    next_camera = max(human.cameras, default=0) + 1
+    for sid, simg in scene.images.items():
+        if not simg.has_pose:
+            continue
+        xy = np.array([p.xy for p in simg.points2D], float).reshape(-1, 2)
+        hid = by_key.get(image_key(simg.name))
+        if hid is None:
+            if simg.camera_id not in plan.scene_cameras:
+                plan.scene_cameras[simg.camera_id] = next_camera
+                _copy_camera(merged, scene.cameras[simg.camera_id], next_camera)
+                next_camera += 1
+            hid = next_image
+            plan.scene_only.append((sid, hid))
+            next_image += 1
+        plan.scene_to_merged[sid] = hid
+        plan.extra_xy[hid] = xy
+    return plan
+
+
+def _add_images(merged, human, scene, sim: Similarity, plan: _ScenePlan) -> dict[int, int]:
+    """The human images with the scene's 2D points appended, then the scene-only images (posed by ``sim``).
+    Returns {merged image id: row of its first appended scene point}."""
+    import pycolmap
+
+    offsets: dict[int, int] = {}
+    for hid, himg in human.images.items():
+        if not himg.has_pose:
+            continue
+        own = [pycolmap.Point2D(np.asarray(p.xy, float)) for p in himg.points2D]
+        offsets[hid] = len(own)
+        own += [pycolmap.Point2D(xy) for xy in plan.extra_xy.get(hid, np.zeros((0, 2)))]
+        img = pycolmap.Image(name=himg.name, camera_id=himg.camera_id, image_id=hid)
+        img.points2D = own
+        merged.add_image_with_trivial_frame(img, himg.cam_from_world())
+    for sid, mid in plan.scene_only:
+        simg = scene.images[sid]
+        R, t = sim.apply_to_camera(*_pose(simg))
+        img = pycolmap.Image(name=simg.name, camera_id=plan.scene_cameras[simg.camera_id], image_id=mid)
+        img.points2D = [pycolmap.Point2D(xy) for xy in plan.extra_xy[mid]]
+        offsets[mid] = 0
+        merged.add_image_with_trivial_frame(img, pycolmap.Rigid3d(pycolmap.Rotation3d(R), t))
+    return offsets
 
 
 def main(human_model: str | Path, scene_model: str | Path, out_dir: str | Path,
