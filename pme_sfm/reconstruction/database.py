@@ -54,6 +54,12 @@ def joint_row_offsets(cameras, rows: SceneRows | None) -> dict[str, int]:
     return {c: int(len(feats[c])) if c in feats else 0 for c in cameras}
 
 
+def check_scene_feature_media(scene: Scene, mode) -> None:
+    """``scene_features`` true needs media: say so before any pair geometry is estimated."""
+    if mode is True and not any(find_media(scene.root, c) for c in scene.camera_names):
+        raise InputError(f"{scene.root}: scene_features is on but no camera has videos/ or images/")
+
+
 def scene_feature_rows(scene: Scene, mode, options: dict | None = None) -> SceneRows | None:
     """Background SIFT of the scene, or None when ``mode`` is False, or "auto" and no camera has media.
 

@@ -49,7 +49,7 @@ from pme_sfm.options import (BOOL, command_line_options, FRACTION, OBJECT, POSIT
 from pme_sfm.reconstruction import mapping
 from pme_sfm.export import outputs
 from pme_sfm.reconstruction.correspondences import Observations, build_observations, min_score_per_joint
-from pme_sfm.reconstruction.database import build_database
+from pme_sfm.reconstruction.database import build_database, check_scene_feature_media
 from pme_sfm.reconstruction.pairs import find_correspondences, verify_pairs
 from pme_sfm.reconstruction.restarts import map_cameras
 from pme_sfm.reconstruction.scale import metric_world_frame
@@ -276,6 +276,8 @@ def run_reconstruction(scene: Scene, identities: dict[tuple[str, int], np.ndarra
     ``ReconstructionError`` when fewer than two cameras register.
     """
     conf = merge_conf(config)
+    if not conf["fixed_cam_from_world"]:
+        check_scene_feature_media(scene, conf["scene_features"])
     work_dir = Path(work_dir)
     lap = _Laps()
     corr = find_correspondences(scene, identities, conf)
