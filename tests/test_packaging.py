@@ -24,6 +24,7 @@ def test_every_package_folder_is_listed_in_setup_cfg():
     assert _listed_packages() == found
 
 
+@pytest.mark.slow
 def test_the_built_wheel_holds_the_backends_under_pme_sfm(tmp_path):
     proc = subprocess.run([sys.executable, "-m", "pip", "wheel", "--no-deps", "-q", "-w", str(tmp_path), str(REPO)],
                           capture_output=True, text=True, timeout=600)
