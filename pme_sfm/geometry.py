@@ -84,6 +84,12 @@ def camera_center(R: np.ndarray, t: np.ndarray) -> np.ndarray:
     return -np.asarray(R, dtype=float).reshape(3, 3).T @ np.asarray(t, dtype=float).reshape(3)
 
 
+def image_cam_from_world(image) -> tuple[np.ndarray, np.ndarray]:
+    """(R [3 x 3], t [3]) world->camera of a posed pycolmap Image (x_cam = R X + t)."""
+    m = np.asarray(image.cam_from_world().matrix(), float)
+    return m[:, :3].copy(), m[:, 3].copy()
+
+
 def camera_centers(cam_from_world: dict) -> dict:
     """Camera centres in world coordinates, ``-R^T t``: {name: (R [3 x 3], t [3])} -> {name: [3]}."""
     return {name: camera_center(R, t) for name, (R, t) in cam_from_world.items()}

@@ -44,3 +44,60 @@ def test_bench_blas_threads_compares_both_settings(synth_scene):
 def test_eval_pair_support_prints_unrelated_pairs():
     out = run_tool(tool("eval_pair_support.py"), "--count", "1")
     assert "| 1 vs 2 people (seeds 100, 200) |" in out
+
+
+# ----------------------------------------------------------------------------- each benchmark on a small input
+# (slow tier: they run the whole pipeline; the full benchmarks and their tables are in docs/)
+
+def _rows(out: str, first_cell: str) -> list[list[str]]:
+    return [[cell.strip() for cell in line.strip("|").split("|")] for line in out.splitlines()
+            if line.startswith(f"| {first_cell}")]
+
+
+@pytest.mark.slow
+def test_eval_matching_scores_a_small_preset():
+    out = run_tool(tool("eval_matching.py"), "--presets", "easy", "--frames", "12")
+    rows = _rows(out, "Stage `match` (appearance+geometry), ids over all frames")
+    assert rows and all(float(value) > 0.9 for value in rows[0][1:5]), out[-2000:]
+
+
+@pytest.mark.slow
+def test_eval_reconstruction_prints_the_camera_errors(synth_scene, tmp_path):
+    scene = synth_scene("easy", num_frames=12)
+    out = run_tool(tool("eval_reconstruction.py"), str(scene), str(tmp_path / "run"), "--run")
+    row = _rows(out, "estimated cameras")[0]
+    assert row[1] == "4/4" and float(row[2]) < 2.0, out[-2000:]
+
+
+@pytest.mark.slow
+def test_eval_scale_prints_the_scale_error_of_one_seed(tmp_path):
+    out = run_tool(tool("eval_scale.py"), "-o", str(tmp_path), "--preset", "easy", "--seeds", "1", "--frames", "30")
+    row = _rows(out, "within 3%")[0]
+    assert row[2:] and all(cell.endswith("/1") for cell in row[2:]), out[-2000:]  # the one seed was scored
+
+
+@pytest.mark.slow
+def test_hostile_inputs_every_case_gets_its_expected_answer():
+    out = run_tool(tool("hostile_inputs.py"))
+    rows = [line for line in out.splitlines() if line.startswith("| ") and not line.startswith("| case")]
+    assert len(rows) > 20 and all(line.rstrip().endswith("| yes |") for line in rows), out[-3000:]
+
+
+@pytest.mark.slow
+def test_bench_detect_times_each_step_on_the_real_videos():
+    from conftest import shared_path
+
+    videos = shared_path("data", "pose2sim_single", "videos")
+    out = run_tool(tool("bench_detect.py"), "--models-dir", str(shared_path("models")), "--videos", str(videos),
+                   "--frames", "2", "--runs", "1")
+    assert {row[0] for row in _rows(out, "cam0")} == {"cam01", "cam02", "cam03", "cam04"}, out[-2000:]
+
+
+@pytest.mark.slow
+def test_eval_real_reconstructs_the_pizza_views(tmp_path):
+    from conftest import shared_path
+
+    out = run_tool(tool("eval_real.py"), "-o", str(tmp_path), "--scenes", "pizza",
+                   "--models-dir", str(shared_path("models")))
+    assert _rows(out, "pizza"), out[-2000:]
+    assert (tmp_path / "pizza" / "result" / "overlays" / "all_views.jpg").is_file()

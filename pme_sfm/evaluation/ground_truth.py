@@ -12,6 +12,7 @@ from pathlib import Path
 import numpy as np
 
 from pme_sfm.errors import InputError
+from pme_sfm.geometry import image_cam_from_world
 from pme_sfm.evaluation.metrics import PCP_LIMB_NAMES, camera_errors, mpjpe, pcp
 from pme_sfm.scene import read_gt, read_skeletons
 from pme_sfm.skeleton import BODY_JOINTS, COCO17_JOINTS, LAYOUTS
@@ -25,12 +26,7 @@ def model_poses(model) -> dict:
     import pycolmap
 
     rec = model if isinstance(model, pycolmap.Reconstruction) else pycolmap.Reconstruction(str(model))
-    poses = {}
-    for img in rec.images.values():
-        if img.has_pose:
-            m = img.cam_from_world().matrix()
-            poses[img.name] = (m[:, :3], m[:, 3])
-    return poses
+    return {img.name: image_cam_from_world(img) for img in rec.images.values() if img.has_pose}
 
 
 def read_poses(out: Path) -> dict:

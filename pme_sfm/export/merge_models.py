@@ -30,7 +30,7 @@ import numpy as np
 
 from pme_sfm.alignment import line_spread
 from pme_sfm.errors import InputError, StageError
-from pme_sfm.geometry import Similarity
+from pme_sfm.geometry import Similarity, image_cam_from_world
 from pme_sfm.options import BOOL, POSITIVE, Number, merge_options
 from pme_sfm.scene import IMAGE_EXTENSIONS
 
@@ -123,11 +123,6 @@ def _probe_model(path: str) -> int:
         return pycolmap.Reconstruction(path).num_points3D()
     except MemoryError:
         raise ValueError("it would need more memory than its size allows: corrupt") from None
-
-
-def _pose(img) -> tuple[np.ndarray, np.ndarray]:
-    cfw = img.cam_from_world()
-    return np.asarray(cfw.rotation.matrix(), float), np.asarray(cfw.translation, float)
 
 
 def shared_images(human, scene) -> dict[str, tuple[int, int]]:
@@ -274,7 +269,7 @@ def _add_images(merged, human, scene, sim: Similarity, plan: _ScenePlan) -> dict
         merged.add_image_with_trivial_frame(img, himg.cam_from_world())
     for sid, mid in plan.scene_only:
         simg = scene.images[sid]
-        R, t = sim.apply_to_camera(*_pose(simg))
+        R, t = sim.apply_to_camera(*image_cam_from_world(simg))
         img = pycolmap.Image(name=simg.name, camera_id=plan.scene_cameras[simg.camera_id], image_id=mid)
         img.points2D = [pycolmap.Point2D(xy) for xy in plan.extra_xy[mid]]
         offsets[mid] = 0
@@ -299,8 +294,8 @@ def main(human_model: str | Path, scene_model: str | Path, out_dir: str | Path,
             f"(need {conf['min_shared_images']}); images are paired by name without extension: "
             f"human {sorted(image_key(i.name) for i in human.images.values())}, "
             f"scene {sorted(image_key(i.name) for i in scene.images.values())}")
-    poses_h = {k: _pose(human.images[h]) for k, (h, _) in shared.items()}
-    poses_s = {k: _pose(scene.images[s]) for k, (_, s) in shared.items()}
+    poses_h = {k: image_cam_from_world(human.images[h]) for k, (h, _) in shared.items()}
+    poses_s = {k: image_cam_from_world(scene.images[s]) for k, (_, s) in shared.items()}
     centers_h = np.array([-R.T @ t for R, t in poses_h.values()])
     extent = float(np.max(np.linalg.norm(centers_h[:, None] - centers_h[None], axis=-1)))
     sim, method = fit_scene_to_human(poses_s, poses_h, conf["max_center_error_rel"] * max(extent, 1e-9))
