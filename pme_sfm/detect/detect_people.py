@@ -181,7 +181,7 @@ def _worker(args):
 
 def main(scene_dir: str | Path, config: dict | None = None) -> Path:
     """Detect people in every camera of ``scene_dir`` -> the written ``scene_dir/poses`` folder."""
-    from pme_sfm.detect.media import check_alignment, open_media, scene_media
+    from pme_sfm.detect.media import check_alignment, open_media
 
     conf = merge_conf(config)
     if conf["engine"] == "ray":
@@ -189,6 +189,34 @@ def main(scene_dir: str | Path, config: dict | None = None) -> Path:
 
         import_ray()  # the install line before any work
     root = Path(scene_dir)
+    cameras, media = _cameras_with_media(root, conf)
+    poses_dir = root / "poses"
+    if poses_dir.exists() and not conf["overwrite"]:
+        raise FileExistsError(f"{poses_dir} exists (use --overwrite to replace it)")
+    infos = {cam: open_media(p).info() for cam, p in media.items()}
+    for cam, info in infos.items():  # fail before any detection work
+        _check_size(cam, info, (cameras[cam].width, cameras[cam].height))
+    check_alignment(infos)
+    conf["reid"] = choose_reid(conf)
+    # Built here first so missing or wrong model files fail before any decoding.
+    models = Models(conf, num_threads=_threads(conf))
+    logger.info("detect: %d camera(s), detector %s, pose %s, re-ID %s", len(media),
+                None if models.detector is None else conf["detector"], conf["pose"], conf["reid"])
+    sizes = {cam: (cameras[cam].width, cameras[cam].height) for cam in media}
+    results = _detect_all(media, infos, sizes, conf, models)
+    with atomic_dir(poses_dir, overwrite=conf["overwrite"], inputs=media.values()) as tmp:
+        for cam, frames in results.items():
+            write_pose_frames(tmp / cam, frames)
+    n_people = sum(len(pf) for frames in results.values() for pf in frames.values())
+    logger.info("detect: wrote %s (%d frames, %d person detections)", poses_dir,
+                sum(len(f) for f in results.values()), n_people)
+    return poses_dir
+
+
+def _cameras_with_media(root: Path, conf: dict) -> tuple[dict, dict[str, Path]]:
+    """cameras.json and {camera: media path} of the cameras to detect in (``conf["cameras"]`` or all)."""
+    from pme_sfm.detect.media import scene_media
+
     if not root.is_dir():
         raise InputError(f"{root}: scene folder not found")
     cameras = read_cameras(root / "cameras.json")
@@ -206,48 +234,28 @@ def main(scene_dir: str | Path, config: dict | None = None) -> Path:
         media = {c: media[c] for c in conf["cameras"]}
     for cam in sorted(set(cameras) - set(media)):
         logger.warning("camera %r is in cameras.json but has no video or images; it gets no poses", cam)
-    poses_dir = root / "poses"
-    if poses_dir.exists() and not conf["overwrite"]:
-        raise FileExistsError(f"{poses_dir} exists (use --overwrite to replace it)")
-    infos = {cam: open_media(p).info() for cam, p in media.items()}
-    for cam, info in infos.items():  # fail before any detection work
-        _check_size(cam, info, (cameras[cam].width, cameras[cam].height))
-    check_alignment(infos)
-    conf["reid"] = choose_reid(conf)
-    # Built here first so missing or wrong model files fail before any decoding.
-    models = Models(conf, num_threads=_threads(conf))
-    sizes = {cam: (cameras[cam].width, cameras[cam].height) for cam in media}
-    logger.info("detect: %d camera(s), detector %s, pose %s, re-ID %s", len(media),
-                None if models.detector is None else conf["detector"], conf["pose"], conf["reid"])
+    return cameras, media
 
-    results: dict[str, dict[int, PoseFrame]] = {}
-    workers = min(conf["workers"], len(media))
+
+def _detect_all(media: dict[str, Path], infos: dict, sizes: dict, conf: dict, models) -> dict[str, dict]:
+    """{camera: {frame: PoseFrame}} on the chosen engine: Ray, this process, or worker processes."""
     if conf["engine"] == "ray":
         from pme_sfm.detect import ray_engine
 
         del models  # each Ray worker builds its own sessions
-        results = ray_engine.detect(media, {cam: info.num_frames for cam, info in infos.items()}, conf)
-    elif workers == 1:
-        for cam, path in media.items():
-            results[cam] = detect_camera(cam, path, conf, models, position=0, size_wh=sizes[cam])
-    else:
-        import multiprocessing as mp
-        from concurrent.futures import ProcessPoolExecutor
+        return ray_engine.detect(media, {cam: info.num_frames for cam, info in infos.items()}, conf)
+    workers = min(conf["workers"], len(media))
+    if workers == 1:
+        return {cam: detect_camera(cam, path, conf, models, position=0, size_wh=sizes[cam])
+                for cam, path in media.items()}
+    import multiprocessing as mp
+    from concurrent.futures import ProcessPoolExecutor
 
-        del models  # each worker process builds its own sessions
-        # spawn: onnxruntime's thread pools do not survive fork reliably.
-        with ProcessPoolExecutor(workers, mp_context=mp.get_context("spawn")) as pool:
-            jobs = [(cam, path, conf, pos, sizes[cam]) for pos, (cam, path) in enumerate(media.items())]
-            for cam, frames in pool.map(_worker, jobs):
-                results[cam] = frames
-
-    with atomic_dir(poses_dir, overwrite=conf["overwrite"], inputs=media.values()) as tmp:
-        for cam, frames in results.items():
-            write_pose_frames(tmp / cam, frames)
-    n_people = sum(len(pf) for frames in results.values() for pf in frames.values())
-    logger.info("detect: wrote %s (%d frames, %d person detections)", poses_dir,
-                sum(len(f) for f in results.values()), n_people)
-    return poses_dir
+    del models  # each worker process builds its own sessions
+    # spawn: onnxruntime's thread pools do not survive fork reliably.
+    with ProcessPoolExecutor(workers, mp_context=mp.get_context("spawn")) as pool:
+        jobs = [(cam, path, conf, pos, sizes[cam]) for pos, (cam, path) in enumerate(media.items())]
+        return dict(pool.map(_worker, jobs))
 
 
 # ----------------------------------------------------------------------------- CLI
