@@ -7,6 +7,7 @@ reconstruction and exports. A stage whose output exists is skipped unless ``over
 from __future__ import annotations
 
 import argparse
+import contextlib
 import json
 import logging
 import time
@@ -62,10 +63,9 @@ def merge_conf(config: dict | None) -> dict:
 
 def main(scene_dir: str | Path, out_dir: str | Path, config: dict | None = None) -> Path:
     """Run every applicable stage on ``scene_dir``; outputs go to ``out_dir``. Returns ``out_dir``."""
-    from pme_sfm.detect import detect_people
+    from pme_sfm import intrinsics, synchronize
     from pme_sfm.atomic import check_output_dir
-    from pme_sfm.matching import match_people
-    from pme_sfm.reconstruction import reconstruct
+    from pme_sfm.detect import detect_people
 
     conf = merge_conf(config)  # every stage's options and the output folder before the long stages
     scene_dir, out_dir = Path(scene_dir), Path(out_dir)
@@ -76,68 +76,78 @@ def main(scene_dir: str | Path, out_dir: str | Path, config: dict | None = None)
         from pme_sfm.viewer import require_rerun
 
         require_rerun()  # --view without rerun-sdk: say so now, not after the reconstruction
-    overwrite = conf["overwrite"]
-    timings = {}
-
-    from pme_sfm import intrinsics
-
+    timings: dict[str, float] = {}
     intrinsics_conf = intrinsics.check_conf(conf["intrinsics"])
-    initial_cameras = None
-    if intrinsics_conf["mode"] != "known":
-        from pme_sfm.atomic import claim_output_dir
-
-        claim_output_dir(out_dir, [scene_dir])
-        initial_cameras = intrinsics.initial_cameras(scene_dir / "cameras.json", intrinsics_conf)
-        scene_dir = intrinsics.write_view(scene_dir, initial_cameras, out_dir / "intrinsics" / "initial")
-
+    scene_dir, initial_cameras = _initial_intrinsics(scene_dir, out_dir, intrinsics_conf)
     if _needs_detection(scene_dir):
-        t0 = time.perf_counter()
-        detect_people.main(scene_dir, conf["detect"])
-        timings["detect_s"] = time.perf_counter() - t0
-
-    from pme_sfm import synchronize
-
-    scene_dir, sync_s = synchronize.run_step(scene_dir, out_dir, conf["sync"], overwrite)
+        with _timed(timings, "detect_s"):
+            detect_people.main(scene_dir, conf["detect"])
+    scene_dir, sync_s = synchronize.run_step(scene_dir, out_dir, conf["sync"], conf["overwrite"])
     if sync_s is not None:
         timings["sync_s"] = sync_s
-
-    identities = out_dir / "identities.jsonl"
-    if overwrite or not identities.is_file():
-        t0 = time.perf_counter()
-        identities = match_people.main(scene_dir, out_dir, {**conf["match"], "overwrite": True})
-        timings["match_s"] = time.perf_counter() - t0
-    else:
-        logger.info("matching: %s exists, skipped (use --overwrite to redo)", identities)
-
-    if overwrite or not (out_dir / "report.json").is_file():
-        recon_scene, intrinsics_report = scene_dir, None
-        if initial_cameras is not None:
-            t0 = time.perf_counter()
-            recon_scene, intrinsics_report = intrinsics.estimate(scene_dir, identities, out_dir,
-                                                                 conf["reconstruct"], intrinsics_conf,
-                                                                 initial_cameras)
-            timings["intrinsics_s"] = time.perf_counter() - t0
-        t0 = time.perf_counter()
-        reconstruct.main(recon_scene, identities, out_dir, {**conf["reconstruct"], "overwrite": True})
-        timings["reconstruct_s"] = time.perf_counter() - t0
-        if intrinsics_report is not None:
-            intrinsics.add_to_report(out_dir, intrinsics_report)
-        if sync_s is not None:
-            synchronize.add_to_report(out_dir)
-    else:
-        logger.info("reconstruction: %s exists, skipped (use --overwrite to redo)",
-                    out_dir / "report.json")
-
-    if conf["overlays"] and (overwrite or not (out_dir / "overlays").is_dir()):
+    identities = _match(scene_dir, out_dir, conf, timings)
+    _reconstruct(scene_dir, identities, out_dir, conf, intrinsics_conf, initial_cameras, sync_s is not None,
+                 timings)
+    if conf["overlays"] and (conf["overwrite"] or not (out_dir / "overlays").is_dir()):
         _draw_overlays(scene_dir, identities, out_dir / "overlays")
     if conf["view"]:
         from pme_sfm import viewer
 
-        t0 = time.perf_counter()
-        viewer.main(out_dir, scene_dir)
-        timings["view_s"] = time.perf_counter() - t0
+        with _timed(timings, "view_s"):
+            viewer.main(out_dir, scene_dir)
     logger.info("pipeline timings: %s", {k: round(v, 2) for k, v in timings.items()})
     return out_dir
+
+
+@contextlib.contextmanager
+def _timed(timings: dict[str, float], key: str):
+    t0 = time.perf_counter()
+    yield
+    timings[key] = time.perf_counter() - t0
+
+
+def _initial_intrinsics(scene_dir: Path, out_dir: Path, intrinsics_conf: dict):
+    """With --intrinsics refine|unknown: the scene seen with the starting intrinsics (OUT/intrinsics/initial)."""
+    from pme_sfm import intrinsics
+    from pme_sfm.atomic import claim_output_dir
+
+    if intrinsics_conf["mode"] == "known":
+        return scene_dir, None
+    claim_output_dir(out_dir, [scene_dir])
+    initial_cameras = intrinsics.initial_cameras(scene_dir / "cameras.json", intrinsics_conf)
+    return intrinsics.write_view(scene_dir, initial_cameras, out_dir / "intrinsics" / "initial"), initial_cameras
+
+
+def _match(scene_dir: Path, out_dir: Path, conf: dict, timings: dict) -> Path:
+    from pme_sfm.matching import match_people
+
+    identities = out_dir / "identities.jsonl"
+    if not conf["overwrite"] and identities.is_file():
+        logger.info("matching: %s exists, skipped (use --overwrite to redo)", identities)
+        return identities
+    with _timed(timings, "match_s"):
+        return match_people.main(scene_dir, out_dir, {**conf["match"], "overwrite": True})
+
+
+def _reconstruct(scene_dir: Path, identities: Path, out_dir: Path, conf: dict, intrinsics_conf: dict,
+                 initial_cameras, synced: bool, timings: dict) -> None:
+    from pme_sfm import intrinsics, synchronize
+    from pme_sfm.reconstruction import reconstruct
+
+    if not conf["overwrite"] and (out_dir / "report.json").is_file():
+        logger.info("reconstruction: %s exists, skipped (use --overwrite to redo)", out_dir / "report.json")
+        return
+    recon_scene, intrinsics_report = scene_dir, None
+    if initial_cameras is not None:
+        with _timed(timings, "intrinsics_s"):
+            recon_scene, intrinsics_report = intrinsics.estimate(scene_dir, identities, out_dir, conf["reconstruct"],
+                                                                 intrinsics_conf, initial_cameras)
+    with _timed(timings, "reconstruct_s"):
+        reconstruct.main(recon_scene, identities, out_dir, {**conf["reconstruct"], "overwrite": True})
+    if intrinsics_report is not None:
+        intrinsics.add_to_report(out_dir, intrinsics_report)
+    if synced:
+        synchronize.add_to_report(out_dir)
 
 
 def _draw_overlays(scene_dir: Path, identities_path: Path, overlays_dir: Path) -> None:
