@@ -30,12 +30,12 @@ def textured(tmp_path_factory):
 
 
 def _gt_alignment(scene, out):
-    from pme_sfm.evaluation.ground_truth import read_poses
+    from pme_sfm.evaluation.ground_truth import read_cam_from_world
     from pme_sfm.evaluation.metrics import camera_errors
     from pme_sfm.scene import read_gt
 
     gt = read_gt(scene)
-    est = read_poses(out)
+    est = read_cam_from_world(out)
     return gt, camera_errors(est, gt.cam_from_world)
 
 

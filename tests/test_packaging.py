@@ -26,7 +26,14 @@ def test_every_package_folder_is_listed_in_setup_cfg():
 
 @pytest.mark.slow
 def test_the_built_wheel_holds_the_backends_under_pme_sfm(tmp_path):
-    proc = subprocess.run([sys.executable, "-m", "pip", "wheel", "--no-deps", "-q", "-w", str(tmp_path), str(REPO)],
+    import shutil
+
+    source = tmp_path / "source"  # a copy: building in the checkout would leave build/ behind
+    for name in ("pme_sfm", "plugins", "scenes"):
+        shutil.copytree(REPO / name, source / name, ignore=shutil.ignore_patterns("__pycache__"))
+    for name in ("setup.cfg", "pyproject.toml", "README.md"):
+        shutil.copy2(REPO / name, source / name)
+    proc = subprocess.run([sys.executable, "-m", "pip", "wheel", "--no-deps", "-q", "-w", str(tmp_path), str(source)],
                           capture_output=True, text=True, timeout=600)
     if proc.returncode != 0 and "Could not find a version" in proc.stderr:
         pytest.skip("no package index for the build requirements")

@@ -10,7 +10,7 @@ import pytest
 
 from pme_sfm import atomic, skeleton
 from pme_sfm.errors import InputError
-from pme_sfm.evaluation.ground_truth import read_poses
+from pme_sfm.evaluation.ground_truth import read_cam_from_world
 from pme_sfm.evaluation.metrics import camera_errors, mpjpe
 from pme_sfm.reconstruction import reconstruct
 from pme_sfm.export import outputs
@@ -57,7 +57,7 @@ def test_all_cameras_registered_and_accurate(out, gt):
     assert all(r["agrees_with_pairs"] and r["two_view_rotation_deg"] < 10 for r in runs)
     kept = max(runs, key=lambda r: (r["agrees_with_pairs"], r["registered"], r["observations"]))
     assert report["mapper_run_kept"] == kept["seed"]
-    err = camera_errors(read_poses(out), gt.cam_from_world)
+    err = camera_errors(read_cam_from_world(out), gt.cam_from_world)
     assert err["missing"] == []
     assert err["rotation_deg_max"] < 0.3
     assert err["position_rel_max"] < 0.01
@@ -83,9 +83,9 @@ def test_metric_scale_from_camera_distance(scene, gt, tmp_path):
     d = float(np.linalg.norm(-Ra.T @ ta + Rb.T @ tb))
     out = reconstruct.main(scene, scene / "gt" / "identities.jsonl", tmp_path / "out",
                            {"camera_distance": ["cam0", "cam2", d], "origin_camera": "cam1"})
-    err = camera_errors(read_poses(out), gt.cam_from_world)
+    err = camera_errors(read_cam_from_world(out), gt.cam_from_world)
     assert err["scale_error_rel"] < 0.01
-    R1, t1 = read_poses(out)["cam1"]
+    R1, t1 = read_cam_from_world(out)["cam1"]
     np.testing.assert_allclose(R1, np.eye(3), atol=1e-9)  # the origin camera is the world frame
     np.testing.assert_allclose(t1, 0, atol=1e-9)
 
@@ -94,7 +94,7 @@ def test_metric_scale_from_camera_distance(scene, gt, tmp_path):
 def test_floor_world_frame(scene, gt, tmp_path):
     out = reconstruct.main(scene, scene / "gt" / "identities.jsonl", tmp_path / "out",
                            {"world_frame": "floor", "ankle_height_m": 0.0})
-    err = camera_errors(read_poses(out), gt.cam_from_world)
+    err = camera_errors(read_cam_from_world(out), gt.cam_from_world)
     # the synthetic world is z up with the floor at z = 0: est up must map onto GT up
     up_in_gt = err["similarity"].R @ np.array([0.0, 0.0, 1.0])
     assert np.degrees(np.arccos(up_in_gt[2])) < 3.0
@@ -116,7 +116,7 @@ def test_outputs_are_readable(out, scene, gt):
     import pycolmap
     import trimesh
 
-    poses = read_poses(out)
+    poses = read_cam_from_world(out)
     report = json.loads((out / "report.json").read_text())
     rec = pycolmap.Reconstruction(str(out / "sparse" / "0"))
     assert rec.num_points3D() == report["num_points3D"] > 0
@@ -254,7 +254,7 @@ def test_fixed_cameras_keep_the_gt_poses(scene, gt, tmp_path):
     fixed = {n: [R.tolist(), t.tolist()] for n, (R, t) in gt.cam_from_world.items()}
     out = reconstruct.main(scene, scene / "gt" / "identities.jsonl", tmp_path / "out",
                            {"fixed_cam_from_world": fixed})
-    poses = read_poses(out)
+    poses = read_cam_from_world(out)
     report = json.loads((out / "report.json").read_text())
     assert report["mapper_runs"] == [] and report["mapper_run_kept"] is None  # no mapper with fixed poses
     for n, (R, t) in gt.cam_from_world.items():
@@ -311,7 +311,7 @@ def test_no_run_agreeing_with_the_pairs_is_said_and_still_exported(scene, tmp_pa
     runs = json.loads((out / "report.json").read_text())["mapper_runs"]
     assert len(runs) == 3 and not any(r["agrees_with_pairs"] for r in runs)
     assert "depth-reversed" in caplog.text
-    assert len(read_poses(out)) == len(load_scene(scene).cameras)
+    assert len(read_cam_from_world(out)) == len(load_scene(scene).cameras)
 
 
 @pytest.mark.slow
@@ -430,6 +430,6 @@ def test_mapping_on_a_subset_of_frames_keeps_cameras_and_covers_every_frame(scen
     assert json.loads((full / "report.json").read_text())["mapping_frames"]["frames"] is None
     assert read_skeletons(part / "skeletons.jsonl").keys() == read_skeletons(full / "skeletons.jsonl").keys()
     gt = read_gt(scene)
-    errors = {name: camera_errors(read_poses(out), gt.cam_from_world) for name, out in
+    errors = {name: camera_errors(read_cam_from_world(out), gt.cam_from_world) for name, out in
               (("full", full), ("part", part))}
     assert errors["part"]["rotation_deg_max"] < errors["full"]["rotation_deg_max"] + 0.2

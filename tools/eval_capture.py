@@ -64,10 +64,10 @@ def run(scene: Path, out: Path, sync: str, intrinsics: str = "known") -> dict:
 
 def camera_diff(out: Path, ref_out: Path) -> dict:
     """Largest rotation / relative position difference between two runs' cameras (similarity-aligned)."""
-    from pme_sfm.evaluation.ground_truth import read_poses
+    from pme_sfm.evaluation.ground_truth import read_cam_from_world
     from pme_sfm.evaluation.metrics import camera_errors
 
-    est, ref = read_poses(out), read_poses(ref_out)
+    est, ref = read_cam_from_world(out), read_cam_from_world(ref_out)
     if len(set(est) & set(ref)) < 3:
         return {"rotation_deg_max": float("nan"), "position_rel_max": float("nan")}
     e = camera_errors(est, ref, align="similarity")
@@ -75,12 +75,12 @@ def camera_diff(out: Path, ref_out: Path) -> dict:
 
 
 def gt_errors(scene: Path, out: Path) -> dict:
-    from pme_sfm.evaluation.ground_truth import read_poses
+    from pme_sfm.evaluation.ground_truth import read_cam_from_world
     from pme_sfm.evaluation.metrics import camera_errors
     from pme_sfm.scene import read_gt
 
     gt = read_gt(scene)
-    e = camera_errors(read_poses(out), gt.cam_from_world, align="similarity")
+    e = camera_errors(read_cam_from_world(out), gt.cam_from_world, align="similarity")
     return {"rotation_deg_max": e["rotation_deg_max"], "position_rel_max": e["position_rel_max"]}
 
 

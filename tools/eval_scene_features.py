@@ -57,7 +57,7 @@ def evaluate(scene_dir: Path, work_dir: Path, config: dict) -> dict:
     import pycolmap
 
     from pme_sfm.errors import InputError
-    from pme_sfm.evaluation.ground_truth import model_poses
+    from pme_sfm.evaluation.ground_truth import model_cam_from_world
     from pme_sfm.evaluation.metrics import camera_errors
     from pme_sfm.scene import read_cameras, read_gt
     from sift_baseline import sift_only_reconstruction
@@ -74,7 +74,7 @@ def evaluate(scene_dir: Path, work_dir: Path, config: dict) -> dict:
     row["seconds"] = time.perf_counter() - t0
     row["pairs"] = pair_inliers(work_dir / "database.db")
     rec = pycolmap.Reconstruction(str(model))
-    est = model_poses(rec)
+    est = model_cam_from_world(rec)
     row.update(registered=len(est), points=rec.num_points3D(), names=sorted(est))
     if gt is not None and gt.cam_from_world and len(set(est) & set(gt.cam_from_world)) >= 3:
         err = camera_errors(est, gt.cam_from_world)
@@ -124,7 +124,7 @@ def evaluate_joints(scene_dir: Path, work_dir: Path, identities: Path, scene_fea
                     sift_config: dict) -> dict:
     """(b) joints only / (c) both: ``pme_sfm.reconstruction.reconstruct.main`` scored by ``pme_sfm.evaluation.ground_truth``."""
     from pme_sfm.errors import InputError
-    from pme_sfm.evaluation.ground_truth import read_poses
+    from pme_sfm.evaluation.ground_truth import read_cam_from_world
     from pme_sfm.evaluation.metrics import camera_errors
     from pme_sfm.reconstruction import reconstruct
     from pme_sfm.scene import read_cameras, read_gt
@@ -147,7 +147,7 @@ def evaluate_joints(scene_dir: Path, work_dir: Path, identities: Path, scene_fea
     if sf.get("enabled"):
         row["points"] = f"{sf['num_scene_points3D']} SIFT + {sf['num_joint_points3D']} joints"
     gt = read_gt(scene_dir)
-    est = read_poses(out)
+    est = read_cam_from_world(out)
     if gt is None or len(set(est) & set(gt.cam_from_world)) < 3:
         return row
     err = camera_errors(est, gt.cam_from_world)

@@ -20,7 +20,7 @@ from pme_sfm.skeleton import BODY_JOINTS, COCO17_JOINTS, LAYOUTS
 logger = logging.getLogger(__name__)
 
 
-def model_poses(model) -> dict:
+def model_cam_from_world(model) -> dict:
     """{image name: (R [3 x 3], t [3])} world->camera of the registered images of a COLMAP model
     (a pycolmap.Reconstruction or its folder)."""
     import pycolmap
@@ -29,9 +29,9 @@ def model_poses(model) -> dict:
     return {img.name: image_cam_from_world(img) for img in rec.images.values() if img.has_pose}
 
 
-def read_poses(out: Path) -> dict:
+def read_cam_from_world(out: Path) -> dict:
     """Camera poses of a pme-sfm output folder (OUT/sparse/0)."""
-    return model_poses(Path(out) / "sparse" / "0")
+    return model_cam_from_world(Path(out) / "sparse" / "0")
 
 
 def map_ids(pred: dict, gt: dict, to_gt_layout) -> dict[int, int]:
@@ -69,7 +69,7 @@ def evaluate(scene: Path, out: Path) -> dict:
     if gt is None or not gt.cam_from_world:
         raise InputError(f"{scene}/gt/cameras.json: no ground truth to compare with")
     report = json.loads((out / "report.json").read_text())
-    est = read_poses(out)
+    est = read_cam_from_world(out)
     shared = sorted(set(est) & set(gt.cam_from_world))
     if len(shared) < 3:
         # A similarity needs three camera centres: say what registered, nothing more to compare.

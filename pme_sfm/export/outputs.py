@@ -57,12 +57,12 @@ def frustum(cam: Camera, R: np.ndarray, t: np.ndarray, depth_m: float):
     return verts, faces
 
 
-def write_cameras_ply(path: Path, cameras: dict[str, Camera], poses: dict, depth_m: float) -> Path:
+def write_cameras_ply(path: Path, cameras: dict[str, Camera], cam_from_world: dict, depth_m: float) -> Path:
     """Camera frustums as one triangle mesh (PLY, trimesh), one colour per camera."""
     import trimesh
 
     verts, faces, cols = [], [], []
-    for i, (name, (R, t)) in enumerate(poses.items()):
+    for i, (name, (R, t)) in enumerate(cam_from_world.items()):
         v, f = frustum(cameras[name], np.asarray(R), np.asarray(t), depth_m)
         faces.append(f + 5 * i)
         verts.append(v)
@@ -73,15 +73,15 @@ def write_cameras_ply(path: Path, cameras: dict[str, Camera], poses: dict, depth
     return Path(path)
 
 
-def rig_config(poses: dict, ref_camera: str) -> list[dict]:
+def rig_config(cam_from_world: dict, ref_camera: str) -> list[dict]:
     """All static cameras as one COLMAP rig (``pycolmap.read_rig_config`` format).
 
     cam_from_rig = cam_from_world * world_from_ref: the rig frame is the reference camera's.
     ``image_prefix`` is ``<camera>/``, matching image folders ``images/<camera>/<frame>.jpg``.
     """
-    R_ref, t_ref = (np.asarray(a, float) for a in poses[ref_camera])
+    R_ref, t_ref = (np.asarray(a, float) for a in cam_from_world[ref_camera])
     cams = []
-    for name, (R, t) in poses.items():
+    for name, (R, t) in cam_from_world.items():
         entry = {"image_prefix": f"{name}/"}
         if name == ref_camera:
             entry["ref_sensor"] = True
@@ -106,7 +106,7 @@ def _toml_value(v) -> str:
     return repr(float(v))
 
 
-def calibration_toml(cameras: dict[str, Camera], poses: dict, metadata: dict) -> str:
+def calibration_toml(cameras: dict[str, Camera], cam_from_world: dict, metadata: dict) -> str:
     """aniposelib / Pose2Sim calibration: ``[cam_N]`` name, size, matrix, distortions, rotation
     (Rodrigues, world->camera), translation (metres), fisheye; then ``[metadata]``.
 
@@ -115,7 +115,7 @@ def calibration_toml(cameras: dict[str, Camera], poses: dict, metadata: dict) ->
     import cv2
 
     lines = []
-    for i, (name, (R, t)) in enumerate(poses.items()):
+    for i, (name, (R, t)) in enumerate(cam_from_world.items()):
         cam = cameras[name]
         rvec, _ = cv2.Rodrigues(np.asarray(R, float))
         fields = {"name": name, "size": [int(cam.width), int(cam.height)],
@@ -216,8 +216,8 @@ def write_trc_files(folder: Path, skeletons: dict[int, dict[int, np.ndarray]], f
 
 # ----------------------------------------------------------------------------- the stage's outputs (step 8)
 
-def scene_extent_m(poses) -> float:
-    centres = np.stack([geometry.camera_center(R, t) for R, t in poses.values()])
+def scene_extent_m(cam_from_world) -> float:
+    centres = np.stack([geometry.camera_center(R, t) for R, t in cam_from_world.values()])
     return float(np.linalg.norm(centres.max(0) - centres.min(0)))
 
 
@@ -250,14 +250,14 @@ def trc_settings(scene: Scene, fps: float | None, world_frame: str) -> dict:
 def report_of(scene: Scene, conf: dict, corr, pairs, db, mapped, refined, people, world, trc: dict,
               timings: dict) -> dict:
     """report.json, written from the steps' results (``reconstruct.run_reconstruction``)."""
-    model, poses = mapped.model, world.cam_from_world
+    model, cam_from_world = mapped.model, world.cam_from_world
     not_registered = {c: failure_reason(c, pairs.diagnostics[c], corr.shared, conf, mapped.other_models)
-                      for c in scene.camera_names if c not in poses}
+                      for c in scene.camera_names if c not in cam_from_world}
     for c, why in not_registered.items():
         logger.warning("camera %s not registered: %s", c, why)
     subset, geometries = corr.mapping_frames, pairs.geometries
     return {
-        "cameras_registered": [c for c in scene.camera_names if c in poses],
+        "cameras_registered": [c for c in scene.camera_names if c in cam_from_world],
         "cameras_not_registered": not_registered,
         "mapper": "fixed_cam_from_world" if mapped.fixed else conf["mapper"],
         "mapper_runs": mapped.runs,
