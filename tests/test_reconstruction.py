@@ -323,7 +323,7 @@ def test_interrupted_export_leaves_no_output(scene, tmp_path, monkeypatch):
     def interrupted(*args, **kwargs):
         raise KeyboardInterrupt
 
-    monkeypatch.setattr(export, "write_cameras_ply", interrupted)
+    monkeypatch.setattr(outputs, "write_cameras_ply", interrupted)
     with pytest.raises(KeyboardInterrupt):
         reconstruct.main(scene, scene / "gt" / "identities.jsonl", tmp_path / "out")
     assert sorted(p.name for p in tmp_path.iterdir()) == ["out"]
