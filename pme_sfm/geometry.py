@@ -90,6 +90,16 @@ def image_cam_from_world(image) -> tuple[np.ndarray, np.ndarray]:
     return m[:, :3].copy(), m[:, 3].copy()
 
 
+def frustum_vertices(camera, R: np.ndarray, t: np.ndarray, depth_m: float) -> np.ndarray:
+    """World points [5 x 3]: the camera centre, then the image corners (top-left, top-right, bottom-right,
+    bottom-left pixel edges) at ``depth_m`` along their (undistorted) rays. ``camera``: a scene Camera."""
+    R = np.asarray(R, float).reshape(3, 3)
+    t = np.asarray(t, float).reshape(3)
+    corners = np.array([[0, 0], [camera.width, 0], [camera.width, camera.height], [0, camera.height]], float) - 0.5
+    rays = np.c_[camera.undistort_to_normalized(corners), np.ones(4)]
+    return np.vstack([-R.T @ t, (rays * depth_m - t) @ R])  # X = R^T (x_cam - t)
+
+
 def camera_centers(cam_from_world: dict) -> dict:
     """Camera centres in world coordinates, ``-R^T t``: {name: (R [3 x 3], t [3])} -> {name: [3]}."""
     return {name: camera_center(R, t) for name, (R, t) in cam_from_world.items()}

@@ -316,3 +316,19 @@ def test_two_view_disagreement_measures_relative_rotations():
     assert two_view_disagreement_deg(poses, tilted) == pytest.approx(12.0, abs=1e-4)
     # pairs of cameras the model did not register are skipped; none left -> None
     assert two_view_disagreement_deg({"c0": poses["c0"]}, exact) is None
+
+@pytest.mark.parametrize("model, params", [("PINHOLE", [800, 820, 639.5, 359.5]),
+                                           ("OPENCV", [800, 820, 630, 350, -0.2, 0.05, 0.001, -0.002])])
+def test_frustum_corners_project_onto_the_image_corners(model, params):
+    """The one frustum of the PLY, the preview and the viewer: its far corners are the image's corners."""
+    cam = Camera(name="cam0", model=model, width=1280, height=720, params=params)
+    angle = np.deg2rad(30)
+    R = np.array([[np.cos(angle), 0, np.sin(angle)], [0, 1, 0], [-np.sin(angle), 0, np.cos(angle)]])
+    t = np.array([0.3, -0.1, 2.0])
+    verts = geometry.frustum_vertices(cam, R, t, depth_m=1.5)
+    np.testing.assert_allclose(verts[0], -R.T @ t, atol=1e-12)
+    points_cam = verts[1:] @ R.T + t
+    np.testing.assert_allclose(points_cam[:, 2], 1.5, atol=1e-9)
+    # (OpenCV's undistortion is iterative: a fraction of a pixel at the corners of a strongly distorted lens)
+    np.testing.assert_allclose(cam.project(points_cam), [[-0.5, -0.5], [1279.5, -0.5], [1279.5, 719.5], [-0.5, 719.5]],
+                               atol=1e-3 if model == "PINHOLE" else 0.25)

@@ -46,15 +46,7 @@ def write_joints_ply(path: Path, skeletons: dict[int, dict[int, np.ndarray]]) ->
     return Path(path)
 
 
-def frustum(cam: Camera, R: np.ndarray, t: np.ndarray, depth_m: float):
-    """Vertices [5 x 3] (centre, then the image corners at ``depth_m``) and triangles [6 x 3]."""
-    corners = np.array([[0, 0], [cam.width, 0], [cam.width, cam.height], [0, cam.height]], float) - 0.5
-    rays = cam.undistort_to_normalized(corners)
-    pts_cam = np.c_[rays, np.ones(4)] * depth_m
-    centre = -R.T @ t
-    verts = np.vstack([centre, (pts_cam - t) @ R])  # X = R^T (x_cam - t)
-    faces = np.array([[0, 1, 2], [0, 2, 3], [0, 3, 4], [0, 4, 1], [1, 3, 2], [1, 4, 3]])
-    return verts, faces
+FRUSTUM_FACES = np.array([[0, 1, 2], [0, 2, 3], [0, 3, 4], [0, 4, 1], [1, 3, 2], [1, 4, 3]])  # of frustum_vertices
 
 
 def write_cameras_ply(path: Path, cameras: dict[str, Camera], cam_from_world: dict, depth_m: float) -> Path:
@@ -63,7 +55,7 @@ def write_cameras_ply(path: Path, cameras: dict[str, Camera], cam_from_world: di
 
     verts, faces, cols = [], [], []
     for i, (name, (R, t)) in enumerate(cam_from_world.items()):
-        v, f = frustum(cameras[name], np.asarray(R), np.asarray(t), depth_m)
+        v, f = geometry.frustum_vertices(cameras[name], R, t, depth_m), FRUSTUM_FACES
         faces.append(f + 5 * i)
         verts.append(v)
         cols.append(np.repeat(np.r_[PALETTE[i % len(PALETTE)], 255][None], len(f), axis=0))

@@ -34,3 +34,15 @@ def identity_rgb_array(ids) -> np.ndarray:
     """RGB uint8 [N x 3] of ids [N]."""
     ids = np.asarray(ids, int).reshape(-1)
     return np.array([identity_rgb(i) for i in ids], np.uint8).reshape(-1, 3)
+
+
+def as_rgb_uint8(colors, n: int) -> np.ndarray:
+    """[n x 3] uint8 RGB from colours in 0..255 or 0..1 (grey when None)."""
+    if colors is None:
+        return np.full((n, 3), 160, np.uint8)
+    c = np.asarray(colors)
+    if c.shape != (n, 3):
+        raise ValueError(f"{c.shape=} but expected ({n}, 3) colours.")
+    if np.issubdtype(c.dtype, np.floating) and c.size and c.max() <= 1.0:
+        c = c * 255.0
+    return np.clip(np.round(c), 0, 255).astype(np.uint8)

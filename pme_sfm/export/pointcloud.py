@@ -12,21 +12,10 @@ from pathlib import Path
 
 import numpy as np
 
-from pme_sfm.export.palette import identity_rgb
+from pme_sfm.export.palette import as_rgb_uint8, identity_rgb
 from pme_sfm.scene import Camera
 
 logger = logging.getLogger(__name__)
-
-
-def _as_rgb_uint8(colors, n: int) -> np.ndarray:
-    if colors is None:
-        return np.full((n, 3), 160, np.uint8)
-    c = np.asarray(colors)
-    if c.shape != (n, 3):
-        raise ValueError(f"{c.shape=} but expected ({n}, 3) colours.")
-    if np.issubdtype(c.dtype, np.floating) and c.size and c.max() <= 1.0:
-        c = c * 255.0
-    return np.clip(np.round(c), 0, 255).astype(np.uint8)
 
 
 def clean_points(points: np.ndarray, colors: np.ndarray, voxel_size: float | None = None,
@@ -36,7 +25,7 @@ def clean_points(points: np.ndarray, colors: np.ndarray, voxel_size: float | Non
     import open3d as o3d
 
     pts = np.asarray(points, float).reshape(-1, 3)
-    cols = _as_rgb_uint8(colors, len(pts))
+    cols = as_rgb_uint8(colors, len(pts))
     keep = np.isfinite(pts).all(axis=1)
     pts, cols = pts[keep], cols[keep]
     if not len(pts):
@@ -83,19 +72,6 @@ def write_point_cloud(out_ply: str | Path, scene_points: np.ndarray, scene_color
         tmp.unlink(missing_ok=True)
     logger.info("point cloud %s: %d scene points, %d joints", out_ply, n_scene, len(all_pts) - n_scene)
     return out_ply
-
-
-def frustum_corners(camera: Camera, R: np.ndarray, t: np.ndarray, size_m: float) -> np.ndarray:
-    """World points [5 x 3]: camera centre, then the image corners (tl, tr, br, bl) at depth ``size_m``."""
-    R = np.asarray(R, float).reshape(3, 3)
-    t = np.asarray(t, float).reshape(3)
-    K = camera.K
-    w, h = camera.width, camera.height
-    px = np.array([[-0.5, -0.5], [w - 0.5, -0.5], [w - 0.5, h - 0.5], [-0.5, h - 0.5]])
-    rays = np.c_[(px[:, 0] - K[0, 2]) / K[0, 0], (px[:, 1] - K[1, 2]) / K[1, 1], np.ones(4)]
-    center = -R.T @ t
-    corners_cam = rays * size_m
-    return np.vstack([center, corners_cam @ R + center])   # R^T x + C, written row-wise
 
 
 # ----------------------------------------------------------------------------- reconstruction outputs

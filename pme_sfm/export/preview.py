@@ -118,13 +118,13 @@ def render_preview(out_png: str | Path, points: np.ndarray, colors=None,
     import cv2
 
     from pme_sfm.atomic import atomic_file
-    from pme_sfm.export.palette import identity_bgr
-    from pme_sfm.export.pointcloud import _as_rgb_uint8, frustum_corners
+    from pme_sfm.export.palette import as_rgb_uint8, identity_bgr
+    from pme_sfm.geometry import frustum_vertices
     from pme_sfm.skeleton import COCO17_BONES
 
     w, h = int(size[0]), int(size[1])
     pts = np.asarray(points, float).reshape(-1, 3)
-    cols = _as_rgb_uint8(colors, len(pts))[:, ::-1]
+    cols = as_rgb_uint8(colors, len(pts))[:, ::-1]
     keep = np.isfinite(pts).all(axis=1)
     pts, cols = pts[keep], cols[keep]
     cameras = cameras or {}
@@ -180,7 +180,7 @@ def render_preview(out_png: str | Path, points: np.ndarray, colors=None,
         extent = np.ptp(np.vstack([centers, focus]), axis=0).max() if len(focus) else 1.0
         fsize = frustum_size_m or 0.06 * max(extent, 1e-3)
         for name, (cam, R, t) in cameras.items():
-            corners = frustum_corners(cam, R, t, fsize)
+            corners = frustum_vertices(cam, R, t, fsize)
             uv, z = _project(corners, Rv, tv, Kv)
             if (z <= 1e-6).any():
                 continue
