@@ -236,3 +236,16 @@ def test_colmap_model_for_merge_gives_a_model_or_one_line(tmp_path, small_model,
 
     model = accepted(read_model, folder, names=folder)
     assert model is None or isinstance(model, pycolmap.Reconstruction)
+
+
+@given(items=st.lists(st.text(alphabet=st.sampled_from("ab.=1[]{}\" \\x"), max_size=12), max_size=4))
+def test_set_items_give_options_or_one_line(items):
+    """`--set` with anything typed: the nested options, or an InputError naming --set; never another error."""
+    from pme_sfm.options import parse_set_items
+
+    try:
+        options = parse_set_items(items)
+    except InputError as e:
+        assert str(e).startswith("--set: ")
+        return
+    assert isinstance(options, dict)
