@@ -143,12 +143,32 @@ def observe_camera(camera: Camera, R: np.ndarray, t: np.ndarray, joints: np.ndar
     ``people.body_capsules``. Noise sigma per joint = noise_px x JOINT_NOISE_SCALE x
     (person height / noise_ref_height_px) ** noise_size_exponent (bigger people, bigger errors).
     """
-    F, P = joints.shape[:2]
     center = -R.T @ t
     px, inside, _ = project_points(camera, R, t, joints)
     occ, occ_by = occlusion(center, joints, *capsules)
     flags = np.where(inside, CLEAN, NOT_VISIBLE)
+    flags, far_side = _self_occlusion(flags, center, joints, heading_rad, head_yaw_rad)
+    flags = np.where((flags == CLEAN) & occ, OCCLUDED, flags)
+    flags, detected, occluded_fraction, height_px = _detect_people(
+        flags, px, inside, rng, min_visible_joints, min_height_px, max_occluded_fraction, miss_rate)
+    flags = _degrade_joints(flags, rng, occluded_drop_prob, dropout_rate, low_score_rate, outlier_rate)
+    noise, sigma = _joint_errors(flags, height_px, far_side, rng, noise_px, noise_ref_height_px,
+                                 noise_size_exponent, outlier_px)
+    xy = px + noise
+    xy[..., 0] = np.clip(xy[..., 0], 0, camera.width - 1)
+    xy[..., 1] = np.clip(xy[..., 1], 0, camera.height - 1)
+    score = _scores(flags, noise, sigma, far_side, rng)
+    reported = np.isin(flags, (CLEAN, OCCLUDED, LOW_SCORE, OUTLIER))
+    keypoints = np.where(reported[..., None], np.concatenate([xy, score[..., None]], -1), 0.0)
+    return CameraObservations(keypoints=keypoints, detected=detected, flags=flags,
+                              occluded_fraction=occluded_fraction, occluder=_main_occluder(occ_by, flags),
+                              view_angle_rad=_view_angle(center, joints, heading_rad), clean_px=px)
 
+
+def _self_occlusion(flags: np.ndarray, center: np.ndarray, joints: np.ndarray, heading_rad: np.ndarray,
+                    head_yaw_rad: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Face joints of people seen from behind become SELF_HIDDEN; also returns which joints are on the far
+    side of a person seen side-on [F x P x 17] (partly self-occluded: less certain)."""
     # people seen from behind: the detector reports no eyes and nose
     to_cam = center[:2] - joints[..., JOINT_INDEX["nose"], :2]                    # [F x P x 2]
     to_cam_ang = np.arctan2(to_cam[..., 1], to_cam[..., 0])
@@ -158,8 +178,16 @@ def observe_camera(camera: Camera, R: np.ndarray, t: np.ndarray, joints: np.ndar
     # the far-side limbs of a person seen side-on are partly self-occluded: less certain
     side = np.sin(to_cam_ang - heading_rad)[..., None]                            # + = camera on the left
     far_side = ((side < -0.5) & _LEFT) | ((side > 0.5) & _RIGHT)
+    return flags, far_side
 
-    flags = np.where((flags == CLEAN) & occ, OCCLUDED, flags)
+
+def _detect_people(flags: np.ndarray, px: np.ndarray, inside: np.ndarray, rng: np.random.Generator,
+                   min_visible_joints: int, min_height_px: float, max_occluded_fraction: float,
+                   miss_rate: float):
+    """Which people the detector finds [F x P]: enough clean joints, tall enough, not hidden too much, not
+    missed at random. Returns (flags with the undetected people NOT_VISIBLE, detected, occluded fraction,
+    height in pixels [F x P])."""
+    F, P = flags.shape[:2]
     visible = flags == CLEAN
     n_in = np.maximum((flags != NOT_VISIBLE).sum(-1), 1)
     occluded_fraction = (flags == OCCLUDED).sum(-1) / n_in
@@ -169,16 +197,29 @@ def observe_camera(camera: Camera, R: np.ndarray, t: np.ndarray, joints: np.ndar
     detected = ((visible.sum(-1) >= min_visible_joints) & (height_px >= min_height_px)
                 & (occluded_fraction <= max_occluded_fraction) & (rng.random((F, P)) >= miss_rate))
     flags = np.where(detected[..., None], flags, NOT_VISIBLE)
+    return flags, detected, occluded_fraction, height_px
 
-    u = rng.random((F, P, NUM_JOINTS))
-    drop_occ = (flags == OCCLUDED) & (rng.random((F, P, NUM_JOINTS)) < occluded_drop_prob)
+
+def _degrade_joints(flags: np.ndarray, rng: np.random.Generator, occluded_drop_prob: float,
+                    dropout_rate: float, low_score_rate: float, outlier_rate: float) -> np.ndarray:
+    """Occluded joints dropped at random; clean joints turned into dropouts, low scores or outliers."""
+    shape = flags.shape
+    u = rng.random(shape)
+    drop_occ = (flags == OCCLUDED) & (rng.random(shape) < occluded_drop_prob)
     flags = np.where(drop_occ, OCCLUDED_DROPPED, flags)
     clean = flags == CLEAN
     flags = np.where(clean & (u < dropout_rate), DROPOUT, flags)
     flags = np.where(clean & (u >= dropout_rate) & (u < dropout_rate + low_score_rate), LOW_SCORE, flags)
     flags = np.where(clean & (u >= dropout_rate + low_score_rate)
                      & (u < dropout_rate + low_score_rate + outlier_rate), OUTLIER, flags)
+    return flags
 
+
+def _joint_errors(flags: np.ndarray, height_px: np.ndarray, far_side: np.ndarray, rng: np.random.Generator,
+                  noise_px: float, noise_ref_height_px: float, noise_size_exponent: float, outlier_px):
+    """2D errors [F x P x 17 x 2]: Gaussian with the per-joint sigma [F x P x 17] (larger for big people, far
+    sides, occluded and low-score joints), outliers displaced by outlier_px in a random direction."""
+    F, P = flags.shape[:2]
     size = np.clip(height_px / noise_ref_height_px, 0.25, 4.0) ** noise_size_exponent    # [F x P]
     sigma = noise_px * JOINT_NOISE_SCALE * size[..., None] * np.where(far_side, 1.3, 1.0)
     sigma = sigma * np.select([flags == OCCLUDED, flags == LOW_SCORE], [3.0, 2.0], 1.0)
@@ -187,32 +228,38 @@ def observe_camera(camera: Camera, R: np.ndarray, t: np.ndarray, joints: np.ndar
     jump = rng.uniform(*outlier_px, (F, P, NUM_JOINTS))
     noise = np.where((flags == OUTLIER)[..., None],
                      np.stack([np.cos(ang), np.sin(ang)], -1) * jump[..., None], noise)
-    xy = px + noise
-    xy[..., 0] = np.clip(xy[..., 0], 0, camera.width - 1)
-    xy[..., 1] = np.clip(xy[..., 1], 0, camera.height - 1)
+    return noise, sigma
 
-    # OpenPose-like confidences: high for clean joints, falling with the error, low when degraded
+
+def _scores(flags: np.ndarray, noise: np.ndarray, sigma: np.ndarray, far_side: np.ndarray,
+            rng: np.random.Generator) -> np.ndarray:
+    """OpenPose-like confidences [F x P x 17]: high for clean joints, falling with the error, low when
+    degraded."""
+    F, P = flags.shape[:2]
     err = np.linalg.norm(noise, axis=-1) / np.maximum(sigma, 1e-9)
     score = np.clip(0.9 - 0.05 * err ** 2 + 0.06 * rng.standard_normal((F, P, NUM_JOINTS))
                     - 0.12 * far_side, 0.3, 0.99)
     score = np.where(flags == OCCLUDED, rng.uniform(0.05, 0.45, score.shape), score)
     score = np.where(flags == LOW_SCORE, rng.uniform(0.05, 0.3, score.shape), score)
     score = np.where(flags == OUTLIER, rng.uniform(0.2, 0.7, score.shape), score)
-    reported = np.isin(flags, (CLEAN, OCCLUDED, LOW_SCORE, OUTLIER))
-    keypoints = np.where(reported[..., None], np.concatenate([xy, score[..., None]], -1), 0.0)
+    return score
 
-    # the main occluder is the person hiding most of this one's joints
+
+def _main_occluder(occluder_by_joint: np.ndarray, flags: np.ndarray) -> np.ndarray:
+    """GT id [F x P] of the person hiding most of each one's joints, -1 = none."""
+    F, P = flags.shape[:2]
     occluder = np.full((F, P), -1)
-    counts = np.stack([(occ_by == q) & np.isin(flags, (OCCLUDED, OCCLUDED_DROPPED))
+    counts = np.stack([(occluder_by_joint == q) & np.isin(flags, (OCCLUDED, OCCLUDED_DROPPED))
                        for q in range(P)], -1).sum(-2)                         # [F x P x Q]
-    occluder = np.where(counts.max(-1) > 0, counts.argmax(-1), occluder)
+    return np.where(counts.max(-1) > 0, counts.argmax(-1), occluder)
+
+
+def _view_angle(center: np.ndarray, joints: np.ndarray, heading_rad: np.ndarray) -> np.ndarray:
+    """The camera's direction relative to each person's facing [F x P] (0 = seen from the front)."""
     pelvis = joints[..., [JOINT_INDEX["l_hip"], JOINT_INDEX["r_hip"]], :2].mean(-2)
     d = center[:2] - pelvis
     view = np.arctan2(d[..., 1], d[..., 0]) - heading_rad
-    view = (view + np.pi) % (2 * np.pi) - np.pi
-    return CameraObservations(keypoints=keypoints, detected=detected, flags=flags,
-                              occluded_fraction=occluded_fraction, occluder=occluder,
-                              view_angle_rad=view, clean_px=px)
+    return (view + np.pi) % (2 * np.pi) - np.pi
 
 
 def spurious_detections(obs: CameraObservations, camera: Camera, rate_per_frame: float,

@@ -75,6 +75,7 @@ class Motion:
 
 def sample_bodies(num_people: int, stature_range_m, rng: np.random.Generator,
                   segment_variation: float = 0.03) -> list[Body]:
+    """Statures uniform in the range; each segment its stature fraction x (1 + N(0, variation)), within +-10%."""
     lo, hi = stature_range_m
     bodies = []
     for _ in range(num_people):
@@ -86,6 +87,7 @@ def sample_bodies(num_people: int, stature_range_m, rng: np.random.Generator,
 
 
 def _wrap(a):
+    """Angles wrapped to [-pi, pi)."""
     return (a + np.pi) % (2 * np.pi) - np.pi
 
 
@@ -97,113 +99,179 @@ def simulate_motion(num_people: int, num_frames: int, fps: float, area_size_m, r
     another person, so people meet and cross), pause and gesture; standers stay put, turn to
     face others and gesture. A soft personal-space force and a hard minimum separation keep
     bodies from interpenetrating while letting them come close."""
-    P, F, dt = num_people, num_frames, 1.0 / fps
+    dt = 1.0 / fps
     half = np.asarray(area_size_m, float) / 2
+    crowd = _start_crowd(num_people, half, bodies, rng, walk_speed_mps, standing_fraction, min_separation_m)
+    gestures = _Gestures.sample(num_people, gesture_prob, rng)
+    out = {k: [] for k in ("pos", "heading", "head", "phase", "amount")}
+    for _ in range(num_frames):
+        moving = _next_waypoints(crowd, half, dt, pause_prob, meet_prob, rng)
+        _step_positions(crowd, moving, half, dt, personal_space_m, min_separation_m)
+        spd = _turn(crowd, moving, dt, rng)
+        amount = np.clip(spd / 1.2, 0, 1)
+        # one gait cycle (two steps) covers ~1.6 leg lengths
+        crowd.phase = (crowd.phase + 2 * np.pi * spd / (1.6 * crowd.leg) * dt) % (2 * np.pi)
+        out["pos"].append(crowd.pos.copy())
+        out["heading"].append(crowd.heading.copy())
+        out["head"].append(_wrap(crowd.heading + crowd.head_offset))
+        out["phase"].append(crowd.phase.copy())
+        out["amount"].append(amount)
 
-    def random_point():
-        return rng.uniform(-half, half)
+    amount = np.array(out["amount"])
+    phase_arr = np.array(out["phase"])
+    elevation, azimuth, flex = gestures.arm_angles(amount, phase_arr, fps)
+    return Motion(position_xy=np.array(out["pos"]), heading_rad=np.array(out["heading"]),
+                  head_yaw_rad=np.array(out["head"]), gait_phase_rad=phase_arr, gait_amount=amount,
+                  arm_elevation_rad=elevation, arm_azimuth_rad=azimuth, elbow_flex_rad=flex)
 
-    pos = np.array([random_point() for _ in range(P)]).reshape(P, 2)
+
+@dataclass
+class _Crowd:
+    """The people's walking state between frames, arrays over [P] (positions, velocities [P x 2])."""
+
+    pos: np.ndarray              # [P x 2] pelvis on the floor
+    vel: np.ndarray              # [P x 2]
+    target: np.ndarray           # [P x 2] the next waypoint
+    pause_left: np.ndarray       # [P] seconds left standing (inf for standers)
+    heading: np.ndarray          # [P]
+    face_target: np.ndarray      # [P] the direction a standing person turns to
+    head_offset_target: np.ndarray
+    head_offset: np.ndarray
+    phase: np.ndarray            # [P] gait phase
+    standers: np.ndarray         # [P] bool, fixed
+    speed: np.ndarray            # [P] walking speed, fixed
+    leg: np.ndarray              # [P] thigh + shank, fixed
+
+
+def _random_point(rng: np.random.Generator, half: np.ndarray) -> np.ndarray:
+    """A uniform point [2] of the area [-half, half]."""
+    return rng.uniform(-half, half)
+
+
+def _start_crowd(P: int, half: np.ndarray, bodies: list[Body], rng: np.random.Generator, walk_speed_mps,
+                 standing_fraction: float, min_separation_m: float) -> _Crowd:
+    """Start positions spread apart, who stands, speeds, headings, first waypoints and gait phases."""
+    pos = np.array([_random_point(rng, half) for _ in range(P)]).reshape(P, 2)
     for _ in range(200):  # spread the start positions apart
         d = np.linalg.norm(pos[:, None] - pos[None], axis=-1) + np.eye(P) * 1e9
         i, j = np.unravel_index(np.argmin(d), d.shape)
         if d[i, j] >= 2 * min_separation_m:
             break
-        pos[i] = random_point()
+        pos[i] = _random_point(rng, half)
     standers = rng.random(P) < standing_fraction
     speed = rng.uniform(*walk_speed_mps, size=P)
     heading = rng.uniform(-np.pi, np.pi, P)
-    vel = np.zeros((P, 2))
-    target = np.array([random_point() for _ in range(P)]).reshape(P, 2)
-    pause_left = np.where(standers, np.inf, 0.0)
+    target = np.array([_random_point(rng, half) for _ in range(P)]).reshape(P, 2)
     face_target = rng.uniform(-np.pi, np.pi, P)
-    head_offset_target = np.zeros(P)
-    head_offset = np.zeros(P)
     phase = rng.uniform(0, 2 * np.pi, P)
-    leg = np.array([b.segments_m["thigh"] + b.segments_m["shank"] for b in bodies])
+    return _Crowd(pos=pos, vel=np.zeros((P, 2)), target=target, pause_left=np.where(standers, np.inf, 0.0),
+                  heading=heading, face_target=face_target, head_offset_target=np.zeros(P),
+                  head_offset=np.zeros(P), phase=phase, standers=standers, speed=speed,
+                  leg=np.array([b.segments_m["thigh"] + b.segments_m["shank"] for b in bodies]))
 
-    # Gestures: per person and arm, sinusoidal raises during random windows.
-    gest_freq = rng.uniform(0.15, 0.5, (P, 2))
-    gest_phase = rng.uniform(0, 2 * np.pi, (P, 2))
-    gest_amp = rng.uniform(0.6, 1.9, (P, 2)) * (rng.random((P, 2)) < gesture_prob)
-    gest_az = rng.uniform(-0.2, 1.2, (P, 2))
-    gest_flex = rng.uniform(0.3, 1.6, (P, 2))
 
-    out = {k: [] for k in ("pos", "heading", "head", "phase", "amount")}
-    for f in range(F):
-        moving = pause_left <= 0
-        # waypoint reached: pause (stand, turn to someone) or pick the next waypoint
-        to_target = target - pos
-        dist = np.linalg.norm(to_target, axis=1)
-        for p in np.flatnonzero(moving & (dist < 0.3)):
-            if rng.random() < pause_prob:
-                pause_left[p] = rng.uniform(1.0, 4.0)
-            others = [q for q in range(P) if q != p]
-            if others and rng.random() < meet_prob:
-                q = others[rng.integers(len(others))]
-                ang = rng.uniform(0, 2 * np.pi)
-                target[p] = np.clip(pos[q] + 0.8 * np.array([np.cos(ang), np.sin(ang)]), -half, half)
-            else:
-                target[p] = random_point()
-        pause_left[~standers] -= dt
-        moving = pause_left <= 0
-        to_target = target - pos
-        dist = np.linalg.norm(to_target, axis=1, keepdims=True)
-        desired = np.where(moving[:, None], speed[:, None] * to_target / np.maximum(dist, 1e-6)
-                           * np.clip(dist / 0.5, 0.3, 1.0), 0.0)
-        # personal space: steer away from close people (stronger the closer)
+def _next_waypoints(crowd: _Crowd, half: np.ndarray, dt: float, pause_prob: float, meet_prob: float,
+                    rng: np.random.Generator) -> np.ndarray:
+    """At a reached waypoint: maybe pause (stand, turn to someone), and pick the next waypoint (maybe next to
+    another person). Counts the pauses down; returns who walks this frame [P] bool."""
+    P = len(crowd.pos)
+    moving = crowd.pause_left <= 0
+    to_target = crowd.target - crowd.pos
+    dist = np.linalg.norm(to_target, axis=1)
+    for p in np.flatnonzero(moving & (dist < 0.3)):
+        if rng.random() < pause_prob:
+            crowd.pause_left[p] = rng.uniform(1.0, 4.0)
+        others = [q for q in range(P) if q != p]
+        if others and rng.random() < meet_prob:
+            q = others[rng.integers(len(others))]
+            ang = rng.uniform(0, 2 * np.pi)
+            crowd.target[p] = np.clip(crowd.pos[q] + 0.8 * np.array([np.cos(ang), np.sin(ang)]), -half, half)
+        else:
+            crowd.target[p] = _random_point(rng, half)
+    crowd.pause_left[~crowd.standers] -= dt
+    return crowd.pause_left <= 0
+
+
+def _step_positions(crowd: _Crowd, moving: np.ndarray, half: np.ndarray, dt: float, personal_space_m: float,
+                    min_separation_m: float) -> None:
+    """Steer the walkers to their waypoints, away from close people, then keep bodies apart and in the area."""
+    P = len(crowd.pos)
+    pos = crowd.pos
+    to_target = crowd.target - pos
+    dist = np.linalg.norm(to_target, axis=1, keepdims=True)
+    desired = np.where(moving[:, None], crowd.speed[:, None] * to_target / np.maximum(dist, 1e-6)
+                       * np.clip(dist / 0.5, 0.3, 1.0), 0.0)
+    # personal space: steer away from close people (stronger the closer)
+    diff = pos[:, None] - pos[None]
+    d = np.linalg.norm(diff, axis=-1) + np.eye(P) * 1e9
+    push = np.clip((personal_space_m - d) / personal_space_m, 0, None)[..., None] * diff / d[..., None]
+    desired = desired + 0.8 * push.sum(axis=1) * moving[:, None]
+    crowd.vel += (desired - crowd.vel) * min(1.0, 2.5 * dt)  # ~0.4 s velocity time constant = smooth paths
+    pos = pos + crowd.vel * dt
+    # hard separation: bodies never overlap
+    for _ in range(3):
         diff = pos[:, None] - pos[None]
         d = np.linalg.norm(diff, axis=-1) + np.eye(P) * 1e9
-        push = np.clip((personal_space_m - d) / personal_space_m, 0, None)[..., None] * diff / d[..., None]
-        desired = desired + 0.8 * push.sum(axis=1) * moving[:, None]
-        vel += (desired - vel) * min(1.0, 2.5 * dt)  # ~0.4 s velocity time constant = smooth paths
-        pos = pos + vel * dt
-        # hard separation: bodies never overlap
-        for _ in range(3):
-            diff = pos[:, None] - pos[None]
-            d = np.linalg.norm(diff, axis=-1) + np.eye(P) * 1e9
-            overlap = np.clip(min_separation_m - d, 0, None)[..., None] * diff / d[..., None]
-            pos = pos + 0.5 * overlap.sum(axis=1)
-        pos = np.clip(pos, -half - 0.5, half + 0.5)
+        overlap = np.clip(min_separation_m - d, 0, None)[..., None] * diff / d[..., None]
+        pos = pos + 0.5 * overlap.sum(axis=1)
+    crowd.pos = np.clip(pos, -half - 0.5, half + 0.5)
 
-        # heading: walkers face where they go; pausing / standing people face someone
-        spd = np.linalg.norm(vel, axis=1)
-        for p in range(P):
-            if not moving[p] and rng.random() < dt / 2.0:  # re-pick whom to face every ~2 s
-                others = [q for q in range(P) if q != p]
-                if others and rng.random() < 0.7:
-                    q = min(others, key=lambda q: np.linalg.norm(pos[q] - pos[p]))
-                    face_target[p] = np.arctan2(*(pos[q] - pos[p])[::-1])
-                else:
-                    face_target[p] = rng.uniform(-np.pi, np.pi)
-            if rng.random() < dt / 1.5:
-                head_offset_target[p] = rng.uniform(-0.8, 0.8) * (rng.random() < 0.5)
-        want = np.where(spd > 0.25, np.arctan2(vel[:, 1], vel[:, 0]), face_target)
-        max_turn = np.where(spd > 0.25, 3.0, 1.5) * dt
-        heading = _wrap(heading + np.clip(_wrap(want - heading), -max_turn, max_turn))
-        head_offset += (head_offset_target - head_offset) * min(1.0, 3 * dt)
 
-        amount = np.clip(spd / 1.2, 0, 1)
-        # one gait cycle (two steps) covers ~1.6 leg lengths
-        phase = (phase + 2 * np.pi * spd / (1.6 * leg) * dt) % (2 * np.pi)
-        out["pos"].append(pos.copy())
-        out["heading"].append(heading.copy())
-        out["head"].append(_wrap(heading + head_offset))
-        out["phase"].append(phase.copy())
-        out["amount"].append(amount)
+def _turn(crowd: _Crowd, moving: np.ndarray, dt: float, rng: np.random.Generator) -> np.ndarray:
+    """Headings: walkers face where they go, pausing / standing people face someone; heads glance aside.
+    Returns the speeds [P]."""
+    P = len(crowd.pos)
+    pos, vel = crowd.pos, crowd.vel
+    spd = np.linalg.norm(vel, axis=1)
+    for p in range(P):
+        if not moving[p] and rng.random() < dt / 2.0:  # re-pick whom to face every ~2 s
+            others = [q for q in range(P) if q != p]
+            if others and rng.random() < 0.7:
+                q = min(others, key=lambda q: np.linalg.norm(pos[q] - pos[p]))
+                crowd.face_target[p] = np.arctan2(*(pos[q] - pos[p])[::-1])
+            else:
+                crowd.face_target[p] = rng.uniform(-np.pi, np.pi)
+        if rng.random() < dt / 1.5:
+            crowd.head_offset_target[p] = rng.uniform(-0.8, 0.8) * (rng.random() < 0.5)
+    want = np.where(spd > 0.25, np.arctan2(vel[:, 1], vel[:, 0]), crowd.face_target)
+    max_turn = np.where(spd > 0.25, 3.0, 1.5) * dt
+    crowd.heading = _wrap(crowd.heading + np.clip(_wrap(want - crowd.heading), -max_turn, max_turn))
+    crowd.head_offset += (crowd.head_offset_target - crowd.head_offset) * min(1.0, 3 * dt)
+    return spd
 
-    amount = np.array(out["amount"])
-    phase_arr = np.array(out["phase"])
-    t = np.arange(F)[:, None, None] / fps
-    gesture = np.maximum(0, np.sin(2 * np.pi * gest_freq * t + gest_phase)) ** 2  # [F x P x 2]
-    still = (1 - amount)[..., None]
-    swing = 0.35 * amount[..., None] * np.stack([-np.sin(phase_arr), np.sin(phase_arr)], -1)
-    elevation = swing + still * gest_amp * gesture
-    azimuth = 0.12 + still * gest_az * gesture
-    flex = 0.25 + 0.2 * amount[..., None] + still * gest_flex * gesture
-    return Motion(position_xy=np.array(out["pos"]), heading_rad=np.array(out["heading"]),
-                  head_yaw_rad=np.array(out["head"]), gait_phase_rad=phase_arr, gait_amount=amount,
-                  arm_elevation_rad=elevation, arm_azimuth_rad=azimuth, elbow_flex_rad=flex)
+
+@dataclass
+class _Gestures:
+    """Per person and arm [P x 2], sinusoidal raises during random windows."""
+
+    freq: np.ndarray
+    phase: np.ndarray
+    amp: np.ndarray              # 0 for an arm that never gestures
+    azimuth: np.ndarray
+    flex: np.ndarray
+
+    @classmethod
+    def sample(cls, P: int, gesture_prob: float, rng: np.random.Generator) -> "_Gestures":
+        """Random frequencies, phases, amplitudes, azimuths and elbow flexions."""
+        freq = rng.uniform(0.15, 0.5, (P, 2))
+        phase = rng.uniform(0, 2 * np.pi, (P, 2))
+        amp = rng.uniform(0.6, 1.9, (P, 2)) * (rng.random((P, 2)) < gesture_prob)
+        azimuth = rng.uniform(-0.2, 1.2, (P, 2))
+        flex = rng.uniform(0.3, 1.6, (P, 2))
+        return cls(freq, phase, amp, azimuth, flex)
+
+    def arm_angles(self, amount: np.ndarray, phase: np.ndarray, fps: float):
+        """Arm elevation, azimuth and elbow flexion [F x P x 2]: a swing while walking, gestures while still.
+        amount and phase [F x P] are the gait's."""
+        F = len(amount)
+        t = np.arange(F)[:, None, None] / fps
+        gesture = np.maximum(0, np.sin(2 * np.pi * self.freq * t + self.phase)) ** 2  # [F x P x 2]
+        still = (1 - amount)[..., None]
+        swing = 0.35 * amount[..., None] * np.stack([-np.sin(phase), np.sin(phase)], -1)
+        elevation = swing + still * self.amp * gesture
+        azimuth = 0.12 + still * self.azimuth * gesture
+        flex = 0.25 + 0.2 * amount[..., None] + still * self.flex * gesture
+        return elevation, azimuth, flex
 
 
 def pose_joints(motion: Motion, bodies: list[Body]) -> np.ndarray:

@@ -151,6 +151,7 @@ def _sample(tex: np.ndarray, u: np.ndarray, v: np.ndarray) -> np.ndarray:
 
 @functools.lru_cache(maxsize=8)
 def _pixel_rays_cached(model, width, height, params, scale):
+    """``_pixel_rays`` in float32, cached per camera model, size, parameters and scale."""
     rays, w, h = _pixel_rays(Camera("_", model, width, height, np.array(params)), scale)
     return rays.astype(np.float32), w, h
 
@@ -175,6 +176,24 @@ def render_background(camera: Camera, R: np.ndarray, t: np.ndarray, planes: list
     center = -R.T @ t
     # world directions with unit camera z, so the ray parameter s equals the z-depth
     dirs = rays_cam.reshape(-1, 3) @ R.astype(np.float32)
+    depth, hit_plane, hit_ab = _nearest_hits(planes, center, dirs)
+    out = np.empty((len(dirs), 3), np.uint8)
+    out[:] = SKY_BGR
+    # texels per output pixel along the ray's footprint: picks the mip level
+    focal_px = 0.5 * (camera.K[0, 0] + camera.K[1, 1]) * scale
+    for k, pl in enumerate(planes):
+        idx = np.flatnonzero(hit_plane == k)
+        if len(idx):
+            out[idx] = _shade_plane(pl, k, dirs[idx], depth[idx], hit_ab[idx], focal_px, seed, texel_m)
+    image = out.reshape(h, w, 3)
+    if return_depth:
+        return image, depth.reshape(h, w)
+    return image
+
+
+def _nearest_hits(planes: list[Plane], center: np.ndarray, dirs: np.ndarray):
+    """Ray casting from ``center`` along ``dirs`` [N x 3] (float32, unit camera z): for each ray the z-depth
+    of the nearest rectangle hit [N] (inf: none), its index [N] (-1: none) and the hit's (a, b) on it [N x 2]."""
     depth = np.full(len(dirs), np.inf, np.float32)
     hit_plane = np.full(len(dirs), -1, np.int8)
     hit_ab = np.zeros((len(dirs), 2), np.float32)
@@ -196,35 +215,27 @@ def render_background(camera: Camera, R: np.ndarray, t: np.ndarray, planes: list
         hit_plane[idx] = k
         hit_ab[idx, 0] = a[inside]
         hit_ab[idx, 1] = b[inside]
+    return depth, hit_plane, hit_ab
 
-    out = np.empty((len(dirs), 3), np.uint8)
-    out[:] = SKY_BGR
-    # texels per output pixel along the ray's footprint: picks the mip level
-    focal_px = 0.5 * (camera.K[0, 0] + camera.K[1, 1]) * scale
-    levels = 5
-    for k, pl in enumerate(planes):
-        idx = np.flatnonzero(hit_plane == k)
-        if not len(idx):
-            continue
-        pyramid = _texture_pyramid(int(seed), k, tuple(float(v) for v in pl.size_m), float(texel_m), levels)
-        d = dirs[idx]
-        ray_len = np.sqrt(np.einsum("ij,ij->i", d, d))
-        cos = np.abs(d @ pl.normal.astype(np.float32)) / ray_len
-        footprint = depth[idx] * ray_len / focal_px / texel_m
-        # oblique views stretch the footprint along one axis; use the geometric mean
-        footprint = footprint / np.sqrt(np.maximum(cos, 0.05))
-        level = np.clip(np.floor(np.log2(np.maximum(footprint, 1e-6))), 0, levels - 1).astype(int)
-        col = np.empty((len(idx), 3), np.float32)
-        for lv in np.unique(level):
-            sel = level == lv
-            tex = pyramid[lv]
-            f = 1.0 / (2 ** lv)
-            # texel i of level 0 is centred at i * texel_m; cv2.pyrDown keeps level-0 texel 2i at i
-            u = hit_ab[idx[sel], 0] / texel_m * f
-            v = hit_ab[idx[sel], 1] / texel_m * f
-            col[sel] = _sample(tex, u, v)
-        out[idx] = np.clip(col * pl.brightness, 0, 255).astype(np.uint8)
-    image = out.reshape(h, w, 3)
-    if return_depth:
-        return image, depth.reshape(h, w)
-    return image
+
+def _shade_plane(pl: Plane, index: int, d: np.ndarray, depth: np.ndarray, ab: np.ndarray, focal_px: float,
+                 seed: int, texel_m: float, levels: int = 5) -> np.ndarray:
+    """BGR uint8 colours [N x 3] of the rays ``d`` [N x 3] that hit plane ``pl`` at depth [N] and (a, b) [N x 2]:
+    its texture sampled at the mip level of each pixel's footprint, times the plane's brightness."""
+    pyramid = _texture_pyramid(int(seed), index, tuple(float(v) for v in pl.size_m), float(texel_m), levels)
+    ray_len = np.sqrt(np.einsum("ij,ij->i", d, d))
+    cos = np.abs(d @ pl.normal.astype(np.float32)) / ray_len
+    footprint = depth * ray_len / focal_px / texel_m
+    # oblique views stretch the footprint along one axis; use the geometric mean
+    footprint = footprint / np.sqrt(np.maximum(cos, 0.05))
+    level = np.clip(np.floor(np.log2(np.maximum(footprint, 1e-6))), 0, levels - 1).astype(int)
+    col = np.empty((len(d), 3), np.float32)
+    for lv in np.unique(level):
+        sel = level == lv
+        tex = pyramid[lv]
+        f = 1.0 / (2 ** lv)
+        # texel i of level 0 is centred at i * texel_m; cv2.pyrDown keeps level-0 texel 2i at i
+        u = ab[sel, 0] / texel_m * f
+        v = ab[sel, 1] / texel_m * f
+        col[sel] = _sample(tex, u, v)
+    return np.clip(col * pl.brightness, 0, 255).astype(np.uint8)

@@ -305,6 +305,7 @@ def main(out_dir: str | Path, preset: str = "default", overrides: dict | None = 
 # ----------------------------------------------------------------------------- CLI
 
 def add_arguments(parser) -> None:
+    """The `pme-sfm synth` flags."""
     parser.add_argument("out", nargs="?", help="scene folder to write")
     parser.add_argument("--preset", default="default",
                         help="preset name in scenes/ (see --list-presets) or a JSON file of options")
@@ -322,6 +323,7 @@ def add_arguments(parser) -> None:
 
 
 def cli(args) -> int:
+    """`pme-sfm synth`: list the presets, or write the scene with the flags as overrides."""
     if args.list_presets:
         for name, desc in list_presets().items():
             print(f"{name:12s} {desc}")  # the listing is the command's output, not a log line
