@@ -22,6 +22,7 @@ FRUSTUM_BGR = (235, 235, 235)
 
 
 def _normalize(v: np.ndarray) -> np.ndarray:
+    """v / |v| (v itself when it is nearly zero)."""
     n = np.linalg.norm(v)
     return v / n if n > 1e-12 else v
 
@@ -74,6 +75,7 @@ def view_camera(points: np.ndarray, centers: np.ndarray, forwards: np.ndarray, u
 
 
 def _project(points: np.ndarray, R, t, K) -> tuple[np.ndarray, np.ndarray]:
+    """Pixels [N x 2] and depths [N] of world points [N x 3] in the pinhole view (R, t, K)."""
     cam = points @ R.T + t
     z = cam[:, 2]
     with np.errstate(divide="ignore", invalid="ignore"):
@@ -82,6 +84,7 @@ def _project(points: np.ndarray, R, t, K) -> tuple[np.ndarray, np.ndarray]:
 
 
 def _line(img, p, q, color, thickness=1):
+    """An anti-aliased line from p to q, skipped when an end is not finite or absurdly far out."""
     import cv2
 
     if np.all(np.isfinite(p)) and np.all(np.isfinite(q)) and np.abs(np.r_[p, q]).max() < 1e5:
@@ -115,12 +118,7 @@ def render_preview(out_png: str | Path, points: np.ndarray, colors=None,
     """Render points [N x 3] (RGB colours [N x 3], uint8 or 0..1), cameras {name: (Camera, R, t)}
     (world->camera) and skeletons {person id: [J x 3] or [F x J x 3] COCO-17 joints, NaN = missing}
     to a PNG of ``size`` (width, height). Returns the path."""
-    import cv2
-
-    from pme_sfm.atomic import atomic_file
-    from pme_sfm.export.palette import identity_bgr
-    from pme_sfm.export.pointcloud import _as_rgb_uint8, frustum_corners
-    from pme_sfm.skeleton import COCO17_BONES
+    from pme_sfm.export.pointcloud import _as_rgb_uint8
 
     w, h = int(size[0]), int(size[1])
     pts = np.asarray(points, float).reshape(-1, 3)
@@ -133,68 +131,105 @@ def render_preview(out_png: str | Path, points: np.ndarray, colors=None,
     joints_all = np.vstack([s.reshape(-1, 3) for s in skel.values()]) if skel else np.zeros((0, 3))
     joints_all = joints_all[np.isfinite(joints_all).all(axis=1)]
 
-    centers = np.array([-np.asarray(R).T @ np.asarray(t) for _, R, t in cameras.values()]).reshape(-1, 3)
-    forwards = np.array([np.asarray(R)[2] for _, R, _ in cameras.values()]).reshape(-1, 3)
-    ups = np.array([-np.asarray(R)[1] for _, R, _ in cameras.values()]).reshape(-1, 3)
+    centers, forwards, ups = _camera_axes(cameras)
     focus = np.vstack([pts, joints_all]) if len(joints_all) else pts
     if not len(focus):
         focus = centers
-    Rv, tv, Kv, up = view_camera(focus, centers, forwards, ups, (w, h))
+    view = view_camera(focus, centers, forwards, ups, (w, h))
 
-    # background gradient
-    ramp = np.linspace(0, 1, h)[:, None, None]
-    img = (BACKGROUND_TOP * (1 - ramp) + BACKGROUND_BOTTOM * ramp).repeat(w, axis=1).astype(np.uint8)
-
-    # floor grid perpendicular to "up", at the low end of the points (or the joints' feet)
+    img = _background(w, h)
     ref = np.vstack([p for p in (pts, joints_all) if len(p)]) if (len(pts) or len(joints_all)) else centers
     if len(ref):
-        heights = ref @ up
-        floor_h = float(np.percentile(heights, 2))
-        center = np.median(ref, axis=0)
-        center = center + (floor_h - center @ up) * up
-        span = float(np.percentile(np.linalg.norm(ref - np.median(ref, axis=0), axis=1), 90)) * 1.5 + 1e-3
-        step = 10 ** np.floor(np.log10(span / 4))
-        e1 = _normalize(np.cross(up, [1.0, 0, 0]) if abs(up[0]) < 0.9 else np.cross(up, [0, 1.0, 0]))
-        e2 = np.cross(up, e1)
-        n_lines = int(np.ceil(span / step))
-        for k in range(-n_lines, n_lines + 1):
-            for a, b in ((e1, e2), (e2, e1)):
-                seg = center + a * k * step + b * np.array([[-1.0], [1.0]]) * n_lines * step
-                # clip the segment to the part in front of the view camera
-                uvs, zs = _project(seg, Rv, tv, Kv)
-                if (zs > 1e-3).all():
-                    _line(img, uvs[0], uvs[1], (80, 72, 66) if k else (110, 100, 92), 1)
-
-    # points: z-buffer, dimmer with distance
+        _draw_floor_grid(img, ref, view)
     if len(pts):
-        uv, z = _project(pts, Rv, tv, Kv)
-        front = z > 1e-6
-        uv, z, c = uv[front], z[front], cols[front].astype(float)
-        if len(z):
-            near, far = np.percentile(z, 2), np.percentile(z, 98) + 1e-9
-            shade = 1.0 - 0.45 * np.clip((z - near) / (far - near), 0, 1)
-            _splat(img, uv, z, (c * shade[:, None]).astype(np.uint8), point_radius_px)
-
-    # cameras
+        _draw_points(img, pts, cols, view, point_radius_px)
     if len(centers):
         extent = np.ptp(np.vstack([centers, focus]), axis=0).max() if len(focus) else 1.0
-        fsize = frustum_size_m or 0.06 * max(extent, 1e-3)
-        for name, (cam, R, t) in cameras.items():
-            corners = frustum_corners(cam, R, t, fsize)
-            uv, z = _project(corners, Rv, tv, Kv)
-            if (z <= 1e-6).any():
-                continue
-            for i in range(1, 5):
-                _line(img, uv[0], uv[i], FRUSTUM_BGR, 1)
-                _line(img, uv[i], uv[1 + i % 4], FRUSTUM_BGR, 1)
-            _line(img, uv[1], uv[2], (60, 60, 230), 2)  # top edge in red: shows "up"
-            x, y = uv[0] + [6, -6]
-            if 0 <= x < w and 0 <= y < h:
-                cv2.putText(img, str(name), (int(x), int(y)), cv2.FONT_HERSHEY_SIMPLEX, 0.45,
-                            (255, 255, 255), 1, cv2.LINE_AA)
+        _draw_cameras(img, cameras, frustum_size_m or 0.06 * max(extent, 1e-3), view)
+    _draw_people(img, skel, view)
+    return _write_png(out_png, img)
 
-    # people
-    for pid, frames in sorted(skel.items()):
+
+def _camera_axes(cameras: dict[str, tuple[Camera, np.ndarray, np.ndarray]]):
+    """The cameras' centres, viewing directions and "up" directions (-y), each [C x 3] in the world frame."""
+    centers = np.array([-np.asarray(R).T @ np.asarray(t) for _, R, t in cameras.values()]).reshape(-1, 3)
+    forwards = np.array([np.asarray(R)[2] for _, R, _ in cameras.values()]).reshape(-1, 3)
+    ups = np.array([-np.asarray(R)[1] for _, R, _ in cameras.values()]).reshape(-1, 3)
+    return centers, forwards, ups
+
+
+def _background(w: int, h: int) -> np.ndarray:
+    """A w x h BGR image with the vertical background gradient."""
+    ramp = np.linspace(0, 1, h)[:, None, None]
+    return (BACKGROUND_TOP * (1 - ramp) + BACKGROUND_BOTTOM * ramp).repeat(w, axis=1).astype(np.uint8)
+
+
+def _draw_floor_grid(img: np.ndarray, ref: np.ndarray, view) -> None:
+    """A grid perpendicular to "up" at the low end of ``ref`` [N x 3] (the points or the joints' feet)."""
+    Rv, tv, Kv, up = view
+    heights = ref @ up
+    floor_h = float(np.percentile(heights, 2))
+    center = np.median(ref, axis=0)
+    center = center + (floor_h - center @ up) * up
+    span = float(np.percentile(np.linalg.norm(ref - np.median(ref, axis=0), axis=1), 90)) * 1.5 + 1e-3
+    step = 10 ** np.floor(np.log10(span / 4))
+    e1 = _normalize(np.cross(up, [1.0, 0, 0]) if abs(up[0]) < 0.9 else np.cross(up, [0, 1.0, 0]))
+    e2 = np.cross(up, e1)
+    n_lines = int(np.ceil(span / step))
+    for k in range(-n_lines, n_lines + 1):
+        for a, b in ((e1, e2), (e2, e1)):
+            seg = center + a * k * step + b * np.array([[-1.0], [1.0]]) * n_lines * step
+            # clip the segment to the part in front of the view camera
+            uvs, zs = _project(seg, Rv, tv, Kv)
+            if (zs > 1e-3).all():
+                _line(img, uvs[0], uvs[1], (80, 72, 66) if k else (110, 100, 92), 1)
+
+
+def _draw_points(img: np.ndarray, pts: np.ndarray, cols_bgr: np.ndarray, view, radius_px: int) -> None:
+    """The points [N x 3] in their BGR colours, z-buffered and dimmer with distance."""
+    Rv, tv, Kv, _ = view
+    uv, z = _project(pts, Rv, tv, Kv)
+    front = z > 1e-6
+    uv, z, c = uv[front], z[front], cols_bgr[front].astype(float)
+    if len(z):
+        near, far = np.percentile(z, 2), np.percentile(z, 98) + 1e-9
+        shade = 1.0 - 0.45 * np.clip((z - near) / (far - near), 0, 1)
+        _splat(img, uv, z, (c * shade[:, None]).astype(np.uint8), radius_px)
+
+
+def _draw_cameras(img: np.ndarray, cameras: dict[str, tuple[Camera, np.ndarray, np.ndarray]],
+                  frustum_size_m: float, view) -> None:
+    """Each camera's frustum (its top edge in red: shows "up") and its name."""
+    import cv2
+
+    from pme_sfm.export.pointcloud import frustum_corners
+
+    Rv, tv, Kv, _ = view
+    h, w = img.shape[:2]
+    for name, (cam, R, t) in cameras.items():
+        corners = frustum_corners(cam, R, t, frustum_size_m)
+        uv, z = _project(corners, Rv, tv, Kv)
+        if (z <= 1e-6).any():
+            continue
+        for i in range(1, 5):
+            _line(img, uv[0], uv[i], FRUSTUM_BGR, 1)
+            _line(img, uv[i], uv[1 + i % 4], FRUSTUM_BGR, 1)
+        _line(img, uv[1], uv[2], (60, 60, 230), 2)  # top edge in red: shows "up"
+        x, y = uv[0] + [6, -6]
+        if 0 <= x < w and 0 <= y < h:
+            cv2.putText(img, str(name), (int(x), int(y)), cv2.FONT_HERSHEY_SIMPLEX, 0.45,
+                        (255, 255, 255), 1, cv2.LINE_AA)
+
+
+def _draw_people(img: np.ndarray, skeletons: dict[int, np.ndarray], view) -> None:
+    """Joints as dots and bones as lines in each person's colour; {id: [F x J x 3]}, thinner for many frames."""
+    import cv2
+
+    from pme_sfm.export.palette import identity_bgr
+    from pme_sfm.skeleton import COCO17_BONES
+
+    Rv, tv, Kv, _ = view
+    for pid, frames in sorted(skeletons.items()):
         bgr = identity_bgr(pid)
         thick = 2 if len(frames) <= 3 else 1
         for joints in frames:
@@ -206,6 +241,13 @@ def render_preview(out_png: str | Path, points: np.ndarray, colors=None,
             for p in uv[ok]:
                 cv2.circle(img, (int(round(p[0])), int(round(p[1]))), 3 if thick == 2 else 2, bgr, -1,
                            cv2.LINE_AA)
+
+
+def _write_png(out_png: str | Path, img: np.ndarray) -> Path:
+    """Encode ``img`` as PNG and write it atomically."""
+    import cv2
+
+    from pme_sfm.atomic import atomic_file
 
     ok, buf = cv2.imencode(".png", img)
     if not ok:
