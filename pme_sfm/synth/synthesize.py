@@ -108,10 +108,10 @@ def _make_rig(cfg: dict, names: list[str], rng: np.random.Generator):
 class _Cast:
     """The people of the scene: bodies, GT joints and what each camera's clock sees of them."""
 
-    bodies: list                 # [P] people.Body
-    joints: np.ndarray           # [F x P x 17 x 3] world metres, the reference camera's frames 0..F-1
-    views: dict                  # {camera: timing view} (joints, motion and capsules at the camera's frames)
-    clocks: object               # timing.camera_clocks(...): falsy when the cameras are synchronised
+    bodies: list[people.Body]
+    joints: np.ndarray                      # [F x P x 17 x 3] world metres, the reference camera's frames 0..F-1
+    views: dict[str, timing.CameraView]     # what each camera sees at its own frames
+    clocks: dict[str, timing.CameraClock] | None   # None: the cameras are synchronised
 
 
 def _simulate_people(cfg: dict, names: list[str], rng: np.random.Generator) -> _Cast:
