@@ -22,6 +22,11 @@ they are the pose files' pixels and the full camera model's projections.
 
 ``rerun`` (the rerun-sdk package, ``pip install -e ".[viewer]"``) is imported inside functions only;
 everything else in pme_sfm works without it.
+
+The package, in the order of the work: conf.py (options, the rerun check), data.py (OUT and the scene read
+and checked), record.py (logged to Rerun and written to the .rrd; ``main``), layout.py (the blueprint),
+summary.py (the run's summary), serve.py (web or native viewer), command.py (the CLI). Every name is
+offered here as it was when the viewer was one module.
 """
 from pme_sfm.viewer.command import add_arguments, cli, show, view_config
 from pme_sfm.viewer.conf import (FRAME, INSTALL_HINT, RERUN_VERSION, default_conf, merge_conf, option_constraints,
