@@ -25,7 +25,8 @@ import numpy as np
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))  # run from a checkout without installing
 
-from pme_sfm.detect.detect_people import Models, default_conf  # noqa: E402
+from pme_sfm.detect.detect_people import default_conf  # noqa: E402
+from pme_sfm.detect.people import Models  # noqa: E402
 from pme_sfm.detect.media import open_media  # noqa: E402
 
 logger = logging.getLogger("bench_detect")

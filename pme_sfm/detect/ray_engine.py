@@ -97,7 +97,7 @@ class ChunkWorker:
         import cv2
         import ray
 
-        from pme_sfm.detect.detect_people import Models
+        from pme_sfm.detect.people import Models
 
         cv2.setNumThreads(self.threads)
         self.models = Models(self.conf, num_threads=self.threads)
