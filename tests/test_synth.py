@@ -278,3 +278,31 @@ def test_cli_synth(tmp_path, capsys):
     with pytest.raises(SystemExit) as e:
         cli.main(["synth", "--help"])
     assert e.value.code == 0
+
+
+@pytest.mark.parametrize("size_px", [0.0, 2.0, 20.0])
+def test_square_noise_stays_in_its_square_and_keeps_missing_joints(size_px):
+    from pme_sfm.synth.perturb import square_noise
+
+    rng = np.random.default_rng(0)
+    kp = np.concatenate([rng.uniform(0, 1000, (50, 17, 2)), rng.uniform(0.1, 1, (50, 17, 1))], axis=-1)
+    kp[::3, 5] = 0  # missing joints: (0, 0, 0)
+    noisy = square_noise(kp, size_px, seed=7)
+    seen = kp[..., 2] > 0
+    offset = noisy[..., :2] - kp[..., :2]
+    assert np.all(np.abs(offset) <= size_px / 2) and np.array_equal(noisy[..., 2], kp[..., 2])
+    assert np.all(noisy[~seen] == 0)
+    if size_px:
+        # uniform over the square: both axes spread to its edges, centred on the joint
+        assert np.abs(offset[seen]).max() > 0.45 * size_px and abs(offset[seen].mean()) < 0.05 * size_px
+        assert np.allclose(offset[seen].std(axis=0), size_px / np.sqrt(12), rtol=0.05)
+    assert np.array_equal(noisy, square_noise(kp, size_px, seed=7))
+
+
+def test_square_noise_refuses_a_negative_square_and_a_wrong_shape():
+    from pme_sfm.synth.perturb import square_noise
+
+    with pytest.raises(ValueError, match="size_px"):
+        square_noise(np.zeros((1, 17, 3)), -1, seed=0)
+    with pytest.raises(ValueError, match="keypoints.shape"):
+        square_noise(np.zeros((1, 17, 2)), 2, seed=0)

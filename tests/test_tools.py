@@ -6,6 +6,7 @@ import subprocess
 import sys
 from pathlib import Path
 
+import numpy as np
 import pytest
 
 TOOLS = sorted((Path(__file__).resolve().parents[1] / "tools").glob("*.py"))
@@ -44,3 +45,96 @@ def test_bench_blas_threads_compares_both_settings(synth_scene):
 def test_eval_pair_support_prints_unrelated_pairs():
     out = run_tool(tool("eval_pair_support.py"), "--count", "1")
     assert "| 1 vs 2 people (seeds 100, 200) |" in out
+
+
+@pytest.mark.slow
+def test_eval_noise_runs_shelf_with_and_without_noise(tmp_path):
+    from conftest import shared_path
+    from pme_sfm.scene import load_scene
+
+    shelf = shared_path("data", "shelf")
+    out = run_tool(tool("eval_noise.py"), "-o", str(tmp_path), "--shelf", str(shelf), "--levels", "0,2",
+                   "--seeds", "1", "--frames", "60")
+    summary = {line.split(" | ")[0]: line for line in out.splitlines() if line.endswith("|")
+               and line.split(" | ")[0] in ("| 0", "| 2") and line.split(" | ")[1] == "5/5"}
+    assert set(summary) == {"| 0", "| 2"}, out  # both levels, every camera registered
+    assert "| 99.6 / 95.2 / 98.5 / 97.8 |" in summary["| 2"]  # the paper's 2x2 figures beside ours
+    # the 2x2 scene is the clean one moved by at most 1 px per axis, joint by joint
+    clean, noisy = load_scene(tmp_path / "n0_s0" / "scene"), load_scene(tmp_path / "n2_s0" / "scene")
+    a, b = clean.poses["cam0"][0].keypoints, noisy.poses["cam0"][0].keypoints
+    seen = a[..., 2] > 0
+    assert 0 < np.abs(b - a)[seen][:, :2].max() <= 1.001 and np.array_equal(a[~seen], b[~seen])
+
+
+def _convert_models():
+    import importlib.util
+
+    spec = importlib.util.spec_from_file_location("convert_models", tool("convert_models.py"))
+    module = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(module)
+    return module
+
+
+def _collapse_mvn(model):
+    """The inverse of the re-ID rewrite: each mvn<i>_* block back into one MeanVarianceNormalization
+    node (what the Open Model Zoo file holds), so that the rewrite can be run on a real model here."""
+    from onnx import helper
+
+    g, nodes = model.graph, []
+    for node in g.node:
+        outs = [o for o in node.output if o.startswith("mvn")]
+        if node.op_type == "ReduceMean" and outs and outs[0].endswith("_mean"):
+            axes = next(list(a.ints) for a in node.attribute if a.name == "axes")
+            nodes.append(("mvn", node.input[0], outs[0][:-len("_mean")], axes))
+        elif node.op_type == "Div" and node.input[0].startswith("mvn") and node.input[0].endswith("_d"):
+            kind, x, prefix, axes = next(n for n in nodes if isinstance(n, tuple) and n[2] == node.input[0][:-2])
+            nodes[nodes.index((kind, x, prefix, axes))] = helper.make_node(
+                "MeanVarianceNormalization", [x], [node.output[0]], axes=axes)
+        elif not any(name.startswith("mvn") for name in list(node.input) + list(node.output)):
+            nodes.append(node)
+    del g.node[:]
+    g.node.extend(nodes)
+    kept = [i for i in g.initializer if i.name != "mvn_eps"]
+    del g.initializer[:]
+    g.initializer.extend(kept)
+    return model
+
+
+def test_reid_rewrite_gives_the_shared_file_back_from_mean_variance_normalization():
+    import onnx
+    import onnxruntime as ort
+
+    from conftest import shared_path
+
+    path = shared_path("models", "person_reid_retail_0287.onnx")
+    convert = _convert_models()
+    original = _collapse_mvn(onnx.load(str(path)))
+    assert sum(n.op_type == "MeanVarianceNormalization" for n in original.graph.node) == 12
+    rewritten, count = convert.rewrite_mean_variance_normalization(onnx.load_from_string(original.SerializeToString()))
+    assert count == 12
+    shared = onnx.load(str(path))
+    assert [(n.op_type, list(n.input), list(n.output)) for n in rewritten.graph.node] == \
+        [(n.op_type, list(n.input), list(n.output)) for n in shared.graph.node]
+    import cv2
+
+    image = cv2.imread(str(shared_path("data", "panoptic_pizza", "view_0.jpg")))
+    crop = cv2.resize(image[100:480, 380:560], (128, 256))[..., ::-1].astype(np.float32)
+    blob = np.ascontiguousarray(crop.transpose(2, 0, 1)[None])
+    ours, theirs = (ort.InferenceSession(m.SerializeToString(), providers=["CPUExecutionProvider"])
+                    .run(None, {"data": blob})[0] for m in (rewritten, shared))
+    assert np.isfinite(ours).all() and np.allclose(ours, theirs, atol=1e-6)
+
+
+@pytest.mark.slow
+def test_convert_models_reproduces_movenet_lightning_from_the_tflite(tmp_path):
+    pytest.importorskip("tf2onnx", reason="the converter's dependencies: pip install -e '.[convert]'")
+    from conftest import shared_path
+
+    models = shared_path("models")
+    out = run_tool(tool("convert_models.py"), "-o", str(tmp_path), "--only", "lightning",
+                   "--lightning-tflite", str(models / "movenet_lightning_int8.tflite"), "--compare", str(models),
+                   "--data", str(shared_path("data")))
+    assert "| movenet_lightning_int8w_floatact.onnx | 2D pose, MoveNet Lightning (default) | ok" in out
+    row = next(line for line in out.splitlines() if line.startswith("| movenet_lightning") and " joints |" in line)
+    joints, median, largest = (float(c.split()[0]) for c in row.split("|")[2:5])
+    assert joints >= 100 and median < 0.5 and largest < 2.0, row  # the same model on real crops
