@@ -131,7 +131,8 @@ def uint8_input(model, name: str = "input_uint8"):
 
 def rewrite_mean_variance_normalization(model, eps: float = MVN_EPS):
     """Each MeanVarianceNormalization (y = (x - mean) / std over its axes) as primitive nodes with
-    ``eps`` added to the variance. Returns (model, number of nodes rewritten)."""
+    ``eps`` added to the variance; initializers no node reads are dropped. Returns (model, number of
+    nodes rewritten)."""
     from onnx import helper, numpy_helper
 
     g = model.graph
@@ -154,6 +155,7 @@ def rewrite_mean_variance_normalization(model, eps: float = MVN_EPS):
     g.node.extend(nodes)
     if count and not any(i.name == "mvn_eps" for i in g.initializer):
         g.initializer.append(numpy_helper.from_array(np.array(eps, np.float32), "mvn_eps"))
+    _drop_unused_initializers(g)
     return model, count
 
 
