@@ -76,12 +76,15 @@ def figures(scene: Path, out: Path) -> dict:
             "pcp_avg": float(res.get("pcp", float("nan")))}
 
 
-def run_one(scene: Path, out: Path, fixed_gt: bool) -> dict:
-    """The whole pipeline on SCENE into OUT (cameras estimated), and its figures."""
+def run_one(scene: Path, out: Path, fixed_gt: bool, reuse: bool = False) -> dict:
+    """The whole pipeline on SCENE into OUT (cameras estimated), and its figures; ``reuse``: evaluate
+    the outputs already in OUT (and OUT_fixed) instead of running again."""
     from pme_sfm import pipeline
     from pme_sfm.scene import read_gt, read_identities
 
-    pipeline.main(scene, out, {"overwrite": True, "overlays": False})
+    out_fixed = out.with_name(out.name + "_fixed")
+    if not (reuse and (out / "report.json").is_file()):
+        pipeline.main(scene, out, {"overwrite": True, "overlays": False})
     row = figures(scene, out)
     gt = read_gt(scene)
     row["matching_f"] = matching_f_score(read_identities(out / "identities.jsonl"), gt.identities)
@@ -89,9 +92,9 @@ def run_one(scene: Path, out: Path, fixed_gt: bool) -> dict:
         from pme_sfm.reconstruction import reconstruct
 
         fixed = {n: [R.tolist(), t.tolist()] for n, (R, t) in gt.cam_from_world.items()}
-        out_fixed = out.with_name(out.name + "_fixed")
-        reconstruct.main(scene, out / "identities.jsonl", out_fixed,
-                         {"fixed_cam_from_world": fixed, "overwrite": True})
+        if not (reuse and (out_fixed / "report.json").is_file()):
+            reconstruct.main(scene, out / "identities.jsonl", out_fixed,
+                             {"fixed_cam_from_world": fixed, "overwrite": True})
         row["pcp_avg_gt_cameras"] = figures(scene, out_fixed)["pcp_avg"]
     return row
 
@@ -113,9 +116,11 @@ def summarise(runs: dict[float, list[dict]]) -> list[dict]:
     levels = sorted(runs)
     med = {n: {"pcp": [_median([r["pcp"][a] for r in runs[n]]) for a in range(len(ACTORS))],
                **{k: _median([r.get(k, np.nan) for r in runs[n]])
-                  for k in ("pcp_avg", "rotation_deg_max", "matching_f", "pcp_avg_gt_cameras")},
+                  for k in ("rotation_deg_max", "matching_f", "pcp_avg_gt_cameras")},
                "registered": _registered(runs[n])}
            for n in levels}
+    for m in med.values():  # the average of the actors' medians, as the paper's average is of its actors
+        m["pcp_avg"] = _median([]) if not np.isfinite(m["pcp"]).any() else float(np.nanmean(m["pcp"]))
     base = med[levels[0]]
     out = []
     for n in levels:
@@ -134,7 +139,10 @@ def summarise(runs: dict[float, list[dict]]) -> list[dict]:
 
 
 def _f(v, fmt="{:.1f}") -> str:
-    return "-" if v is None or (isinstance(v, float) and not np.isfinite(v)) else fmt.format(v)
+    if v is None or (isinstance(v, float) and not np.isfinite(v)):
+        return "-"
+    text = fmt.format(v)
+    return text[1:] if text.startswith("-") and not text.strip("-0.") else text  # no "-0.0"
 
 
 def format_runs(runs: dict[float, list[dict]]) -> str:
@@ -174,6 +182,8 @@ def main(argv=None) -> int:
     ap.add_argument("--seeds", type=int, default=3, help="noise seeds per level (0..SEEDS-1)")
     ap.add_argument("--frames", type=int, default=None, help="only the first FRAMES frames (quick runs)")
     ap.add_argument("--fixed-gt", action="store_true", help="also reconstruct with the cameras fixed to the GT")
+    ap.add_argument("--reuse", action="store_true",
+                    help="evaluate the runs already in OUT instead of running them again (same seeds: same noise)")
     ap.add_argument("--json", action="store_true", help="print the figures as JSON too (also in OUT/noise.json)")
     args = ap.parse_args(argv)
     levels = [float(v) for v in args.levels.split(",")]
@@ -196,9 +206,11 @@ def main(argv=None) -> int:
     for n in sorted(levels):
         for seed in range(args.seeds):
             work = args.output / f"n{n:g}_s{seed}"
-            scene = noisy_scene(base, read_gt(base_dir), n, seed, work / "scene", frames)
+            scene = work / "scene"
+            if not (args.reuse and (scene / "cameras.json").is_file()):
+                noisy_scene(base, read_gt(base_dir), n, seed, scene, frames)
             logger.info("N = %g, seed %d: %s", n, seed, work)
-            runs.setdefault(n, []).append({"seed": seed, **run_one(scene, work / "result", args.fixed_gt)})
+            runs.setdefault(n, []).append({"seed": seed, **run_one(scene, work / "result", args.fixed_gt, args.reuse)})
     rows = summarise(runs)
     from pme_sfm.atomic import write_json
 
