@@ -138,3 +138,20 @@ def test_convert_models_reproduces_movenet_lightning_from_the_tflite(tmp_path):
     row = next(line for line in out.splitlines() if line.startswith("| movenet_lightning") and " joints |" in line)
     joints, median, largest = (float(c.split()[0]) for c in row.split("|")[2:5])
     assert joints >= 100 and median < 0.5 and largest < 2.0, row  # the same model on real crops
+
+
+def test_uint8_input_cast_keeps_the_model_output():
+    """The Cast put in front of the converted Thunder graph: uint8 pixels in, the same output as before."""
+    import onnx
+    import onnxruntime as ort
+
+    from conftest import shared_path
+
+    model = onnx.load(str(shared_path("models", "person_reid_retail_0287.onnx")))
+    cast = _convert_models().uint8_input(onnx.load_from_string(model.SerializeToString()))
+    onnx.checker.check_model(cast)
+    pixels = np.random.default_rng(0).integers(0, 256, (1, 3, 256, 128), dtype=np.uint8)
+    runs = [ort.InferenceSession(m.SerializeToString(), providers=["CPUExecutionProvider"]) for m in (model, cast)]
+    assert runs[1].get_inputs()[0].name == "input_uint8" and runs[1].get_inputs()[0].type == "tensor(uint8)"
+    before = runs[0].run(None, {"data": pixels.astype(np.float32)})[0]
+    assert np.array_equal(runs[1].run(None, {"input_uint8": pixels})[0], before)
