@@ -77,11 +77,13 @@ def call(fn: Callable, args: tuple = (), timeout_s: float | None = None, what: s
                     status, value = parent_conn.recv()
                 except EOFError:
                     proc.join()
+                    _raise_if_interrupted(proc.exitcode)
                     raise StageError(f"{what} ended without a result (exit code {proc.exitcode})") from None
                 if status == "error":
                     raise StageError(f"{what} failed: {value}")
                 return value
             if not proc.is_alive():
+                _raise_if_interrupted(proc.exitcode)
                 raise StageError(f"{what} died (exit code {proc.exitcode}; a negative code is the signal)")
             if timeout_s is not None and time.monotonic() - start > timeout_s:
                 raise ChildTimeout(f"{what} did not finish within {timeout_s:g} s and was stopped")
@@ -90,3 +92,11 @@ def call(fn: Callable, args: tuple = (), timeout_s: float | None = None, what: s
             proc.kill()
         proc.join()
         parent_conn.close()
+
+
+def _raise_if_interrupted(exitcode: int | None) -> None:
+    """A child ended by SIGINT or SIGTERM was interrupted with the run (Ctrl-C reaches the whole process
+    group, and the child may die before the parent's own KeyboardInterrupt is raised): the parent stops
+    as interrupted, not as a failed call."""
+    if exitcode in (-signal.SIGINT, -signal.SIGTERM):
+        raise KeyboardInterrupt
