@@ -103,15 +103,19 @@ def summarize_consistency(rows: list[dict], tolerance_px: float) -> dict:
 
 def run_scene(name: str, out: Path, models_dir: Path, data_dir: Path, every: int = 1,
               max_frames: int | None = None, workers: int = 1, overwrite: bool = False,
-              tolerance_px: float = 25.0, detect_conf: dict | None = None) -> dict:
-    """Convert, detect, run the pipeline and evaluate one real scene -> figures."""
+              tolerance_px: float = 25.0, detect_conf: dict | None = None, run_conf: dict | None = None,
+              result_name: str = "result") -> dict:
+    """Convert, detect, run the pipeline and evaluate one real scene -> figures.
+
+    run_conf: options of ``pme-sfm run`` (e.g. {"reconstruct": {...}}), results in OUT/<scene>/<result_name>;
+    the detections of OUT/<scene>/scene are reused unless ``overwrite``."""
     from pme_sfm import pipeline
     from pme_sfm.detect import detect_people
     from pme_sfm.datasets.convert import main as convert
     from pme_sfm.evaluation.ground_truth import evaluate
     from pme_sfm.scene import load_scene, read_gt, read_identities
 
-    scene_dir, result_dir = out / name / "scene", out / name / "result"
+    scene_dir, result_dir = out / name / "scene", out / name / result_name
     if overwrite or not (scene_dir / "cameras.json").is_file():
         if name == "pose2sim":
             convert("pose2sim", data_dir / "pose2sim_single", scene_dir, {"media": "symlink"}, overwrite=True)
@@ -125,7 +129,7 @@ def run_scene(name: str, out: Path, models_dir: Path, data_dir: Path, every: int
                                        "overwrite": True, "progress": False})
         timings["detect_s"] = time.perf_counter() - t0
     t0 = time.perf_counter()
-    pipeline.main(scene_dir, result_dir, {"overwrite": True})
+    pipeline.main(scene_dir, result_dir, {**(run_conf or {}), "overwrite": True})
     timings["match_reconstruct_overlays_s"] = time.perf_counter() - t0
     match_report = json.loads((result_dir / "matching.json").read_text())
     recon_report = json.loads((result_dir / "report.json").read_text())
@@ -193,6 +197,10 @@ def main(argv=None) -> int:
     ap.add_argument("--overwrite", action="store_true", help="redo conversion and detection")
     ap.add_argument("--detect-config", type=json.loads, default={},
                     help='detect options as JSON, e.g. \'{"pose_nms_frac": null}\' (keep repeated poses)')
+    ap.add_argument("--run-config", type=json.loads, default={},
+                    help='options of `pme-sfm run` as JSON, e.g. \'{"reconstruct": {"smooth_2d_frames": 5}}\'')
+    ap.add_argument("--result-name", default="result",
+                    help="results go to OUT/<scene>/NAME (variants side by side, detections reused)")
     ap.add_argument("--json", action="store_true", help="print the figures as JSON too")
     ap.add_argument("--figure-dir", type=Path, default=None,
                     help="also write <scene>_matched_people.png: every view's matched people on a blank "
@@ -208,7 +216,8 @@ def main(argv=None) -> int:
     for name in args.scenes:
         every, max_frames = (args.every, args.max_frames) if name == "pose2sim" else (1, None)
         results[name] = run_scene(name, args.output, models, data, every, max_frames, args.workers,
-                                  args.overwrite, args.match_tolerance_px, args.detect_config)
+                                  args.overwrite, args.match_tolerance_px, args.detect_config,
+                                  args.run_config, args.result_name)
     print(format_tables(results, args.match_tolerance_px))
     if args.figure_dir:
         for name in results:

@@ -49,6 +49,7 @@ from pme_sfm.options import (BOOL, command_line_options, FRACTION, OBJECT, POSIT
 from pme_sfm.reconstruction import mapping
 from pme_sfm.export import outputs
 from pme_sfm.reconstruction.correspondences import Observations, build_observations, min_score_per_joint
+from pme_sfm.reconstruction.joints2d import clean_tracklet_joints
 from pme_sfm.reconstruction.database import build_database, check_scene_feature_media
 from pme_sfm.reconstruction.pairs import find_correspondences, verify_pairs
 from pme_sfm.reconstruction.restarts import map_cameras
@@ -95,6 +96,10 @@ default_conf = {
     "skeleton_source": "model",       # "model": COLMAP's points where it has them, robust DLT for the rest;
                                       # "dlt": robust DLT (two-view RANSAC, score-weighted) for every joint
     "fix_left_right": True,           # skeletons: relabel joints whose left/right label is swapped in a view
+    "fix_2d_flips": False,            # before everything: relabel a tracklet's limbs whose left/right labels
+                                      # flip against its neighbouring frames (joints2d; docs/results.md)
+    "smooth_2d_frames": 0,            # before everything: running median of each tracklet's 2D joints over
+                                      # this many frames (joints2d); 0/1 = off (docs/results.md)
     "stature_m": 1.75,                # metric scale: the median person is this tall, each person's stature
                                       # from their lower legs (0.246 H) and thighs (0.245 H), Drillis & Contini
     "lower_leg_m": None,              # metres: the paper's rule instead, median knee-ankle = this (the paper
@@ -150,6 +155,8 @@ option_constraints = {
     "max_bone_length_cv": (POSITIVE, None),
     "skeleton_source": OneOf(("model", "dlt")),
     "fix_left_right": BOOL,
+    "fix_2d_flips": BOOL,
+    "smooth_2d_frames": Number(0, 1000, integer=True),
     "stature_m": Number(0.3, 3.0),
     "lower_leg_m": (Number(0.05, 1.5), None),
     "camera_distance": (Items((TEXT, TEXT, Number(0, 10**6, low_open=True))), None),
@@ -280,6 +287,8 @@ def run_reconstruction(scene: Scene, identities: dict[tuple[str, int], np.ndarra
         check_scene_feature_media(scene, conf["scene_features"])
     work_dir = Path(work_dir)
     lap = _Laps()
+    scene, _ = clean_tracklet_joints(scene, identities, conf["fix_2d_flips"], conf["smooth_2d_frames"],
+                                     float(min_score_per_joint(conf["min_score"]).min()))
     corr = find_correspondences(scene, identities, conf)
     conf = {**conf, **corr.thresholds}
     lap("correspondences_s")
