@@ -3,6 +3,7 @@ from __future__ import annotations
 
 import numpy as np
 import pytest
+from conftest import shared_path
 
 from pme_sfm import skeleton
 from pme_sfm.reconstruction.joints2d import (FLIP_GROUPS, clean_tracklet_joints, fix_tracklet_flips,
@@ -138,3 +139,49 @@ def test_clean_tracklet_joints_changes_only_matched_tracklets_and_not_the_input(
         np.testing.assert_array_equal(cleaned.poses["c0"][f].keypoints[0], before[f][0])  # unmatched
         np.testing.assert_array_equal(scene.poses["c0"][f].keypoints, before[f])
     assert clean_tracklet_joints(scene, ids, False, 0)[0] is scene  # both off: nothing copied
+
+
+# ----------------------------------------------------------------------------- real detections
+
+@pytest.fixture(scope="module")
+def shelf_scene(tmp_path_factory):
+    from pme_sfm.datasets import convert
+
+    return convert.main("shelf", shared_path("data", "shelf"), tmp_path_factory.mktemp("shelf") / "scene")
+
+
+def shelf_errors_to_gt_px(scene, gt) -> np.ndarray:
+    """Pixel distance of every matched COCO-17 joint (score >= 0.3) to the projected GT joint."""
+    from pme_sfm.datasets import project_world
+    from pme_sfm.datasets.shelf import common_joints
+
+    i_gt, i_det = common_joints("SHELF15", "COCO17")
+    errors = []
+    for (cam, pid), rows in tracklets(scene, gt.identities).items():
+        R, t = gt.cam_from_world[cam]
+        for f, r in rows:
+            if pid in gt.joints3d.get(f, {}):
+                px, _ = project_world(scene.cameras[cam], R, t, gt.joints3d[f][pid])
+                k = scene.poses[cam][f].keypoints[r]
+                ok = k[i_det, 2] >= 0.3
+                errors.extend(np.linalg.norm(k[i_det][ok, :2] - px[i_gt][ok], axis=1))
+    return np.array(errors)
+
+
+def test_smoothing_shelf_openpose_tracklets_brings_joints_closer_to_the_gt(shelf_scene):
+    """Real OpenPose joints along the GT identities of Shelf: a 5-frame median moves them towards the
+    GT projections (mean 15.9 -> 15.7 px, beyond 50 px 2.07% -> 1.90% when measured), and the
+    flip check finds almost nothing to relabel on these detections (2 groups in 25,640 joints)."""
+    from pme_sfm.scene import load_scene, read_gt
+
+    scene, gt = load_scene(shelf_scene), read_gt(shelf_scene)
+    before = shelf_errors_to_gt_px(scene, gt)
+    smoothed, stats = clean_tracklet_joints(scene, gt.identities, fix_flips=False, smooth_frames=5)
+    after = shelf_errors_to_gt_px(smoothed, gt)
+    assert len(after) == len(before) > 20000
+    assert stats["joints_smoothed_2d"] > len(before) // 2
+    assert after.mean() < before.mean() - 0.1
+    assert (after > 50).mean() < (before > 50).mean()
+    flipped, stats = clean_tracklet_joints(scene, gt.identities, fix_flips=True, smooth_frames=0)
+    assert stats["left_right_flips_2d"] < 20
+    assert shelf_errors_to_gt_px(flipped, gt).mean() <= before.mean() + 0.01
