@@ -1,4 +1,4 @@
-"""2D joints along tracklets (pme_sfm.reconstruction.joints2d): flips, smoothing, joints outside the box."""
+"""2D joints along tracklets (pme_sfm.reconstruction.joints2d): left/right flips and smoothing."""
 from __future__ import annotations
 
 import numpy as np
@@ -7,7 +7,7 @@ from conftest import shared_path
 
 from pme_sfm import skeleton
 from pme_sfm.reconstruction.joints2d import (FLIP_GROUPS, clean_tracklet_joints, fix_tracklet_flips,
-                                             joints_outside_box, smooth_tracklet, tracklets)
+                                             smooth_tracklet, tracklets)
 from pme_sfm.reconstruction.skeletons import mirror_joints
 from pme_sfm.scene import Camera, PoseFrame, Scene
 
@@ -100,20 +100,6 @@ def test_smoothing_leaves_low_score_joints_and_scores_alone():
     smooth, _ = smooth_tracklet(frames, K, 5, min_score=0.3)
     np.testing.assert_array_equal(smooth[3, J["r_knee"]], K[3, J["r_knee"]])
     np.testing.assert_array_equal(smooth[..., 2], K[..., 2])
-
-
-def test_joints_outside_the_grown_box_are_marked():
-    kp = np.zeros((2, skeleton.NUM_JOINTS, 3))
-    kp[:, :, :2] = 50.0
-    boxes = np.array([[0, 0, 100, 200, 0.9], [0, 0, 100, 200, 0.9]])
-    kp[0, 3, :2] = (140, 50)    # 40 px right of the box: inside a margin of 0.25 x 200 = 50 px
-    kp[0, 4, :2] = (160, 50)    # 60 px right: outside
-    kp[1, 5, :2] = (50, -51)    # above the box by 51 px: outside
-    out = joints_outside_box(kp, boxes, 0.25)
-    assert out.shape == (2, skeleton.NUM_JOINTS)
-    assert set(zip(*np.nonzero(out))) == {(0, 4), (1, 5)}
-    with pytest.raises(ValueError, match="one box per person"):
-        joints_outside_box(kp, boxes[:1], 0.25)
 
 
 def small_scene(K: np.ndarray, frames: np.ndarray) -> Scene:

@@ -17,7 +17,6 @@ import numpy as np
 from pme_sfm.atomic import atomic_dir
 from pme_sfm.errors import InputError
 from pme_sfm.options import BOOL, OBJECT, TEXT, Kind, ListOf, Number, OneOf, merge_options, parse_key_values
-from pme_sfm.reconstruction.joints2d import joints_outside_box
 from pme_sfm.scene import PoseFrame, read_cameras, write_pose_frames
 
 logger = logging.getLogger(__name__)
@@ -36,8 +35,6 @@ default_conf = {
     "pose_nms_frac": 0.05,  # drop a pose whose joints repeat a stronger one's within this fraction of
                             # its size (two boxes on one person); None = keep all. Repeats lie within
                             # 0.03, close neighbours 0.1 or more (pizza, pose2sim)
-    "max_joint_outside_box": None,  # a joint further outside its person's box than this fraction of the
-                            # box's larger side is dropped (score 0); None = keep all (docs/results.md)
     "cameras": None,        # names of the cameras to process (None = every camera with media)
     "workers": 1,           # cameras processed in parallel processes (engine local)
     "threads": 0,           # onnxruntime threads per process (0 = CPU cores / workers; engine ray: 1)
@@ -65,7 +62,6 @@ option_constraints = {
     "max_frames": (Number(1, 10**9, integer=True), None),
     "max_people": Number(1, 1000, integer=True),
     "pose_nms_frac": (Number(0, 1, low_open=True, high_open=True), None),
-    "max_joint_outside_box": (Number(0, 10), None),
     "cameras": (ListOf(TEXT, min_length=1), None),
     "workers": Number(1, 256, integer=True),
     "threads": Number(0, 1024, integer=True),
@@ -111,7 +107,6 @@ class Models:
         self.reid = plugins.create("reid", conf["reid"], conf["reid_conf"], **kw)
         self.max_people = int(conf["max_people"])
         self.pose_nms_frac = conf["pose_nms_frac"]
-        self.max_joint_outside_box = conf["max_joint_outside_box"]
 
     def people(self, camera: str, frame: int, image: np.ndarray, timings: dict | None = None) -> PoseFrame:
         """Detect + pose + re-ID on one image -> PoseFrame (keypoints [P x 17 x 3], features [P x D])."""
@@ -132,9 +127,6 @@ class Models:
             if self.pose_nms_frac is not None and len(joints) > 1:
                 keep = ~plugins.duplicate_poses(joints, float(self.pose_nms_frac))
                 boxes, joints = boxes[keep], joints[keep]
-            if self.max_joint_outside_box is not None and len(joints):
-                joints = np.array(joints, float)
-                joints[joints_outside_box(joints, boxes, float(self.max_joint_outside_box)), 2] = 0.0
             t2 = time.perf_counter()
         feats = self.reid(image, boxes, joints)
         t3 = time.perf_counter()

@@ -12,9 +12,8 @@ cleaned along it, each optional (``reconstruct`` options ``fix_2d_flips``, ``smo
 - temporal smoothing: a centred running median of every joint over its tracklet's frames (as
   ``skeletons.median_filter`` does in 3D), which passes steady motion and removes short jumps.
 
-And one signal of the detector's box, used in ``detect`` (where the box is known):
-``joints_outside_box`` marks joints that a single-person model put far outside the person's box (on a
-neighbour, or on nothing). No I/O here.
+Joints far outside the person's box are a detect-stage signal (MoveNet's ``max_outside_box_frac``), where
+the box is known: the pose files keep no boxes. No I/O here.
 """
 from __future__ import annotations
 
@@ -32,20 +31,6 @@ _J = skeleton.JOINT_INDEX
 # Limb groups relabelled together: a flip usually takes a whole arm pair or leg pair, not one joint.
 FLIP_GROUPS = tuple(tuple(_J[f"l_{n}"] for n in names) for names in
                     (("shoulder", "elbow", "wrist"), ("hip", "knee", "ankle"), ("eye", "ear")))
-
-
-def joints_outside_box(keypoints: np.ndarray, boxes: np.ndarray, margin_frac: float) -> np.ndarray:
-    """[P x 17] True where a joint lies outside its person's box grown by ``margin_frac`` of the box's
-    larger side on every side. keypoints [P x 17 x >=2] pixels, boxes [P x >=4] (x0, y0, x1, y1)."""
-    kp, boxes = np.asarray(keypoints, float), np.asarray(boxes, float)
-    if kp.shape[0] != boxes.shape[0]:
-        raise ValueError(f"{kp.shape=} and {boxes.shape=}: expected one box per person")
-    if not len(kp):
-        return np.zeros((0, kp.shape[1] if kp.ndim > 1 else skeleton.NUM_JOINTS), bool)
-    size = np.maximum(boxes[:, 2] - boxes[:, 0], boxes[:, 3] - boxes[:, 1])[:, None]
-    m = float(margin_frac) * size
-    x, y = kp[..., 0], kp[..., 1]
-    return ((x < boxes[:, :1] - m) | (x > boxes[:, 2:3] + m) | (y < boxes[:, 1:2] - m) | (y > boxes[:, 3:4] + m))
 
 
 def _valid_xy(K: np.ndarray, min_score: float) -> np.ndarray:
