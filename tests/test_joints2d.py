@@ -171,3 +171,13 @@ def test_smoothing_shelf_openpose_tracklets_brings_joints_closer_to_the_gt(shelf
     flipped, stats = clean_tracklet_joints(scene, gt.identities, fix_flips=True, smooth_frames=0)
     assert stats["left_right_flips_2d"] < 20
     assert shelf_errors_to_gt_px(flipped, gt).mean() <= before.mean() + 0.01
+
+
+@pytest.mark.parametrize("key,value", [("smooth_2d_frames", -1), ("smooth_2d_frames", 2.5), ("fix_2d_flips", "yes")])
+def test_the_reconstruct_options_of_the_2d_signals_refuse_bad_values(key, value):
+    from pme_sfm.errors import InputError
+    from pme_sfm.reconstruction.reconstruct import merge_conf
+
+    assert merge_conf({"smooth_2d_frames": 5, "fix_2d_flips": True})["smooth_2d_frames"] == 5
+    with pytest.raises(InputError, match=key):
+        merge_conf({key: value})
