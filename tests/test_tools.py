@@ -94,6 +94,16 @@ def test_bench_detect_times_each_step_on_the_real_videos():
 
 
 @pytest.mark.slow
+def test_eval_joints2d_prints_a_row_per_signal_and_scene(synth_scene, tmp_path):
+    scene = synth_scene("easy", num_frames=20)
+    out = run_tool(tool("eval_joints2d.py"), "-o", str(tmp_path), "--variants", "default,smooth_2d_frames 5",
+                   "--scene", f"easy={scene},{scene / 'gt' / 'identities.jsonl'}")
+    rows = [line.split("|")[1:4] for line in out.splitlines() if "| easy |" in line]
+    assert [[c.strip() for c in r] for r in rows] == [["default", "easy", "4/4"],
+                                                       ["smooth_2d_frames 5", "easy", "4/4"]], out[-2000:]
+
+
+@pytest.mark.slow
 def test_eval_real_reconstructs_the_pizza_views(tmp_path):
     from conftest import shared_path
 
