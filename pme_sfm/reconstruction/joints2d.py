@@ -18,6 +18,7 @@ the box is known: the pose files keep no boxes. No I/O here.
 from __future__ import annotations
 
 import logging
+import warnings
 
 import numpy as np
 
@@ -60,7 +61,8 @@ def fix_tracklet_flips(frames: np.ndarray, K: np.ndarray, min_score: float = 0.3
         near = np.flatnonzero((np.abs(frames - f) <= window_frames) & (np.arange(len(frames)) != i))
         if len(near) < 2:
             continue
-        with np.errstate(all="ignore"), _quiet_nanmedian():
+        with warnings.catch_warnings():  # all-NaN slices: joints not seen nearby, expected
+            warnings.simplefilter("ignore", RuntimeWarning)
             ref = np.nanmedian(xy[near], axis=0)
         for group in FLIP_GROUPS:
             left = np.asarray(group)
@@ -76,20 +78,6 @@ def fix_tracklet_flips(frames: np.ndarray, K: np.ndarray, min_score: float = 0.3
                 out[i, g] = K[i, mirror[g]]
                 swaps += 1
     return out, swaps
-
-
-class _quiet_nanmedian:
-    """np.nanmedian warns on all-NaN slices (joints never seen nearby); that is expected here."""
-
-    def __enter__(self):
-        import warnings
-
-        self._w = warnings.catch_warnings()
-        self._w.__enter__()
-        warnings.simplefilter("ignore", RuntimeWarning)
-
-    def __exit__(self, *exc):
-        return self._w.__exit__(*exc)
 
 
 def smooth_tracklet(frames: np.ndarray, K: np.ndarray, window_frames: int, min_score: float = 0.3
