@@ -83,6 +83,8 @@ def call(fn: Callable, args: tuple = (), timeout_s: float | None = None, what: s
                     raise StageError(f"{what} failed: {value}")
                 return value
             if not proc.is_alive():
+                if parent_conn.poll(0):  # the result came in between the poll above and the child's exit
+                    continue
                 _raise_if_interrupted(proc.exitcode)
                 raise StageError(f"{what} died (exit code {proc.exitcode}; a negative code is the signal)")
             if timeout_s is not None and time.monotonic() - start > timeout_s:
