@@ -10,15 +10,24 @@
 
 How (two passes, nothing hand-optimised): pass 1 reconstructs with the mapper's BA refining the
 focal length (``ba_refine_focal_length``, ``abs_pose_refine_focal_length``: pycolmap's options) into
-OUT/intrinsics/pass1; its cameras' intrinsics are the estimate. The final reconstruction then runs
-with them as known intrinsics (OUT/intrinsics/calibrated: the scene with the estimated cameras.json),
-so the exported cameras.toml, rig.json, the COLMAP model and the skeletons all carry them.
-Sensitivity: on the pass-1 model the focal length of each camera in turn is held at +-``probe_rel``
-and everything else re-adjusted; the rise of the squared reprojection errors gives the focal's
-standard error (a warning names the cameras where it exceeds ``max_focal_std_rel``).
+OUT/intrinsics/pass1. Reprojection pins the focal lengths' ratios well but, on real detections, not
+their common scale (2D joints carry view-dependent biases; on the Pose2Sim videos pass 1 ends 9-18%
+long whatever the start): so all pass-1 focals are then rescaled together by the factor that makes
+the people's bones most rigid (``rigidity_scale``: a wrong focal length distorts the reconstruction
+in depth, so bones change length as people move; pycolmap's BA re-adjusts poses and points at each
+trial factor). The final reconstruction runs with that estimate as known intrinsics
+(OUT/intrinsics/calibrated: the scene with the estimated cameras.json), so the exported cameras.toml,
+rig.json, the COLMAP model and the skeletons all carry it. The principal point stays at the image
+centre: people do not pin it (on the synthetic scene the reprojection cost changes by 0.3% between
+the centre and the truth 17 px away, and freeing it in pycolmap's BA moves it by up to 130 px).
+Sensitivity: on the pass-1 model the focal length of each camera in turn, and all of them together,
+are held at +-``probe_rel`` and everything else re-adjusted; the rise of the squared reprojection
+errors gives the focal's standard error. Warnings name the cameras where it exceeds
+``max_focal_std_rel``, and say when reprojection and rigidity disagree by more than that.
 
 Outputs: report.json ``intrinsics``: mode, per camera the initial and estimated params, the focal
-change (relative), the sensitivity (px of mean reprojection error per probe).
+change (relative), the sensitivity (px of mean reprojection error per probe); ``focal_std_rel_common``
+(all focals together); ``rigidity`` (the factor, the curve [[factor, bone length variation, cost]]).
 """
 from __future__ import annotations
 
@@ -31,7 +40,7 @@ import numpy as np
 
 from pme_sfm.atomic import atomic_dir, write_json
 from pme_sfm.errors import InputError
-from pme_sfm.options import BOOL, Number, OneOf, merge_options
+from pme_sfm.options import BOOL, Items, Number, OneOf, merge_options
 from pme_sfm.scene import CAMERA_MODELS, Camera, load_json, parse_camera, write_cameras
 
 logger = logging.getLogger(__name__)
@@ -46,11 +55,14 @@ default_conf = {
     "abs_pose_refine_focal_length": True,  # the mapper's absolute-pose step refines the focal length too
     "probe_rel": 0.05,                # sensitivity probe: focal held at +- this fraction
     "max_focal_std_rel": 0.02,        # warn when a focal's standard error (probed) exceeds this fraction
+    "rigidity_scale": True,           # rescale all pass-1 focals together to make the people's bones rigid
+    "rigidity_scale_range": [0.7, 1.4],  # the common focal scales searched (relative to pass 1)
 }
 option_constraints = {
     "mode": OneOf(MODES), "focal_prior": Number(0.1, 10), "refine_principal_point": BOOL,
     "refine_extra_params": BOOL, "abs_pose_refine_focal_length": BOOL, "probe_rel": Number(0, 0.5, low_open=True),
-    "max_focal_std_rel": Number(0, 1, low_open=True)}
+    "max_focal_std_rel": Number(0, 1, low_open=True), "rigidity_scale": BOOL,
+    "rigidity_scale_range": Items((Number(0.1, 1.0, high_open=True), Number(1.0, 10.0, low_open=True)))}
 
 
 def check_conf(config: dict | None) -> dict:
@@ -185,44 +197,188 @@ def focal_sensitivity(model_dir: Path, probe_rel: float) -> dict[str, dict]:
             c, n = _squared_error(rec)
             costs.append(c)
             errs.append(float(rec.compute_mean_reprojection_error()))
-        rise = 0.5 * (costs[0] + costs[2]) - costs[1]
-        sigma2 = costs[1] / max(n, 1)
-        std = probe_rel * np.sqrt(sigma2 / rise) if rise > 0 else float("inf")
-        out[name] = {"focal_std_rel": round(float(std), 5),
+        out[name] = {"focal_std_rel": round(_std_from_probe(costs, n, probe_rel), 5),
                      "mean_reprojection_px": [round(e, 4) for e in errs]}
+    return out
+
+
+def _adjusted_at_scale(model_dir: Path, scale: float):
+    """The pass-1 model with every focal length times ``scale`` and held there, poses and points
+    bundle-adjusted (pycolmap's BA, intrinsics constant)."""
+    import pycolmap
+
+    rec = pycolmap.Reconstruction(str(model_dir))
+    for cam in rec.cameras.values():
+        params = np.array(cam.params)
+        params[list(cam.focal_length_idxs())] *= scale
+        cam.params = params
+    opts = pycolmap.BundleAdjustmentOptions()
+    opts.refine_focal_length = opts.refine_principal_point = opts.refine_extra_params = False
+    opts.print_summary = False
+    opts.ceres.solver_options.num_threads = 1
+    opts.ceres.solver_options.max_num_iterations = 200
+    cfg = pycolmap.BundleAdjustmentConfig()
+    for image_id, image in rec.images.items():
+        if image.has_pose:
+            cfg.add_image(image_id)
+    for camera_id in rec.cameras:
+        cfg.set_constant_cam_intrinsics(camera_id)
+    cfg.fix_gauge(pycolmap.BundleAdjustmentGauge.TWO_CAMS_FROM_WORLD)
+    pycolmap.create_default_bundle_adjuster(opts, cfg, rec).solve()
+    return rec
+
+
+def bone_rigidity(rec, keys: dict[str, np.ndarray], min_samples: int = 5) -> float | None:
+    """Median over people and body bones of the coefficient of variation of the bone's length over
+    frames, from the model's joint points (``keys``: per image name the int [N x 3] (frame, person,
+    joint) of each point2D row, as keypoints_index.npz). None when no bone has ``min_samples``."""
+    from pme_sfm.reconstruction.skeletons import BODY_BONES
+
+    joints: dict[tuple[int, int], dict[int, np.ndarray]] = {}
+    for p in rec.points3D.values():
+        el = p.track.elements[0]
+        frame, person, joint = (int(v) for v in keys[rec.images[el.image_id].name][el.point2D_idx])
+        if person >= 0:
+            joints.setdefault((person, frame), {})[joint] = p.xyz
+    cvs = []
+    for pid in {k[0] for k in joints}:
+        frames = [j for (q, _), j in joints.items() if q == pid]
+        for a, b in BODY_BONES:
+            lengths = [np.linalg.norm(j[a] - j[b]) for j in frames if a in j and b in j]
+            if len(lengths) >= min_samples:
+                cvs.append(np.std(lengths) / np.mean(lengths))
+    return float(np.median(cvs)) if cvs else None
+
+
+def rigidity_scale(model_dir: Path, keys: dict[str, np.ndarray], scale_range: tuple[float, float],
+                   probe_rel: float) -> dict:
+    """The common focal scale s (all focals of the pass-1 model times s) whose bundle-adjusted model
+    has the most rigid people (``bone_rigidity`` least): a wrong focal length distorts the
+    reconstruction in depth, so bones change length as people move; reprojection alone can prefer
+    a wrong focal when 2D joints carry view-dependent biases (real detectors do).
+
+    A grid of steps of 0.1 over ``scale_range``, then 0.025 around its best, then the vertex of a
+    parabola fitted to rigidity^2 within 0.05 of the best. Also returns the reprojection cost at 1 -+ ``probe_rel`` (the
+    common-mode probe: all focals together). Returns {scale, curve: [[s, rigidity, cost]], ...}."""
+    curve: dict[float, tuple[float | None, float]] = {}
+
+    def measure(s: float) -> None:
+        s = round(float(s), 4)
+        if s not in curve:
+            rec = _adjusted_at_scale(model_dir, s)
+            curve[s] = (bone_rigidity(rec, keys), _squared_error(rec)[0])
+
+    low, high = scale_range
+    for s in [1.0, 1 - probe_rel, 1 + probe_rel, *np.arange(low, high + 1e-9, 0.1)]:
+        measure(s)
+    out = {"probe_costs": [curve[round(1 - probe_rel, 4)][1], curve[1.0][1], curve[round(1 + probe_rel, 4)][1]]}
+    valid = {s: r for s, (r, _) in curve.items() if r is not None}
+    if len(valid) < 3:
+        return {**out, "scale": 1.0, "curve": [], "reason": "too few bones measured in several frames"}
+    best = min(valid, key=valid.get)
+    for s in (best - 0.05, best - 0.025, best + 0.025, best + 0.05):
+        if low <= s <= high:
+            measure(s)
+    valid = {s: r for s, (r, _) in curve.items() if r is not None}
+    best = min(valid, key=valid.get)
+    # near its minimum the variation adds to the noise's in quadrature: rigidity^2 is a parabola in s,
+    # fitted (least squares) over +-0.05 of the best scale
+    near = np.array([s for s in valid if abs(s - best) <= 0.05 + 1e-9])
+    scale = best
+    if len(near) >= 3:
+        a, b, _ = np.polyfit(near, [valid[s] ** 2 for s in near], 2)
+        if a > 0:
+            scale = float(np.clip(-b / (2 * a), near.min(), near.max()))
+    return {**out, "scale": round(float(scale), 4),
+            "curve": [[s, None if r is None else round(r, 5), round(c, 1)] for s, (r, c) in sorted(curve.items())]}
+
+
+def rescale_focals(cameras: dict[str, Camera], scale: float) -> dict[str, Camera]:
+    out = {}
+    for name, c in cameras.items():
+        params = np.array(c.params, float)
+        for k in ("f", "fx", "fy"):
+            if k in CAMERA_MODELS[c.model]:
+                params[CAMERA_MODELS[c.model].index(k)] *= scale
+        out[name] = Camera(c.name, c.model, c.width, c.height, params)
+    return out
+
+
+def _std_from_probe(costs: list[float], n: int, probe_rel: float) -> float:
+    """A focal's relative standard error from the costs at (1 - probe, 1, 1 + probe): with the cost
+    rising as a (df/f)^2 and sigma^2 = cost / residuals, sqrt(sigma^2 / a)."""
+    rise = 0.5 * (costs[0] + costs[2]) - costs[1]
+    return probe_rel * float(np.sqrt(costs[1] / max(n, 1) / rise)) if rise > 0 else float("inf")
+
+
+def model_keys(pass_dir: Path) -> dict[str, np.ndarray]:
+    index = np.load(Path(pass_dir) / "keypoints_index.npz")
+    return {str(name): index[f"keys_{name}"] for name in index["cameras"]}
+
+
+def _camera_entry(cam: Camera, est: Camera, sens: dict | None, conf: dict) -> dict:
+    f0, f1 = 0.5 * (cam.K[0, 0] + cam.K[1, 1]), 0.5 * (est.K[0, 0] + est.K[1, 1])
+    entry = {"model": cam.model, "initial_params": [round(float(p), 4) for p in cam.params],
+             "estimated_params": [round(float(p), 4) for p in est.params],
+             "focal_change_rel": round(f1 / f0 - 1.0, 5), "registered_in_pass1": sens is not None}
+    if sens is not None:
+        entry["sensitivity"] = {"probe_rel": conf["probe_rel"], **sens}
+    return entry
+
+
+def focal_warnings(sens: dict[str, dict], common_std: float, rigid: dict | None, conf: dict) -> list[str]:
+    """Say when the data do not pin the focal lengths, with the measured figures."""
+    limit, probe = conf["max_focal_std_rel"], 100 * conf["probe_rel"]
+    weak = [f"{n} (standard error {100 * e['focal_std_rel']:.1f}% of the focal length, from +-{probe:.0f}% probes)"
+            for n, e in sens.items() if e["focal_std_rel"] > limit]
+    out = ["the people do not constrain the focal length of " + ", ".join(weak)] if weak else []
+    if common_std > limit:
+        out.append(f"the people do not constrain the focal lengths together: standard error "
+                   f"{100 * common_std:.1f}% when all are scaled at once (+-{probe:.0f}% probes)")
+    if rigid is not None and abs(rigid["scale"] - 1.0) > limit:
+        out.append(f"the reprojection errors and the rigidity of the people's bones disagree about the focal "
+                   f"lengths by {100 * (rigid['scale'] - 1):+.1f}% (bone length variation "
+                   f"{rigid['rigidity_at_1']:.4f} at the reprojection's focal lengths, {rigid['rigidity']:.4f} "
+                   f"at x{rigid['scale']:.3f}, which is used): treat the focal lengths as uncertain by about that")
     return out
 
 
 def estimate(scene_dir: Path, identities: Path, out_dir: Path, reconstruct_conf: dict, conf: dict,
              initial: dict[str, Camera]) -> tuple[Path, dict]:
-    """Pass 1 with the intrinsics refined by pycolmap's BA; returns (the calibrated scene view, report)."""
+    """Pass 1 with the intrinsics refined by pycolmap's BA, the focals then rescaled together by
+    ``rigidity_scale``; returns (the calibrated scene view, report)."""
     from pme_sfm.reconstruction import reconstruct
 
     work = Path(out_dir) / "intrinsics"
     pass1 = work / "pass1"
     rc = {**reconstruct_conf, **mapper_refine_options(conf), "overwrite": True}
     reconstruct.main(scene_dir, identities, pass1, rc)
-    estimated = model_cameras(pass1 / "sparse" / "0", initial)
-    sens = focal_sensitivity(pass1 / "sparse" / "0", conf["probe_rel"])
-    report = {"mode": conf["mode"], "method": "pycolmap bundle adjustment (refine_focal_length) in pass 1, "
-              "then a reconstruction with the estimate fixed", "cameras": {}}
-    weak = []
-    for name, cam in initial.items():
-        est = estimated[name]
-        f0, f1 = 0.5 * (cam.K[0, 0] + cam.K[1, 1]), 0.5 * (est.K[0, 0] + est.K[1, 1])
-        entry = {"model": cam.model, "initial_params": [round(float(p), 4) for p in cam.params],
-                 "estimated_params": [round(float(p), 4) for p in est.params],
-                 "focal_change_rel": round(f1 / f0 - 1.0, 5), "registered_in_pass1": name in sens}
-        if name in sens:
-            entry["sensitivity"] = {"probe_rel": conf["probe_rel"], **sens[name]}
-            if sens[name]["focal_std_rel"] > conf["max_focal_std_rel"]:
-                weak.append(f"{name} (standard error {100 * sens[name]['focal_std_rel']:.1f}% of the focal "
-                            f"length, from +-{100 * conf['probe_rel']:.0f}% probes)")
-        report["cameras"][name] = entry
-    if weak:
-        msg = "the people do not constrain the focal length of " + ", ".join(weak)
+    model = pass1 / "sparse" / "0"
+    estimated = model_cameras(model, initial)
+    sens = focal_sensitivity(model, conf["probe_rel"])
+    rigid, common_std = None, float("nan")
+    if conf["rigidity_scale"]:
+        rigid = rigidity_scale(model, model_keys(pass1), tuple(conf["rigidity_scale_range"]), conf["probe_rel"])
+        import pycolmap
+
+        n = _squared_error(pycolmap.Reconstruction(str(model)))[1]
+        common_std = _std_from_probe(rigid["probe_costs"], n, conf["probe_rel"])
+        if rigid["curve"]:
+            rigid["rigidity_at_1"] = next(r for s, r, _ in rigid["curve"] if s == 1.0)
+            rigid["rigidity"] = min(r for _, r, _ in rigid["curve"] if r is not None)
+            estimated.update(rescale_focals({k: estimated[k] for k in sens}, rigid["scale"]))
+        else:
+            rigid = None
+    report = {"mode": conf["mode"], "method": "pycolmap bundle adjustment (refine_focal_length) in pass 1, all "
+              "focals rescaled together to make the people's bones most rigid (rigidity_scale), then a "
+              "reconstruction with the estimate fixed", "focal_std_rel_common": round(common_std, 5),
+              "rigidity": rigid,
+              "cameras": {n: _camera_entry(c, estimated[n], sens.get(n), conf) for n, c in initial.items()}}
+    warnings = focal_warnings(sens, common_std, rigid, conf)
+    for msg in warnings:
         logger.warning("intrinsics: %s", msg)
-        report["warnings"] = [msg]
+    if warnings:
+        report["warnings"] = warnings
     calibrated = write_view(scene_dir, estimated, work / "calibrated")
     logger.info("intrinsics (%s): %s", conf["mode"], ", ".join(
         f"{n} f {100 * e['focal_change_rel']:+.1f}%" for n, e in report["cameras"].items()))

@@ -110,3 +110,36 @@ def test_init_rejects_what_is_not_a_video(tmp_path):
     (tmp_path / "notes.txt").write_text("x")
     with pytest.raises(InputError, match="notes.txt: not a video"):
         main(tmp_path / "scene", [tmp_path / "notes.txt"])
+
+
+@pytest.mark.slow
+def test_rigid_bones_find_a_focal_error_shared_by_all_cameras(synth_scene, tmp_path):
+    """All focal lengths 15% too long (what reprojection alone gave on the Pose2Sim videos): the
+    people's bones are most rigid at 1 / 1.15 of them, and the report's warning says by how much
+    the two cues disagree."""
+    from pme_sfm import intrinsics, pipeline
+    import pycolmap
+
+    scene = synth_scene("easy", num_frames=60)
+    out = pipeline.main(scene, tmp_path / "out", {"overwrite": True, "overlays": False})
+    rec = pycolmap.Reconstruction(str(out / "sparse" / "0"))
+    for cam in rec.cameras.values():
+        params = np.array(cam.params)
+        params[list(cam.focal_length_idxs())] *= 1.15
+        cam.params = params
+    wrong = tmp_path / "wrong_focal"
+    wrong.mkdir()
+    rec.write(str(wrong))
+    conf = intrinsics.check_conf({"mode": "unknown"})
+    rigid = intrinsics.rigidity_scale(wrong, intrinsics.model_keys(out), tuple(conf["rigidity_scale_range"]),
+                                      conf["probe_rel"])
+    assert rigid["scale"] == pytest.approx(1 / 1.15, rel=0.02)
+    # rigidity at 1 (the wrong focals) is clearly worse than at the scale found
+    at_1 = next(r for s, r, _ in rigid["curve"] if s == 1.0)
+    assert at_1 > 1.2 * min(r for _, r, _ in rigid["curve"])
+    rigid.update(rigidity_at_1=at_1, rigidity=min(r for _, r, _ in rigid["curve"]))
+    warnings = intrinsics.focal_warnings({}, 0.001, rigid, conf)
+    assert len(warnings) == 1 and "disagree" in warnings[0]
+    assert f"{100 * (rigid['scale'] - 1):+.1f}%" in warnings[0]
+    # and no warning when the cues agree and the focals are pinned
+    assert intrinsics.focal_warnings({"a": {"focal_std_rel": 0.001}}, 0.001, {**rigid, "scale": 1.005}, conf) == []
