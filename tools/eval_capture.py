@@ -13,10 +13,16 @@ Parts (each prints markdown tables):
 - pose2sim: Pose2Sim's 4 synchronised real videos, detected (``pme-sfm detect``, ../shared/models),
   then cut at the poses level: cam02, cam03 and cam04 lose their first 7, 13 and 21 frames (their
   frames renumbered from 0, so their true offsets are +7, +13, +21). Runs: uncut ``none`` (the
-  reference), uncut ``auto``, cut ``auto``; cameras against the uncut run and the Qualisys calibration.
+  reference), uncut ``auto``, uncut with cam03 moved by -1 frame (FILE), the uncut frames 21-99 only,
+  cut ``auto`` / ``none`` / the true offsets (FILE) / cam03 at 12; cameras against the uncut run and
+  the Qualisys calibration. Then ``auto`` on windows of the uncut recording, and each camera pair's
+  offset from the Qualisys calibration alone (epipolar distances against offset).
 - intrinsics: cameras.json without params (``--intrinsics unknown``) on the synthetic ``default``
-  scene and on pose2sim (against the known-intrinsics runs and the calibrations), and the synthetic
-  offsets scene with intrinsics withheld too (``--sync auto --intrinsics unknown``).
+  scene and on pose2sim (against the known-intrinsics runs and the calibrations); on the synthetic
+  scene also ``refine`` from focal lengths 20% long with the true principal point, and how much the
+  pass-1 model's reprojection cost pins the principal point.
+- both: the synthetic offsets scene with intrinsics withheld too (``--sync auto --intrinsics
+  unknown``), and with the true offsets (``--sync FILE --intrinsics unknown``).
 - synchronised: every real scene in ../shared that has time (Shelf: 301 frames; pose2sim above;
   pizza and Panoptic are single instants / 2 frames and must fall back to none): ``auto`` against
   ``none``.
@@ -59,7 +65,7 @@ def run(scene: Path, out: Path, sync: str, intrinsics: str = "known") -> dict:
     return {"total_s": total, "match_s": matching["timing"]["total_s"],
             "reconstruct_s": sum(report["timings_s"].values()), "intrinsics": report.get("intrinsics"),
             "sync_s": sync_report["timing_s"] if sync_report else 0.0, "sync": sync_report,
-            "registered": report["cameras_registered"]}
+            "registered": report["cameras_registered"], "reprojection_px": report["mean_reprojection_error_px"]}
 
 
 def camera_diff(out: Path, ref_out: Path) -> dict:
@@ -99,7 +105,7 @@ def offsets_table(truth: dict, runs: dict[str, dict]) -> str:
 
 
 def runs_table(rows: dict[str, dict]) -> str:
-    keys = ["registered", "rotation_deg_max (GT)", "position_rel_max (GT)", "rotation_deg_max (vs reference run)",
+    keys = ["registered", "reprojection_px", "rotation_deg_max (GT)", "position_rel_max (GT)", "rotation_deg_max (vs reference run)",
             "position_rel_max (vs reference run)", "sync_s", "match_s", "reconstruct_s"]
     lines = ["| run | " + " | ".join(keys) + " |", "|---" * (len(keys) + 1) + "|"]
     for name, r in rows.items():
@@ -112,7 +118,8 @@ def runs_table(rows: dict[str, dict]) -> str:
 
 
 def row(scene: Path, out: Path, res: dict, ref_out: Path | None, n_cams: int) -> dict:
-    r = {"registered": f"{len(res['registered'])}/{n_cams}", "sync_s": res["sync_s"], "match_s": res["match_s"],
+    r = {"registered": f"{len(res['registered'])}/{n_cams}", "reprojection_px": res["reprojection_px"],
+         "sync_s": res["sync_s"], "match_s": res["match_s"],
          "reconstruct_s": res["reconstruct_s"]}
     g = gt_errors(scene, out)
     r["rotation_deg_max (GT)"], r["position_rel_max (GT)"] = g["rotation_deg_max"], g["position_rel_max"]
@@ -174,20 +181,120 @@ def detected_pose2sim(work: Path, scene: Path | None) -> Path:
     return scene
 
 
+def _main_person(frames: dict) -> dict[int, np.ndarray]:
+    """{frame: [17 x 3] (x, y, score)}: per frame the detection with the highest summed score."""
+    out = {}
+    for f, pf in frames.items():
+        kps = np.asarray(pf.keypoints, float)
+        if len(kps):
+            out[f] = kps[int(np.argmax(kps[:, :, 2].sum(1)))]
+    return out
+
+
+def calibrated_offsets(scene_dir: Path, min_score: float = 0.5, max_offset: float = 3.0) -> str:
+    """Each camera pair's time offset with the scene's calibration (gt/) and no sync algorithm: the
+    main person's joints of camera A at frame g against camera B's at the fractional frame g + d
+    (linear between frames), their distance to the calibration's epipolar lines (symmetric, px);
+    median per offset d, and the d of the smallest median (parabola through its neighbours).
+    d > 0: B's frame g + d shows the instant of A's frame g, i.e. B's offset (sync.json) minus A's is -d."""
+    from pme_sfm.geometry import skew, symmetric_epipolar_px
+    from pme_sfm.scene import load_scene, read_gt
+
+    scene = load_scene(scene_dir)
+    gt = read_gt(scene_dir).cam_from_world
+    names = [n for n in scene.camera_names if n in gt]
+    people = {n: _main_person(scene.poses[n]) for n in names}
+    offsets = np.round(np.arange(-max_offset, max_offset + 0.01, 0.25), 2)
+    whole = [o for o in offsets if o == int(o) and (o % 2 == 0 or max_offset <= 3)]
+    lines = ["| pair A-B | " + " | ".join(f"d = {o:+g}" for o in whole) + " | smallest at d = |",
+             "|---" * (2 + len(whole)) + "|"]
+    for ia, a in enumerate(names):
+        for b in names[ia + 1:]:
+            Ra, ta = gt[a]
+            Rb, tb = gt[b]
+            R = Rb @ Ra.T
+            E = skew(tb - R @ ta) @ R                   # xb^T E xa = 0, normalised coordinates
+            fa, fb = (0.5 * (scene.cameras[n].K[0, 0] + scene.cameras[n].K[1, 1]) for n in (a, b))
+            med = []
+            for d in offsets:
+                xa, xb = [], []
+                for g, ka in people[a].items():
+                    s = g + d
+                    f0 = int(np.floor(s))
+                    if f0 not in people[b] or f0 + 1 not in people[b]:
+                        continue
+                    al = s - f0
+                    kb = (1 - al) * people[b][f0] + al * people[b][f0 + 1]
+                    ok = (ka[:, 2] >= min_score) & (people[b][f0][:, 2] >= min_score) & \
+                         (people[b][f0 + 1][:, 2] >= min_score)
+                    xa.append(ka[ok, :2])
+                    xb.append(kb[ok, :2])
+                if not xa:
+                    med.append(float("nan"))
+                    continue
+                na = scene.cameras[a].undistort_to_normalized(np.concatenate(xa))
+                nb = scene.cameras[b].undistort_to_normalized(np.concatenate(xb))
+                med.append(float(np.median(symmetric_epipolar_px(E, na, nb, fa, fb))))
+            med = np.array(med)
+            j = int(np.nanargmin(med))
+            best = offsets[j]
+            if 0 < j < len(med) - 1:
+                y0, y1, y2 = med[j - 1:j + 2]
+                den = y0 - 2 * y1 + y2
+                if den > 0:
+                    best = offsets[j] + 0.5 * (y0 - y2) / den * (offsets[1] - offsets[0])
+            shown = [f"{m:.2f}" for o, m in zip(offsets, med) if o in whole]
+            lines.append(f"| {a}-{b} | " + " | ".join(shown) + f" | {best:+.2f} |")
+    return "\n".join(lines)
+
+
+def offsets_file(path: Path, offsets: dict[str, float]) -> str:
+    path.parent.mkdir(parents=True, exist_ok=True)
+    path.write_text(json.dumps(offsets))
+    return str(path)
+
+
+def window_offsets(scene_dir: Path, windows: list[tuple[int, int]]) -> str:
+    """``--sync auto``'s offsets (timesync.estimate_offsets, default options) on frame windows of
+    the scene: does a camera's offset stay put over the recording?"""
+    from pme_sfm import synchronize, timesync
+    from pme_sfm.scene import load_scene
+
+    scene = load_scene(scene_dir)
+    fps = synchronize.camera_fps(scene_dir, scene.cameras, 30.0)
+    lines = ["| frames | " + " | ".join(scene.camera_names) + " |", "|---" * (1 + len(scene.camera_names)) + "|"]
+    for lo, hi in windows:
+        poses = {c: {f: p for f, p in frames.items() if lo <= f < hi} for c, frames in scene.poses.items()}
+        r = timesync.estimate_offsets(scene.cameras, poses, fps, {})
+        lines.append(f"| {lo}-{hi - 1} | " + " | ".join(
+            f"{r.offset_frames[c]:+.2f} ({r.confidence[c]:.2f})" for c in scene.camera_names) + " |")
+    return "\n".join(lines)
+
+
 def part_pose2sim(work: Path, scene: Path | None) -> str:
     scene = detected_pose2sim(work, scene)
     cut = cut_scene(scene, work / "cut_scene", CUTS)
-    outs = {"uncut, none": work / "uncut_none", "uncut, auto": work / "uncut_auto",
-            "cut 7/13/21, auto": work / "cut_auto", "cut 7/13/21, none": work / "cut_none"}
-    scenes = {"uncut, none": scene, "uncut, auto": scene, "cut 7/13/21, auto": cut, "cut 7/13/21, none": cut}
-    syncs = {"uncut, none": "none", "uncut, auto": "auto", "cut 7/13/21, auto": "auto", "cut 7/13/21, none": "none"}
-    runs = {k: run(scenes[k], outs[k], syncs[k]) for k in outs}
-    rows = {k: row(scenes[k], outs[k], runs[k], outs["uncut, none"], 4) for k in outs}
+    late = cut_scene(scene, work / "late_scene", {c: 21 for c in ("cam01", *CUTS)})
+    true_file = offsets_file(work / "true_offsets.json", CUTS)
+    cam03_file = offsets_file(work / "cam03_12.json", {**CUTS, "cam03": CUTS["cam03"] - 1})
+    shift_file = offsets_file(work / "uncut_cam03_-1.json", {"cam03": -1})
+    plan = {"uncut, none": (scene, "none"), "uncut, auto": (scene, "auto"),
+            "uncut, FILE cam03 -1": (scene, shift_file), "uncut frames 21-99 only, none": (late, "none"),
+            "cut 7/13/21, auto": (cut, "auto"), "cut 7/13/21, none": (cut, "none"),
+            "cut 7/13/21, FILE 7/13/21": (cut, true_file), "cut 7/13/21, FILE 7/12/21": (cut, cam03_file)}
+    outs = {k: work / k.replace(" ", "_").replace(",", "").replace("/", "-") for k in plan}
+    runs = {k: run(plan[k][0], outs[k], plan[k][1]) for k in plan}
+    rows = {k: row(plan[k][0], outs[k], runs[k], outs["uncut, none"], 4) for k in plan}
     truth_cut = {"cam01": 0.0, **{c: float(v) for c, v in CUTS.items()}}
     truth_uncut = {c: 0.0 for c in truth_cut}
     return ("**Pose2Sim, 4 real videos (60 fps, 100 frames), detected; cut at the poses level**\n\n"
             + offsets_table(truth_cut, {"cut, auto": runs["cut 7/13/21, auto"]}) + "\n\n"
-            + offsets_table(truth_uncut, {"uncut, auto": runs["uncut, auto"]}) + "\n\n" + runs_table(rows) + "\n")
+            + offsets_table(truth_uncut, {"uncut, auto": runs["uncut, auto"]}) + "\n\n" + runs_table(rows) + "\n\n"
+            + "Uncut, `auto` on windows of the recording (offset in frames, confidence):\n\n"
+            + window_offsets(scene, [(0, 60), (40, 100), (0, 100)]) + "\n\n"
+            + "Uncut, each camera pair's offset from the Qualisys calibration alone (median symmetric epipolar "
+              "distance in px of the main person's joints, score >= 0.5, against the offset d of B):\n\n"
+            + calibrated_offsets(scene) + "\n")
 
 
 def part_synchronised(work: Path) -> str:
@@ -230,12 +337,17 @@ def part_synchronised(work: Path) -> str:
     return text + "\n" + "\n".join(lines) + "\n"
 
 
-def withheld(scene: Path, out: Path) -> Path:
-    """A view of ``scene`` whose cameras.json keeps model, width, height (and fps) but no params."""
+def withheld(scene: Path, out: Path, focal_factor: float | None = None) -> Path:
+    """A view of ``scene`` whose cameras.json keeps model, width, height (and fps) but no params; or,
+    with ``focal_factor``, the true params with the focal lengths times it (``--intrinsics refine``)."""
     cams = json.loads((Path(scene) / "cameras.json").read_text())["cameras"]
     out.mkdir(parents=True, exist_ok=True)
-    (out / "cameras.json").write_text(json.dumps(
-        {"cameras": {n: {k: v for k, v in c.items() if k != "params"} for n, c in cams.items()}}))
+    if focal_factor is None:
+        cams = {n: {k: v for k, v in c.items() if k != "params"} for n, c in cams.items()}
+    else:
+        cams = {n: {**c, "params": [v * focal_factor if i < 2 else v for i, v in enumerate(c["params"])]}
+                for n, c in cams.items()}
+    (out / "cameras.json").write_text(json.dumps({"cameras": cams}))
     for sub in ("poses", "gt"):
         if (out / sub).is_symlink():
             (out / sub).unlink()
@@ -254,6 +366,63 @@ def focal_table(scene: Path, runs: dict[str, dict]) -> str:
             std = e.get("sensitivity", {}).get("focal_std_rel", float("nan"))
             lines.append(f"| {name} | {cam} | {f_true:.1f} | {f0:.1f} | {f1:.1f} | {100 * (f1 / f_true - 1):+.2f}% | "
                          f"{100 * std:.2f}% |")
+    for name, r in runs.items():
+        rigid = r["intrinsics"].get("rigidity") or {}
+        lines.append(f"\n- {name}: all focals scaled together: standard error "
+                     f"{100 * r['intrinsics'].get('focal_std_rel_common', float('nan')):.2f}%; rigidity scale "
+                     f"x{rigid.get('scale', float('nan')):.4f}; warnings: {r['intrinsics'].get('warnings', [])}")
+    return "\n".join(lines)
+
+
+def principal_point_check(model_dir: Path, scene: Path) -> str:
+    """How much the reprojection errors of a pass-1 model (intrinsics estimated, principal point at
+    the image centre) pin the principal point: its cost (sum of squared reprojection errors, px^2)
+    as it is, with the true intrinsics (poses and points re-adjusted), and with the principal point
+    and distortion freed (pycolmap's BA); and the cameras' rotation errors in each."""
+    import pycolmap
+
+    truth = json.loads((Path(scene) / "cameras.json").read_text())["cameras"]
+    from pme_sfm.intrinsics import _squared_error
+    from pme_sfm.metrics import camera_errors
+    from pme_sfm.scene import read_gt
+
+    gt = read_gt(scene).cam_from_world
+
+    def adjust(rec, free: bool):
+        opts = pycolmap.BundleAdjustmentOptions()
+        opts.refine_focal_length = opts.refine_principal_point = opts.refine_extra_params = free
+        opts.print_summary = False
+        opts.ceres.solver_options.num_threads = 1
+        opts.ceres.solver_options.max_num_iterations = 200
+        cfg = pycolmap.BundleAdjustmentConfig()
+        for i, im in rec.images.items():
+            if im.has_pose:
+                cfg.add_image(i)
+        cfg.fix_gauge(pycolmap.BundleAdjustmentGauge.TWO_CAMS_FROM_WORLD)
+        pycolmap.create_default_bundle_adjuster(opts, cfg, rec).solve()
+
+    def measure(rec, name):
+        poses = {im.name: (im.cam_from_world().rotation.matrix(), im.cam_from_world().translation)
+                 for im in rec.images.values() if im.has_pose}
+        pp = max(float(np.hypot(rec.cameras[im.camera_id].params[2] - 0.5 - truth[im.name]["params"][2],
+                                rec.cameras[im.camera_id].params[3] - 0.5 - truth[im.name]["params"][3]))
+                 for im in rec.images.values())
+        return (f"| {name} | {_squared_error(rec)[0]:.0f} | {pp:.1f} | "
+                f"{camera_errors(poses, gt)['rotation_deg_max']:.3f} |")
+
+    lines = ["| pass-1 model | cost (px^2) | largest principal point error (px) | rotation_deg_max (GT) |",
+             "|---|---|---|---|"]
+    rec = pycolmap.Reconstruction(str(model_dir))
+    lines.append(measure(rec, "as estimated (principal point at the centre)"))
+    adjust(rec, True)
+    lines.append(measure(rec, "principal point, focal, distortion freed"))
+    rec = pycolmap.Reconstruction(str(model_dir))
+    for im in rec.images.values():
+        params = np.array(truth[im.name]["params"], float)
+        params[2:4] += 0.5  # COLMAP pixels
+        rec.cameras[im.camera_id].params = params
+    adjust(rec, False)
+    lines.append(measure(rec, "true intrinsics"))
     return "\n".join(lines)
 
 
@@ -264,11 +433,17 @@ def part_intrinsics(work: Path, pose2sim_scene: Path | None) -> str:
     text = []
     scene = synthesize(work / "synthetic" / "scene", preset="default")
     wh = withheld(scene, work / "synthetic" / "withheld")
+    off = withheld(scene, work / "synthetic" / "focal_off", focal_factor=1.2)
     runs = {"known": run(scene, work / "synthetic" / "known", "none"),
-            "unknown": run(wh, work / "synthetic" / "unknown", "none", "unknown")}
-    rows = {k: row(scene, work / "synthetic" / k, runs[k], work / "synthetic" / "known", 5) for k in runs}
+            "unknown": run(wh, work / "synthetic" / "unknown", "none", "unknown"),
+            "refine from focal x1.2 (true principal point)": run(off, work / "synthetic" / "focal_off_refine",
+                                                                 "none", "refine")}
+    outs = {"known": "known", "unknown": "unknown", "refine from focal x1.2 (true principal point)": "focal_off_refine"}
+    rows = {k: row(scene, work / "synthetic" / outs[k], runs[k], work / "synthetic" / "known", 5) for k in runs}
     text.append("**Synthetic `default` (200 frames), intrinsics withheld**\n\n" + runs_table(rows) + "\n\n"
-                + focal_table(scene, {"unknown": runs["unknown"]}) + "\n")
+                + focal_table(scene, {k: runs[k] for k in runs if k != "known"}) + "\n\n"
+                + principal_point_check(work / "synthetic" / "unknown" / "intrinsics" / "pass1" / "sparse" / "0",
+                                        scene) + "\n")
     p2s = detected_pose2sim(work / "pose2sim", pose2sim_scene)
     wh = withheld(p2s, work / "pose2sim" / "withheld")
     runs = {"known": run(p2s, work / "pose2sim" / "known", "none"),
@@ -276,22 +451,32 @@ def part_intrinsics(work: Path, pose2sim_scene: Path | None) -> str:
     rows = {k: row(p2s, work / "pose2sim" / k, runs[k], work / "pose2sim" / "known", 4) for k in runs}
     text.append("**Pose2Sim, intrinsics withheld (compared with the Qualisys calibration)**\n\n"
                 + runs_table(rows) + "\n\n" + focal_table(p2s, {"unknown": runs["unknown"]}) + "\n")
-    both = synthesize(work / "both" / "scene", preset="default",
-                      overrides={"num_frames": 300, "fps": 30.0, "camera_time_offsets_s": SYNTH_OFFSETS_S})
-    wh = withheld(both, work / "both" / "withheld")
-    runs = {"auto + unknown": run(wh, work / "both" / "auto_unknown", "auto", "unknown")}
-    rows = {k: row(both, work / "both" / "auto_unknown", runs[k], None, 5) for k in runs}
-    truth = json.loads((both / "gt" / "info.json").read_text())["time"]["offset_frames"]
-    text.append("**Synthetic `default`, offsets up to +-3 s and intrinsics withheld, both at once**\n\n"
-                + runs_table(rows) + "\n\n" + offsets_table(truth, {"auto": runs["auto + unknown"]}) + "\n\n"
-                + focal_table(both, runs) + "\n")
     return "\n".join(text)
+
+
+def part_both(work: Path) -> str:
+    """The synthetic offsets scene with intrinsics withheld: auto + unknown; and the true offsets
+    (FILE) + unknown, which says how much of the error the offsets carry."""
+    from pme_sfm.synth.synthesize import main as synthesize
+
+    both = synthesize(work / "scene", preset="default",
+                      overrides={"num_frames": 300, "fps": 30.0, "camera_time_offsets_s": SYNTH_OFFSETS_S})
+    wh = withheld(both, work / "withheld")
+    truth = json.loads((both / "gt" / "info.json").read_text())["time"]["offset_frames"]
+    true_file = offsets_file(work / "true_offsets.json", truth)
+    outs = {"auto + unknown": work / "auto_unknown", "true offsets (FILE) + unknown": work / "file_unknown"}
+    runs = {"auto + unknown": run(wh, outs["auto + unknown"], "auto", "unknown"),
+            "true offsets (FILE) + unknown": run(wh, outs["true offsets (FILE) + unknown"], true_file, "unknown")}
+    rows = {k: row(both, outs[k], runs[k], None, 5) for k in runs}
+    return ("**Synthetic `default`, offsets up to +-3 s and intrinsics withheld, both at once**\n\n"
+            + runs_table(rows) + "\n\n" + offsets_table(truth, {"auto": runs["auto + unknown"]}) + "\n\n"
+            + focal_table(both, runs) + "\n")
 
 
 def main(argv=None) -> int:
     p = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     p.add_argument("-o", "--output", type=Path, required=True)
-    p.add_argument("--parts", default="synthetic,pose2sim,synchronised,intrinsics")
+    p.add_argument("--parts", default="synthetic,pose2sim,synchronised,intrinsics,both")
     p.add_argument("--pose2sim-scene", type=Path, default=None,
                    help="an already detected pose2sim scene folder (else converted and detected here)")
     args = p.parse_args(argv)
@@ -312,6 +497,8 @@ def main(argv=None) -> int:
         out.append(part_synchronised(args.output / "synchronised"))
     if "intrinsics" in parts:
         out.append(part_intrinsics(args.output / "intrinsics", args.pose2sim_scene))
+    if "both" in parts:
+        out.append(part_both(args.output / "both"))
     print("\n".join(out))
     return 0
 
