@@ -45,6 +45,7 @@ logger = logging.getLogger("eval_capture")
 REPO = Path(__file__).resolve().parents[1]
 SYNTH_OFFSETS_S = [0.0, 1.37, -2.05, 2.9, -0.6]
 CUTS = {"cam02": 7, "cam03": 13, "cam04": 21}
+REUSE = False  # --reuse: tables from the outputs of an earlier run of this tool (same -o), no new runs
 
 
 def shared_dir() -> Path:
@@ -56,8 +57,9 @@ def run(scene: Path, out: Path, sync: str, intrinsics: str = "known") -> dict:
     from pme_sfm import pipeline
 
     t0 = time.perf_counter()
-    pipeline.main(scene, out, {"overwrite": True, "sync": {"sync": sync}, "overlays": False,
-                               "intrinsics": {"mode": intrinsics}})
+    if not (REUSE and (out / "report.json").is_file()):
+        pipeline.main(scene, out, {"overwrite": True, "sync": {"sync": sync}, "overlays": False,
+                                   "intrinsics": {"mode": intrinsics}})
     total = time.perf_counter() - t0
     report = json.loads((out / "report.json").read_text())
     matching = json.loads((out / "matching.json").read_text())
@@ -86,7 +88,10 @@ def gt_errors(scene: Path, out: Path) -> dict:
     from pme_sfm.scene import read_gt
 
     gt = read_gt(scene)
-    e = camera_errors(read_poses(out), gt.cam_from_world, align="similarity")
+    est = read_poses(out)
+    if len(set(est) & set(gt.cam_from_world)) < 3:  # too few to align
+        return {"rotation_deg_max": float("nan"), "position_rel_max": float("nan")}
+    e = camera_errors(est, gt.cam_from_world, align="similarity")
     return {"rotation_deg_max": e["rotation_deg_max"], "position_rel_max": e["position_rel_max"]}
 
 
@@ -290,6 +295,10 @@ def part_pose2sim(work: Path, scene: Path | None) -> str:
     return ("**Pose2Sim, 4 real videos (60 fps, 100 frames), detected; cut at the poses level**\n\n"
             + offsets_table(truth_cut, {"cut, auto": runs["cut 7/13/21, auto"]}) + "\n\n"
             + offsets_table(truth_uncut, {"uncut, auto": runs["uncut, auto"]}) + "\n\n" + runs_table(rows) + "\n\n"
+            + "Cameras of one run against another (largest rotation difference, deg, similarity-aligned):\n\n"
+            + "\n".join(f"- {a} vs {b}: {camera_diff(outs[a], outs[b])['rotation_deg_max']:.3f}" for a, b in (
+                ("cut 7/13/21, auto", "cut 7/13/21, FILE 7/13/21"), ("cut 7/13/21, FILE 7/12/21", "cut 7/13/21, FILE 7/13/21"),
+                ("cut 7/13/21, FILE 7/13/21", "uncut frames 21-99 only, none"))) + "\n\n"
             + "Uncut, `auto` on windows of the recording (offset in frames, confidence):\n\n"
             + window_offsets(scene, [(0, 60), (40, 100), (0, 100)]) + "\n\n"
             + "Uncut, each camera pair's offset from the Qualisys calibration alone (median symmetric epipolar "
@@ -479,7 +488,11 @@ def main(argv=None) -> int:
     p.add_argument("--parts", default="synthetic,pose2sim,synchronised,intrinsics,both")
     p.add_argument("--pose2sim-scene", type=Path, default=None,
                    help="an already detected pose2sim scene folder (else converted and detected here)")
+    p.add_argument("--reuse", action="store_true",
+                   help="print the tables from the outputs of an earlier run with the same -o (no new runs)")
     args = p.parse_args(argv)
+    global REUSE
+    REUSE = args.reuse
     logging.basicConfig(level=logging.WARNING, format="%(levelname).1s %(name)s: %(message)s")
     import pme_sfm  # noqa: F401  (before pycolmap: see pme_sfm/__init__.py, zlib)
     try:
