@@ -12,14 +12,14 @@ How (two passes, nothing hand-optimised): pass 1 reconstructs with the mapper's 
 focal length (``ba_refine_focal_length``, ``abs_pose_refine_focal_length``: pycolmap's options) into
 OUT/intrinsics/pass1. Reprojection pins the focal lengths' ratios well but, on real detections, not
 their common scale (2D joints carry view-dependent biases; on the Pose2Sim videos pass 1 ends 9-18%
-long whatever the start): so all pass-1 focals are then rescaled together by the factor that makes
+long): so all pass-1 focals are then rescaled together by the factor that makes
 the people's bones most rigid (``rigidity_scale``: a wrong focal length distorts the reconstruction
 in depth, so bones change length as people move; pycolmap's BA re-adjusts poses and points at each
 trial factor). The final reconstruction runs with that estimate as known intrinsics
 (OUT/intrinsics/calibrated: the scene with the estimated cameras.json), so the exported cameras.toml,
 rig.json, the COLMAP model and the skeletons all carry it. The principal point stays at the image
 centre: people do not pin it (on the synthetic scene the reprojection cost changes by 0.3% between
-the centre and the truth 17 px away, and freeing it in pycolmap's BA moves it by up to 130 px).
+the centre and the truth 17 px away, and freeing it in pycolmap's BA moves it up to 364 px away).
 Sensitivity: on the pass-1 model the focal length of each camera in turn, and all of them together,
 are held at +-``probe_rel`` and everything else re-adjusted; the rise of the squared reprojection
 errors gives the focal's standard error. Warnings name the cameras where it exceeds
