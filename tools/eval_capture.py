@@ -58,8 +58,13 @@ def run(scene: Path, out: Path, sync: str, intrinsics: str = "known") -> dict:
 
     t0 = time.perf_counter()
     if not (REUSE and (out / "report.json").is_file()):
-        pipeline.main(scene, out, {"overwrite": True, "sync": {"sync": sync}, "overlays": False,
-                                   "intrinsics": {"mode": intrinsics}})
+        from pme_sfm.errors import ReconstructionError
+
+        try:
+            pipeline.main(scene, out, {"overwrite": True, "sync": {"sync": sync}, "overlays": False,
+                                       "intrinsics": {"mode": intrinsics}})
+        except ReconstructionError as e:  # a run that refuses its model: say so in the table
+            return {"error": str(e)}
     total = time.perf_counter() - t0
     report = json.loads((out / "report.json").read_text())
     matching = json.loads((out / "matching.json").read_text())
@@ -123,6 +128,8 @@ def runs_table(rows: dict[str, dict]) -> str:
 
 
 def row(scene: Path, out: Path, res: dict, ref_out: Path | None, n_cams: int) -> dict:
+    if "error" in res:
+        return {"registered": f"failed: {res['error'][:90]}..."}
     r = {"registered": f"{len(res['registered'])}/{n_cams}", "reprojection_px": res["reprojection_px"],
          "sync_s": res["sync_s"], "match_s": res["match_s"],
          "reconstruct_s": res["reconstruct_s"]}
