@@ -23,11 +23,11 @@ logger = logging.getLogger("pme_sfm")
 COMMANDS = {
     "demo": ("pme_sfm.pipeline", "synthesise a scene, run the whole pipeline on it, print the figures"),
     "run": ("pme_sfm.pipeline", "every stage that applies: detect, match, reconstruct, export"),
-    "init": ("pme_sfm.init_scene", "a scene folder from videos: cameras.json (size, fps; intrinsics unknown or imported)"),
+    "init": ("pme_sfm.scene.init_scene", "a scene folder from videos: cameras.json (size, fps; intrinsics unknown or imported)"),
     "synth": ("pme_sfm.synth.synthesize", "write a synthetic scene folder with ground truth"),
     "convert": ("pme_sfm.datasets.convert", "turn a real dataset (Shelf, Panoptic, ...) into a scene folder"),
     "detect": ("pme_sfm.detect.detect_people", "people, 2D joints and re-ID features from videos or images"),
-    "sync": ("pme_sfm.synchronize", "time offsets between unsynchronised cameras -> OUT/sync.json, OUT/synced/"),
+    "sync": ("pme_sfm.sync.synchronize", "time offsets between unsynchronised cameras -> OUT/sync.json, OUT/synced/"),
     "match": ("pme_sfm.matching.match_people", "match people across cameras (PME) -> identities.jsonl"),
     "reconstruct": ("pme_sfm.reconstruction.reconstruct", "cameras and 3D people with COLMAP"),
     "overlays": ("pme_sfm.export.overlays", "draw each view's people in one colour per identity (a picture to check)"),

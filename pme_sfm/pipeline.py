@@ -21,8 +21,8 @@ logger = logging.getLogger(__name__)
 default_conf = {
     "overwrite": False,      # re-run stages whose outputs exist
     "detect": {},            # options of pme_sfm.detect.detect_people (used only when poses/ is missing)
-    "sync": {"sync": "none"},  # options of pme_sfm.synchronize; "sync": auto|none|FILE (time offsets)
-    "intrinsics": {"mode": "known"},  # options of pme_sfm.intrinsics; "mode": known|refine|unknown
+    "sync": {"sync": "none"},  # options of pme_sfm.sync.synchronize; "sync": auto|none|FILE (time offsets)
+    "intrinsics": {"mode": "known"},  # options of pme_sfm.reconstruction.intrinsics; "mode": known|refine|unknown
     "match": {},             # options of pme_sfm.matching.match_people
     "reconstruct": {},       # options of pme_sfm.reconstruction.reconstruct
     "overlays": True,        # draw matched people on the first frame of each view (blank canvas without media)
@@ -47,7 +47,8 @@ option_constraints = {"overwrite": BOOL, "detect": OBJECT, "sync": OBJECT, "intr
 
 def merge_conf(config: dict | None) -> dict:
     """``default_conf`` updated by ``config``, with every stage's options checked (InputError)."""
-    from pme_sfm import intrinsics, synchronize
+    from pme_sfm.reconstruction import intrinsics
+    from pme_sfm.sync import synchronize
     from pme_sfm.detect import detect_people
     from pme_sfm.matching import match_people
     from pme_sfm.reconstruction import reconstruct
@@ -63,7 +64,8 @@ def merge_conf(config: dict | None) -> dict:
 
 def main(scene_dir: str | Path, out_dir: str | Path, config: dict | None = None) -> Path:
     """Run every applicable stage on ``scene_dir``; outputs go to ``out_dir``. Returns ``out_dir``."""
-    from pme_sfm import intrinsics, synchronize
+    from pme_sfm.reconstruction import intrinsics
+    from pme_sfm.sync import synchronize
     from pme_sfm.atomic import check_output_dir
     from pme_sfm.detect import detect_people
 
@@ -108,7 +110,7 @@ def _timed(timings: dict[str, float], key: str):
 
 def _initial_intrinsics(scene_dir: Path, out_dir: Path, intrinsics_conf: dict):
     """With --intrinsics refine|unknown: the scene seen with the starting intrinsics (OUT/intrinsics/initial)."""
-    from pme_sfm import intrinsics
+    from pme_sfm.reconstruction import intrinsics
     from pme_sfm.atomic import claim_output_dir
 
     if intrinsics_conf["mode"] == "known":
@@ -131,7 +133,8 @@ def _match(scene_dir: Path, out_dir: Path, conf: dict, timings: dict) -> Path:
 
 def _reconstruct(scene_dir: Path, identities: Path, out_dir: Path, conf: dict, intrinsics_conf: dict,
                  initial_cameras, synced: bool, timings: dict) -> None:
-    from pme_sfm import intrinsics, synchronize
+    from pme_sfm.reconstruction import intrinsics
+    from pme_sfm.sync import synchronize
     from pme_sfm.reconstruction import reconstruct
 
     if not conf["overwrite"] and (out_dir / "report.json").is_file():

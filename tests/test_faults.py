@@ -437,7 +437,11 @@ def test_detect_on_a_real_video_with_empty_frames(shared_dir, tmp_path):
 
 
 def _stage_tables():
-    from pme_sfm import init_scene, intrinsics, pipeline, plugins, synchronize, timesync, viewer
+    from pme_sfm import pipeline, plugins, viewer
+    from pme_sfm.scene import init_scene
+    from pme_sfm.reconstruction import intrinsics
+    from pme_sfm.sync import synchronize
+    from pme_sfm.sync import timesync
     from pme_sfm.detect import detect_people
     from pme_sfm.export import merge_models
     from pme_sfm.reconstruction import scene_features

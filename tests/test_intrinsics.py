@@ -1,4 +1,4 @@
-"""Unknown intrinsics (pme_sfm.intrinsics) and scenes from videos (pme-sfm init)."""
+"""Unknown intrinsics (pme_sfm.reconstruction.intrinsics) and scenes from videos (pme-sfm init)."""
 from __future__ import annotations
 
 import json
@@ -43,8 +43,8 @@ def test_focal_recovered(synth_scene, tmp_path, mode, tolerance):
         assert abs(f_est / f_true - 1) < tolerance, (name, f_est, f_true)
         assert entry["sensitivity"]["focal_std_rel"] > 0
     # the exports and the model carry the estimate
-    from pme_sfm.init_scene import read_intrinsics
-    from pme_sfm.intrinsics import model_cameras
+    from pme_sfm.scene.init_scene import read_intrinsics
+    from pme_sfm.reconstruction.intrinsics import model_cameras
     from pme_sfm.scene import read_cameras
 
     exported = read_intrinsics(out / "cameras.toml")
@@ -55,7 +55,7 @@ def test_focal_recovered(synth_scene, tmp_path, mode, tolerance):
 
 
 def test_unknown_with_params_is_an_error(synth_scene, tmp_path):
-    from pme_sfm import intrinsics
+    from pme_sfm.reconstruction import intrinsics
 
     scene = synth_scene("easy", num_frames=20)
     with pytest.raises(InputError, match="use --intrinsics refine") as e:
@@ -64,7 +64,7 @@ def test_unknown_with_params_is_an_error(synth_scene, tmp_path):
 
 
 def test_unknown_starts_at_the_centre(tmp_path):
-    from pme_sfm import intrinsics
+    from pme_sfm.reconstruction import intrinsics
 
     path = tmp_path / "cameras.json"
     path.write_text(json.dumps({"cameras": {"a": {"model": "OPENCV", "width": 1000, "height": 500}}}))
@@ -85,7 +85,7 @@ def test_init_writes_cameras_from_a_real_video(tmp_path):
 
 
 def test_init_imports_intrinsics_from_toml(tmp_path):
-    from pme_sfm.init_scene import main, read_intrinsics
+    from pme_sfm.scene.init_scene import main, read_intrinsics
 
     video = shared_path("data", "pose2sim_single", "videos", "cam01.mp4")
     toml = tmp_path / "calib.toml"
@@ -105,7 +105,7 @@ def test_init_imports_intrinsics_from_toml(tmp_path):
 
 
 def test_init_rejects_what_is_not_a_video(tmp_path):
-    from pme_sfm.init_scene import main
+    from pme_sfm.scene.init_scene import main
 
     (tmp_path / "notes.txt").write_text("x")
     with pytest.raises(InputError, match="notes.txt: not a video"):
@@ -117,7 +117,8 @@ def test_rigid_bones_find_a_focal_error_shared_by_all_cameras(synth_scene, tmp_p
     """All focal lengths 15% too long (what reprojection alone gave on the Pose2Sim videos): the
     people's bones are most rigid at 1 / 1.15 of them, and the report's warning says by how much
     the two cues disagree."""
-    from pme_sfm import intrinsics, pipeline
+    from pme_sfm import pipeline
+    from pme_sfm.reconstruction import intrinsics
     import pycolmap
 
     scene = synth_scene("easy", num_frames=60)

@@ -1,4 +1,4 @@
-"""Time offsets between unsynchronised cameras (pme_sfm.timesync, pme_sfm.synchronize, synth clocks)."""
+"""Time offsets between unsynchronised cameras (pme_sfm.sync.timesync, pme_sfm.sync.synchronize, synth clocks)."""
 from __future__ import annotations
 
 import json
@@ -7,7 +7,8 @@ import logging
 import numpy as np
 import pytest
 
-from pme_sfm import synchronize, timesync
+from pme_sfm.sync import synchronize
+from pme_sfm.sync import timesync
 from pme_sfm.errors import InputError
 from pme_sfm.scene import PoseFrame, load_scene, read_gt, write_scene
 

@@ -172,7 +172,7 @@ def cut_scene(scene_dir: Path, out: Path, cuts: dict[str, int]) -> Path:
         k = cuts.get(cam, 0)
         poses[cam] = {f - k: pf for f, pf in frames.items() if f >= k}
     write_scene(out, scene.cameras, poses, read_gt(scene_dir), overwrite=True)
-    from pme_sfm.synchronize import camera_fps
+    from pme_sfm.sync.synchronize import camera_fps
     from pme_sfm.synth.timing import write_camera_fps
 
     write_camera_fps(out / "cameras.json", camera_fps(scene_dir, scene.cameras, 30.0))  # the videos' rates
@@ -269,7 +269,8 @@ def offsets_file(path: Path, offsets: dict[str, float]) -> str:
 def window_offsets(scene_dir: Path, windows: list[tuple[int, int]]) -> str:
     """``--sync auto``'s offsets (timesync.estimate_offsets, default options) on frame windows of
     the scene: does a camera's offset stay put over the recording?"""
-    from pme_sfm import synchronize, timesync
+    from pme_sfm.sync import synchronize
+    from pme_sfm.sync import timesync
     from pme_sfm.scene import load_scene
 
     scene = load_scene(scene_dir)
@@ -398,7 +399,7 @@ def principal_point_check(model_dir: Path, scene: Path) -> str:
     import pycolmap
 
     truth = json.loads((Path(scene) / "cameras.json").read_text())["cameras"]
-    from pme_sfm.intrinsics import _squared_error
+    from pme_sfm.reconstruction.intrinsics import _squared_error
     from pme_sfm.metrics import camera_errors
     from pme_sfm.scene import read_gt
 

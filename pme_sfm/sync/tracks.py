@@ -3,7 +3,7 @@
 Tracklets per camera (``matching.tracking.track_camera`` without a length limit): the COCO-17
 joints over time, undistorted to normalised image coordinates ([L x J x 2]) and smoothed in time by a
 Gaussian (NaN-aware); sampled at fractional frames (linearly, or by the kernel itself), and paired
-between two cameras at candidate offsets (``correspondences``). Used by ``pme_sfm.timesync``.
+between two cameras at candidate offsets (``correspondences``). Used by ``pme_sfm.sync.timesync``.
 """
 from __future__ import annotations
 

@@ -3,7 +3,7 @@
 Each pair's best offset and confidence enter a robust (Huber) least squares for the per-camera
 offsets (``solve_offsets``); then a coordinate ascent on the summed, normalised pair curves (from that
 solution and from the direct pairs with the reference) picks each camera's integer offset
-(``integer_offsets``). Used by ``pme_sfm.timesync``.
+(``integer_offsets``). Used by ``pme_sfm.sync.timesync``.
 """
 from __future__ import annotations
 

@@ -1,7 +1,7 @@
 """Time offsets, part 2: the epipolar score of a camera pair against their time offset (no I/O).
 
 Camera B relative to A, offsets in B's frames; B's tracks sampled at the instants of A's frames,
-so different frame rates share one time axis. Two ways, by size (``pme_sfm.timesync`` picks):
+so different frame rates share one time axis. Two ways, by size (``pme_sfm.sync.timesync`` picks):
 - *small problems* (few tracklets, short clips; e.g. Pose2Sim's one person walking a line): the
   **profile** (``pair_profile``): at every offset each tracklet pair's own best essential matrix
   (OpenCV's 5-point RANSAC) and its truncated-quadratic (MSAC-like) score; each tracklet pair's
@@ -19,7 +19,7 @@ import numpy as np
 
 from pme_sfm.geometry import skew
 from pme_sfm.scene import Camera
-from pme_sfm.timesync_tracks import Tracklet, correspondences
+from pme_sfm.sync.tracks import Tracklet, correspondences
 
 
 def homogeneous(x: np.ndarray, valid: np.ndarray) -> np.ndarray:

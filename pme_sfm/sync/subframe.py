@@ -5,15 +5,15 @@ least squares on Cauchy-robust Sampson distances, the same joints at every trial
 more joints would favour some offsets, and an 8-dof fit would absorb part of the shift), with the
 tracks interpolated in time by their Gaussian kernel; a parabola at its peak. The same robust least
 squares over the camera graph as for the integers gives the continuous offsets (the integer may
-move by one). Used by ``pme_sfm.timesync``.
+move by one). Used by ``pme_sfm.sync.timesync``.
 """
 from __future__ import annotations
 
 import numpy as np
 
-from pme_sfm.timesync_epipolar import explained_pairs, fit_essential, refine_essential_rt
-from pme_sfm.timesync_graph import PairEvidence, pair_weight, solve_offsets
-from pme_sfm.timesync_tracks import Tracklet, correspondences
+from pme_sfm.sync.epipolar import explained_pairs, fit_essential, refine_essential_rt
+from pme_sfm.sync.graph import PairEvidence, pair_weight, solve_offsets
+from pme_sfm.sync.tracks import Tracklet, correspondences
 
 
 def refine_subframe(selected, fps_a: float, fps_b: float, k0: float, tau: float, conf: dict) -> float:

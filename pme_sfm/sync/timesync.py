@@ -47,12 +47,12 @@ import numpy as np
 
 from pme_sfm.options import BOOL, FRACTION, Kind, ListOf, Number, merge_options
 from pme_sfm.scene import Camera, PoseFrame
-from pme_sfm.timesync_epipolar import (fit_essential, pair_evidence, pair_profile,  # noqa: F401 (re-exported)
+from pme_sfm.sync.epipolar import (fit_essential, pair_evidence, pair_profile,  # noqa: F401 (re-exported)
                                        ransac_essential, refine_essential_rt, score_with)
-from pme_sfm.timesync_graph import PairEvidence, integer_offsets, peak_confidence, solve_offsets  # noqa: F401
-from pme_sfm.timesync_resample import resample_poses  # noqa: F401 (re-exported)
-from pme_sfm.timesync_subframe import refine_subframe, subframe_offsets  # noqa: F401
-from pme_sfm.timesync_tracks import (Tracklet, make_tracklets, sample_track,  # noqa: F401 (re-exported)
+from pme_sfm.sync.graph import PairEvidence, integer_offsets, peak_confidence, solve_offsets  # noqa: F401
+from pme_sfm.sync.resample import resample_poses  # noqa: F401 (re-exported)
+from pme_sfm.sync.subframe import refine_subframe, subframe_offsets  # noqa: F401
+from pme_sfm.sync.tracks import (Tracklet, make_tracklets, sample_track,  # noqa: F401 (re-exported)
                                      sample_track_kernel, smooth_track)
 
 logger = logging.getLogger(__name__)

@@ -4,7 +4,7 @@ the reference camera's timeline.
 ```
 pme-sfm sync SCENE -o OUT [--sync auto|none|FILE] [--reference-camera CAM] [--max-offset-s 4]
 ```
-- ``auto``: offsets estimated from the people's motion (``pme_sfm.timesync``); ``none``: all 0
+- ``auto``: offsets estimated from the people's motion (``pme_sfm.sync.timesync``); ``none``: all 0
   (today's behaviour, frames aligned by index); ``FILE``: a JSON object {camera: offset_frames}
   (or a sync.json written by this stage). Offsets are in each camera's own frames: camera c's frame
   f shows reference time (f + offset_frames[c]) / fps_c.
@@ -29,7 +29,7 @@ from pathlib import Path
 
 import numpy as np
 
-from pme_sfm import timesync
+from pme_sfm.sync import timesync
 from pme_sfm.atomic import atomic_dir, staged_outputs, write_json
 from pme_sfm.errors import InputError
 from pme_sfm.options import BOOL, OBJECT, TEXT, Number, command_line_options, is_number, merge_options
@@ -39,7 +39,7 @@ logger = logging.getLogger(__name__)
 
 default_conf = {
     "sync": "auto",              # auto | none | path of a JSON file {camera: offset_frames}
-    "estimate": {},              # options of pme_sfm.timesync (reference_camera, max_offset_s, ...)
+    "estimate": {},              # options of pme_sfm.sync.timesync (reference_camera, max_offset_s, ...)
     "default_fps": 30.0,         # frame rate of cameras with no fps in cameras.json and no video
     "overwrite": False,          # replace existing outputs
 }
