@@ -29,9 +29,9 @@ import logging
 from dataclasses import dataclass, field
 
 import numpy as np
-from scipy.optimize import linear_sum_assignment
-
-from pme_sfm.geometry import PairGeometry, symmetric_epipolar_px
+from pme_sfm.geometry import PairGeometry
+from pme_sfm.matching.grouping import (assign_ids, cluster_tracklets, cost_normalised, frame_costs,  # noqa: F401
+                                       group_frame, group_frames)
 from pme_sfm.matching.tracking import Track, track_camera
 from pme_sfm.matching.tracklet_ransac import (NormalisedKeypoints, TrackletPairGeometry, estimate_all, focal_px,
                                               joint_mask, normalise_keypoints, track_maps)
@@ -122,20 +122,6 @@ def _check_poses(cameras: dict[str, Camera], poses: dict) -> dict:
     return {cam: poses[cam] for cam in cameras if cam in poses}
 
 
-def _cost_normalised(xa, sa, xb, sb, E, fa, fb, min_common_joints: int = 1) -> np.ndarray:
-    """[Pa x Pb] mean symmetric epipolar distance (px) over shared joints; inf without enough."""
-    out = np.full((len(xa), len(xb)), np.inf)
-    if not len(xa) or not len(xb):
-        return out
-    d = symmetric_epipolar_px(E, xa[:, None], xb[None], fa, fb)  # [Pa x Pb x J]
-    both = sa[:, None] & sb[None]
-    n = both.sum(-1)
-    mean = np.where(both, d, 0.0).sum(-1) / np.maximum(n, 1)
-    ok = n >= max(min_common_joints, 1)
-    out[ok] = mean[ok]
-    return out
-
-
 def epipolar_cost(camera_a: Camera, kps_a: np.ndarray, camera_b: Camera, kps_b: np.ndarray,
                   geometry: PairGeometry, min_score: float = default_conf["min_joint_score"],
                   min_common_joints: int = 1, use_face_joints: bool = False) -> np.ndarray:
@@ -150,7 +136,7 @@ def epipolar_cost(camera_a: Camera, kps_a: np.ndarray, camera_b: Camera, kps_b: 
     joints = joint_mask({"use_face_joints": use_face_joints})
     xa, sa = normalise_keypoints(camera_a, kps_a, min_score, joints)
     xb, sb = normalise_keypoints(camera_b, kps_b, min_score, joints)
-    return _cost_normalised(xa, sa, xb, sb, geometry.E, focal_px(camera_a), focal_px(camera_b),
+    return cost_normalised(xa, sa, xb, sb, geometry.E, focal_px(camera_a), focal_px(camera_b),
                             min_common_joints)
 
 
@@ -189,158 +175,6 @@ def _make_tracks(cameras, poses, conf) -> dict[str, list[Track]]:
 
 # ----------------------------------------------------------------------------- matching
 
-def _frame_costs(cameras, poses, geometries, norm, conf):
-    """Raw per-frame costs {(cam_a, cam_b, frame): [Pa x Pb]} for the pairs with a geometry."""
-    raw = {}
-    for (cam_a, cam_b), geom in geometries.items():
-        fa, fb = focal_px(cameras[cam_a]), focal_px(cameras[cam_b])
-        for f in sorted(set(poses[cam_a]) & set(poses[cam_b])):
-            (xa, sa), (xb, sb) = norm[(cam_a, f)], norm[(cam_b, f)]
-            raw[(cam_a, cam_b, f)] = _cost_normalised(xa, sa, xb, sb, geom.E, fa, fb,
-                                                      conf["min_common_joints"])
-    return raw
-
-
-def _smoothed_cost(raw, cam_a, cam_b, f, owner, per_track, window: int) -> np.ndarray:
-    """Median of the raw cost along both tracklets over frames f - window .. f + window."""
-    cost = raw[(cam_a, cam_b, f)]
-    if window <= 0:
-        return cost
-    out = np.full(cost.shape, np.inf)
-    for da, db in itertools.product(range(cost.shape[0]), range(cost.shape[1])):
-        ma = per_track[(cam_a, owner[(cam_a, f, da)])]
-        mb = per_track[(cam_b, owner[(cam_b, f, db)])]
-        vals = [raw[(cam_a, cam_b, g)][ma[g], mb[g]] for g in range(f - window, f + window + 1)
-                if g in ma and g in mb and (cam_a, cam_b, g) in raw]
-        vals = [v for v in vals if np.isfinite(v)]
-        if vals and np.isfinite(cost[da, db]):
-            out[da, db] = float(np.median(vals))
-    return out
-
-
-def group_frame(nodes: list[tuple[str, int]], cost: np.ndarray, match_threshold_px: float,
-                link_threshold_px: float) -> list[list[int]]:
-    """Group the detections of one frame across cameras.
-
-    nodes: [(camera, detection)] N entries; cost: [N x N] symmetric cross-view cost (px), inf
-    where unknown (same camera, no geometry, no shared joints).
-    Average-linkage agglomeration under the source constraint: two groups merge when they
-    share no camera, the mean of their finite cross costs is below ``match_threshold_px`` and
-    every finite cross cost is below ``link_threshold_px`` (cycle consistency).
-    Returns groups (lists of node indices) with >= 2 cameras, each sorted.
-    """
-    clusters = [[i] for i in range(len(nodes))]
-    cams = [{nodes[i][0]} for i in range(len(nodes))]
-    while True:
-        best, best_ij = match_threshold_px, None
-        for i, j in itertools.combinations(range(len(clusters)), 2):
-            if cams[i] & cams[j]:
-                continue
-            cross = cost[np.ix_(clusters[i], clusters[j])]
-            finite = cross[np.isfinite(cross)]
-            if not finite.size or finite.max() >= link_threshold_px:
-                continue
-            mean = float(finite.mean())
-            if mean < best:
-                best, best_ij = mean, (i, j)
-        if best_ij is None:
-            break
-        i, j = best_ij
-        clusters[i] = sorted(clusters[i] + clusters[j])
-        cams[i] |= cams[j]
-        del clusters[j], cams[j]
-    return [c for c in clusters if len(c) >= 2]
-
-
-def _cluster_tracklets(votes: dict, per_track: dict, min_votes: int) -> dict:
-    """Union tracklets (cam, k) into people, strongest votes first, never joining two
-    tracklets of one camera that overlap in time. Returns {(cam, k): person index}."""
-    parent = {t: t for t in per_track}
-    frames_of = {t: {t[0]: set(per_track[t])} for t in per_track}  # root -> {cam: frames}
-
-    def root(t):
-        while parent[t] != t:
-            parent[t] = parent[parent[t]]
-            t = parent[t]
-        return t
-
-    for (ta, tb), n in sorted(votes.items(), key=lambda kv: (-kv[1], kv[0])):
-        if n < min_votes:
-            break
-        ra, rb = root(ta), root(tb)
-        if ra == rb:
-            continue
-        fa, fb = frames_of[ra], frames_of[rb]
-        if any(fa[c] & fb[c] for c in fa.keys() & fb.keys()):
-            continue
-        parent[rb] = ra
-        for c, fr in fb.items():
-            fa.setdefault(c, set()).update(fr)
-        del frames_of[rb]
-    roots = sorted({root(t) for t in per_track})
-    index = {r: k for k, r in enumerate(roots)}
-    return {t: index[root(t)] for t in per_track}
-
-
-def _group_frames(poses, geometries, raw, owner, per_track, conf):
-    """Step 1: per frame, the groups of detections across cameras ({frame: [[(camera, det)]]}) and
-    the votes for tracklet links they cast ({((cam, k), (cam, k)): frames grouped together})."""
-    groups_by_frame: dict[int, list[list[tuple[str, int]]]] = {}
-    votes: dict = {}
-    for f in sorted({f for frames in poses.values() for f in frames}):
-        nodes = [(cam, d) for cam in poses if f in poses[cam] for d in range(len(poses[cam][f]))]
-        index = {n: i for i, n in enumerate(nodes)}
-        cost = np.full((len(nodes), len(nodes)), np.inf)
-        for cam_a, cam_b in geometries:
-            if (cam_a, cam_b, f) not in raw:
-                continue
-            c = _smoothed_cost(raw, cam_a, cam_b, f, owner, per_track, conf["temporal_window"])
-            for da, db in zip(*np.nonzero(np.isfinite(c))):
-                i, j = index[(cam_a, da)], index[(cam_b, db)]
-                cost[i, j] = cost[j, i] = c[da, db]
-        groups = [[nodes[i] for i in g] for g in group_frame(nodes, cost, conf["match_threshold_px"],
-                                                            conf["link_threshold_px"])]
-        groups_by_frame[f] = groups
-        for g in groups:
-            members = sorted((cam, owner[(cam, f, d)]) for cam, d in g)
-            for ta, tb in itertools.combinations(members, 2):
-                votes[(ta, tb)] = votes.get((ta, tb), 0) + 1
-    return groups_by_frame, votes
-
-
-def _assign_ids(poses, groups_by_frame, person_of, owner):
-    """Step 2: each frame's groups take the person id of their tracklets (Hungarian assignment on
-    the votes); ids renumbered 0..K-1 by first appearance. Returns (ids, groups, fresh groups)."""
-    next_id = max(person_of.values(), default=-1) + 1
-    ids = {(cam, f): np.full(len(pf), -1, dtype=int) for cam, frames in poses.items()
-           for f, pf in frames.items()}
-    num_groups = num_fresh = 0
-    for f, groups in groups_by_frame.items():
-        if not groups:
-            continue
-        num_groups += len(groups)
-        people = sorted({person_of[(cam, owner[(cam, f, d)])] for g in groups for cam, d in g})
-        support = np.zeros((len(groups), len(people)))
-        for gi, g in enumerate(groups):
-            for cam, d in g:
-                support[gi, people.index(person_of[(cam, owner[(cam, f, d)])])] += 1
-        rows, cols = linear_sum_assignment(-support)
-        gid = {r: people[c] for r, c in zip(rows, cols) if support[r, c] > 0}
-        for gi, g in enumerate(groups):
-            if gi not in gid:
-                gid[gi], next_id, num_fresh = next_id, next_id + 1, num_fresh + 1
-            for cam, d in g:
-                ids[(cam, f)][d] = gid[gi]
-    # renumber 0..K-1 by first appearance so ids do not depend on tracklet numbering
-    order = {}
-    for key in sorted(ids, key=lambda k: (k[1], k[0])):
-        for v in ids[key]:
-            if v >= 0 and v not in order:
-                order[v] = len(order)
-    ids = {k: np.array([order.get(v, -1) for v in arr], dtype=int) for k, arr in ids.items()}
-    return ids, num_groups, num_fresh
-
-
 def match_by_geometry(cameras: dict[str, Camera], poses: dict[str, dict[int, PoseFrame]],
                       tracks: dict[str, list[Track]] | None = None,
                       config: dict | None = None) -> GeometricMatching:
@@ -366,10 +200,10 @@ def match_by_geometry(cameras: dict[str, Camera], poses: dict[str, dict[int, Pos
                                      "tracks must cover every detection (see track_camera).")
     norm = NormalisedKeypoints(cameras, poses, conf)
     geometries = estimate_all(cameras, poses, tracks, conf, norm)
-    raw = _frame_costs(cameras, poses, geometries, norm, conf)
-    groups_by_frame, votes = _group_frames(poses, geometries, raw, owner, per_track, conf)
-    person_of = _cluster_tracklets(votes, per_track, conf["min_link_votes"])
-    ids, num_groups, num_fresh = _assign_ids(poses, groups_by_frame, person_of, owner)
+    raw = frame_costs(cameras, poses, geometries, norm, conf)
+    groups_by_frame, votes = group_frames(poses, geometries, raw, owner, conf)
+    person_of = cluster_tracklets(votes, per_track, conf["min_link_votes"])
+    ids, num_groups, num_fresh = assign_ids(poses, groups_by_frame, person_of, owner)
     info = {
         "num_camera_pairs": len(list(itertools.combinations(poses, 2))),
         "num_camera_pairs_with_geometry": len(geometries),
