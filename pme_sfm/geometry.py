@@ -112,20 +112,28 @@ def skew(t: np.ndarray) -> np.ndarray:
     return np.array([[0, -t[2], t[1]], [t[2], 0, -t[0]], [-t[1], t[0], 0]])
 
 
+ESSENTIAL_METHODS = ("ransac", "usac")
+
+
 def find_essential(xa: np.ndarray, xb: np.ndarray, max_error: float, confidence: float = 0.999,
-                   max_iters: int = 1000, min_points: int = 5):
+                   max_iters: int = 1000, min_points: int = 5, method: str = "ransac"):
     """Essential matrix by RANSAC (OpenCV) on normalised correspondences xa, xb [M x 2].
 
-    max_error: inlier threshold in normalised units (pixels / focal). Returns (E [3 x 3], inliers
+    max_error: inlier threshold in normalised units (pixels / focal). method: "ransac" (OpenCV's
+    RANSAC) or "usac" (OpenCV's USAC_DEFAULT: adaptive stopping and local optimisation; deterministic,
+    0.7 ms instead of 20 ms for 48 points and 100 iterations here). Returns (E [3 x 3], inliers
     [M] bool), or (None, None) with fewer than ``min_points`` points or no model. Several solutions
     may be stacked by OpenCV; the first is the RANSAC winner.
     """
     import cv2
 
+    if method not in ESSENTIAL_METHODS:
+        raise ValueError(f"{method=} but expected one of {ESSENTIAL_METHODS}.")
     if len(xa) < min_points:
         return None, None
-    E, mask = cv2.findEssentialMat(xa, xb, np.eye(3), method=cv2.RANSAC, prob=confidence,
-                                   threshold=max_error, maxIters=max_iters)
+    flag = cv2.RANSAC if method == "ransac" else cv2.USAC_DEFAULT
+    E, mask = cv2.findEssentialMat(np.ascontiguousarray(xa, np.float64), np.ascontiguousarray(xb, np.float64),
+                                   np.eye(3), method=flag, prob=confidence, threshold=max_error, maxIters=max_iters)
     if E is None or mask is None or E.shape[0] < 3:
         return None, None
     return E[:3], mask.ravel().astype(bool)
@@ -137,12 +145,13 @@ def mean_focal_px(*cameras) -> float:
 
 
 def estimate_essential(cam_a: Camera, cam_b: Camera, xy_a: np.ndarray, xy_b: np.ndarray, max_error_px: float,
-                       confidence: float = 0.9999, seed: int = 0) -> PairGeometry | None:
+                       confidence: float = 0.9999, seed: int = 0, method: str = "ransac") -> PairGeometry | None:
     """Two-view geometry by RANSAC on undistorted normalised points (OpenCV, 4x faster than pycolmap's).
 
     cam_a, cam_b: ``scene.Camera``; xy_a, xy_b: [M x 2] matched OpenCV pixels. The pixel threshold
     is turned into a normalised one with the mean focal length of both cameras. The inliers are
-    those of RANSAC in front of both cameras. Returns None when RANSAC finds no model.
+    those of RANSAC in front of both cameras (``method``: see ``find_essential``). Returns None when
+    RANSAC finds no model.
     """
     import cv2
 
@@ -151,7 +160,7 @@ def estimate_essential(cam_a: Camera, cam_b: Camera, xy_a: np.ndarray, xy_b: np.
     na, nb = cam_a.undistort_to_normalized(xy_a), cam_b.undistort_to_normalized(xy_b)
     focal = mean_focal_px(cam_a, cam_b)
     cv2.setRNGSeed(int(seed))  # RANSAC sampling is the only randomness
-    E, inl = find_essential(na, nb, max_error_px / focal, confidence, max_iters=10000)
+    E, inl = find_essential(na, nb, max_error_px / focal, confidence, max_iters=10000, method=method)
     if E is None:
         return None
     mask = inl.astype(np.uint8)[:, None]
@@ -163,14 +172,16 @@ def estimate_essential(cam_a: Camera, cam_b: Camera, xy_a: np.ndarray, xy_b: np.
 
 def symmetric_epipolar_px(E: np.ndarray, xa: np.ndarray, xb: np.ndarray, fa: float,
                            fb: float) -> np.ndarray:
-    """Symmetric epipolar distance (px) of normalised correspondences xa, xb [... x 2]."""
-    ha = np.concatenate([xa, np.ones(xa.shape[:-1] + (1,))], -1)
-    hb = np.concatenate([xb, np.ones(xb.shape[:-1] + (1,))], -1)
-    line_b = ha @ E.T   # E x_a: the line in b
-    line_a = hb @ E     # E^T x_b: the line in a
-    num = np.abs((hb * line_b).sum(-1))
-    d_b = num / np.maximum(np.linalg.norm(line_b[..., :2], axis=-1), 1e-12) * fb
-    d_a = num / np.maximum(np.linalg.norm(line_a[..., :2], axis=-1), 1e-12) * fa
+    """Symmetric epipolar distance (px) of normalised correspondences xa, xb [... x 2] (broadcast)."""
+    E = np.asarray(E, float)
+    a0, a1, b0, b1 = xa[..., 0], xa[..., 1], xb[..., 0], xb[..., 1]
+    # E x_a: the line in b; E^T x_b: the line in a (written out: no homogeneous copies of the points)
+    lb0, lb1 = E[0, 0] * a0 + E[0, 1] * a1 + E[0, 2], E[1, 0] * a0 + E[1, 1] * a1 + E[1, 2]
+    lb2 = E[2, 0] * a0 + E[2, 1] * a1 + E[2, 2]
+    la0, la1 = E[0, 0] * b0 + E[1, 0] * b1 + E[2, 0], E[0, 1] * b0 + E[1, 1] * b1 + E[2, 1]
+    num = np.abs(b0 * lb0 + b1 * lb1 + lb2)
+    d_b = num / np.maximum(np.sqrt(lb0 * lb0 + lb1 * lb1), 1e-12) * fb
+    d_a = num / np.maximum(np.sqrt(la0 * la0 + la1 * la1), 1e-12) * fa
     return (d_a + d_b) / 2
 
 

@@ -61,6 +61,12 @@ def size_constrained_assignment(cost: np.ndarray, min_size: int, max_size: int,
         raise ValueError(f"cannot put {n} samples into {k} clusters of {min_size}..{max_size} "
                          "members each.")
     if solver == "assignment":
+        # The nearest cluster of every sample is optimal without the bounds; when it meets them it is the
+        # optimum with them too (exact, and most frames of well-separated people need nothing more).
+        nearest = cost.argmin(1)
+        sizes = np.bincount(nearest, minlength=k)
+        if sizes.min() >= min_size and sizes.max() <= max_size:
+            return nearest
         # At most n - (k - 1) * min_size members fit in one cluster anyway.
         slots = min(max_size, n - (k - 1) * min_size)
         span = float(cost.max() - cost.min()) if cost.size else 0.0

@@ -33,7 +33,8 @@ from pme_sfm.geometry import PairGeometry
 from pme_sfm.matching.grouping import (assign_ids, cluster_tracklets, cost_normalised, frame_costs,  # noqa: F401
                                        group_frame, group_frames)
 from pme_sfm.matching.tracking import Track, track_camera
-from pme_sfm.matching.tracklet_ransac import (NormalisedKeypoints, TrackletPairGeometry, estimate_all, focal_px,
+from pme_sfm.matching.pair_graph import estimate_all
+from pme_sfm.matching.tracklet_ransac import (NormalisedKeypoints, TrackletPairGeometry, focal_px,
                                               joint_mask, normalise_keypoints, track_maps)
 from pme_sfm.options import BOOL, COUNT, FRACTION, OBJECT, Number, merge_options
 from pme_sfm.scene import Camera, PoseFrame
@@ -48,9 +49,12 @@ default_conf = {
     "agree_threshold_px": 15.0,    # a frame of a tracklet pair agrees with E when its mean
                                    # symmetric epipolar distance (px) is below this ...
     "agree_min_fraction": 0.7,     # ... and the pair agrees when this fraction of its common frames do
-    "min_common_frames": 10,       # tracklet pairs sharing fewer frames neither hypothesise nor vote
+    "min_common_frames": None,     # tracklet pairs sharing fewer frames neither hypothesise nor vote;
+                                   # None = min(10, max(2, recording frames // 2)) (2 on a 2-frame scene)
     "max_hypotheses": 50,          # single tracklet-pair hypotheses per camera pair (longest first)
     "max_pair_hypotheses": 12,     # ... plus unions of two of the this many longest tracklet pairs
+    "hypothesis_confidence": 0.999,  # stop trying hypotheses once one of the best E's agreeing pairs would
+                                   # have been among those tried with this probability (as RANSAC)
     "max_fit_points": 400,         # E is fitted on at most this many correspondences, evenly
                                    # spread over the frames (RANSAC time grows with the points)
     "min_agreeing_pairs": 2,       # a camera pair needs this many agreeing tracklet pairs (else no E)
@@ -59,7 +63,11 @@ default_conf = {
     "match_threshold_px": 40.0,    # a group's mean cross-view cost must be below this (px) ...
     "link_threshold_px": 80.0,     # ... and every single cross-camera link of it below this (px)
     "temporal_window": 5,          # cost = median over +- this many frames along both tracklets
-    "min_link_votes": 3,           # tracklets join one person when grouped together in >= this many frames
+    "min_link_votes": None,        # tracklets join one person when grouped together in >= this many
+                                   # frames; None = min(3, recording frames)
+    "pair_graph_degree": 6,        # camera pairs get a geometry strongest first while one of their cameras
+                                   # has fewer than this many, then only to connect the camera graph;
+                                   # None = every pair (with <= 7 cameras every pair anyway)
     "tracking": {"max_length": None, "max_gap_frames": 2},  # passed to track_camera
 }
 
@@ -88,9 +96,10 @@ option_constraints = {
     "ransac_iterations": Number(1, 10**5, integer=True),
     "agree_threshold_px": _PX,
     "agree_min_fraction": FRACTION,
-    "min_common_frames": Number(2, 10**6, integer=True),
+    "min_common_frames": (Number(2, 10**6, integer=True), None),
     "max_hypotheses": Number(1, 10**4, integer=True),
     "max_pair_hypotheses": Number(0, 1000, integer=True),
+    "hypothesis_confidence": Number(0, 1, low_open=True, high_open=True),
     "max_fit_points": Number(8, 10**6, integer=True),
     "min_agreeing_pairs": Number(1, 1000, integer=True),
     "refine_iterations": Number(0, 100, integer=True),
@@ -98,7 +107,8 @@ option_constraints = {
     "match_threshold_px": _PX,
     "link_threshold_px": _PX,
     "temporal_window": Number(0, 1000, integer=True),
-    "min_link_votes": Number(1, 10**6, integer=True),
+    "min_link_votes": (Number(1, 10**6, integer=True), None),
+    "pair_graph_degree": (Number(1, 10**4, integer=True), None),
     "tracking": OBJECT,
 }
 tracking_constraints = {"max_length": (COUNT, None), "max_gap_frames": Number(0, 1000, integer=True)}
@@ -111,6 +121,14 @@ def _config(config: dict | None) -> dict:
     tracking = merge_options(config.pop("tracking", None), default_conf["tracking"], "geometric matching tracking",
                              tracking_constraints)
     return {**merge_options(config, default_conf, "geometric matching", option_constraints), "tracking": tracking}
+
+
+def for_recording(conf: dict, poses: dict) -> dict:
+    """``conf`` with the options left None ("auto") set from the recording's length: a 2-frame recording
+    cannot have tracklet pairs sharing 10 frames nor tracklets grouped together in 3."""
+    frames = len({f for per in poses.values() for f in per})
+    auto = {"min_common_frames": min(10, max(2, frames // 2)), "min_link_votes": max(1, min(3, frames))}
+    return {**conf, **{k: v for k, v in auto.items() if conf[k] is None}}
 
 
 def _check_poses(cameras: dict[str, Camera], poses: dict) -> dict:
@@ -145,20 +163,22 @@ def epipolar_cost(camera_a: Camera, kps_a: np.ndarray, camera_b: Camera, kps_b: 
 def estimate_pair_geometries(cameras: dict[str, Camera], poses: dict[str, dict[int, PoseFrame]],
                              tracks: dict[str, list[Track]] | None = None, config: dict | None = None,
                              labels: dict[tuple[str, int], np.ndarray] | None = None,
-                             ) -> dict[tuple[str, str], TrackletPairGeometry]:
+                             previous: dict | None = None) -> dict[tuple[str, str], TrackletPairGeometry]:
     """One essential matrix per camera pair (cam_a < cam_b in ``cameras`` order).
 
     poses: {camera: {frame: PoseFrame}}. tracks: {camera: [Track]} (long tracklets; made with
     ``track_camera(max_length=None)`` when None). labels: {(camera, frame): [P] person ids,
     -1 = none} from another matching; when given, the detections sharing an id give the
     correspondences (one "pair" per person and camera pair) instead of tracklet hypotheses.
-    Camera pairs without a consistent geometry are left out of the result.
+    Camera pairs without a consistent geometry are left out of the result. previous: the result of
+    an earlier call with other labels; pairs whose labelled correspondences did not change keep their
+    geometry, the others are refined from it.
     """
-    conf = _config(config)
     poses = _check_poses(cameras, poses)
+    conf = for_recording(_config(config), poses)
     if tracks is None and labels is None:
         tracks = _make_tracks(cameras, poses, conf)
-    return estimate_all(cameras, poses, tracks, conf, NormalisedKeypoints(cameras, poses, conf), labels)
+    return estimate_all(cameras, poses, tracks, conf, NormalisedKeypoints(cameras, poses, conf), labels, previous)
 
 
 def make_tracks(cameras: dict[str, Camera], poses: dict[str, dict[int, PoseFrame]],
@@ -187,8 +207,8 @@ def match_by_geometry(cameras: dict[str, Camera], poses: dict[str, dict[int, Pos
     entry in file order (-1 = unmatched; ids are consistent over the sequence),
     ``.geometries`` the camera-pair geometries, ``.tracks`` the tracklets, ``.info`` counts.
     """
-    conf = _config(config)
     poses = _check_poses(cameras, poses)
+    conf = for_recording(_config(config), poses)
     if tracks is None:
         tracks = _make_tracks(cameras, poses, conf)
     owner, per_track = track_maps(tracks)

@@ -32,7 +32,11 @@ from pme_sfm.errors import InputError
 from pme_sfm.matching.track_features import TRACK_FEATURE_METHODS
 from pme_sfm.options import BOOL, FRACTION, OBJECT, POSITIVE, Number, OneOf, merge_options
 from pme_sfm.progress import bar
-from pme_sfm.scene import PoseFrame, Scene, load_scene, write_identities
+from pme_sfm.matching.frames import (FrameSamples, build_frame_samples, build_tracks, cluster_frame,  # noqa: F401
+                                     drop_short_lived_ids, epipolar_pair_cost, estimate_num_people,
+                                     frame_cluster_bounds, partition, to_ids)
+from pme_sfm.matching.pair_support import cap_people_per_view, unmatch_unsupported_cameras
+from pme_sfm.scene import Scene, load_scene, write_identities
 
 logger = logging.getLogger(__name__)
 
@@ -86,178 +90,7 @@ option_constraints = {
 }
 
 
-@dataclass
-class FrameSamples:
-    """The detections of one frame over all cameras, the samples of one clustering.
-
-    keys: [(camera, person index in that camera's PoseFrame)] per sample.
-    groups: [N] camera index per sample (the source constraint).
-    X: [N x D] features or None.
-    tracklets: [N] id of the sample's long single-view track (for linking), -1 = none.
-    """
-
-    frame: int
-    keys: list[tuple[str, int]]
-    groups: np.ndarray
-    X: np.ndarray | None
-    tracklets: np.ndarray
-
-    def __len__(self) -> int:
-        return len(self.keys)
-
-
 # ----------------------------------------------------------------------------- helpers (no I/O)
-
-def image_diagonal_px(camera) -> float:
-    return float(np.hypot(camera.width, camera.height))
-
-
-def confident_detections(keypoints: np.ndarray, min_joints: int, min_score: float) -> np.ndarray:
-    """[P] True for detections with at least ``min_joints`` joints scoring >= ``min_score``.
-
-    Real people keep most joints above a moderate score; detector fragments and ghosts do not
-    (on Shelf's real OpenPose output 5 joints >= 0.3 keeps 99.6% of the GT person views).
-    """
-    return (np.asarray(keypoints)[..., 2] >= min_score).sum(-1) >= min_joints
-
-
-def estimate_num_people(scene: Scene, quantile: float = 0.5, min_joints: int = 0,
-                        min_score: float = 0.0) -> tuple[int, dict]:
-    """K from the data: a quantile (default the median) over frames of the largest per-camera count.
-
-    The largest count of one camera is a lower bound of the people present; the median over
-    frames instead of the max ignores the frames where a false detection or fragment adds one
-    (on the synthetic presets, 5-10% false detections per camera and frame make the max, and
-    even the 0.9-quantile, one too high).
-    Returns (K, report with the histogram of the per-frame maxima).
-    """
-    per_frame = []
-    for f in scene.frames:
-        counts = [int(confident_detections(frames[f].keypoints, min_joints, min_score).sum())
-                  for frames in scene.poses.values() if f in frames]
-        per_frame.append(max(counts, default=0))
-    per_frame = np.array(per_frame, dtype=int)
-    if not len(per_frame) or per_frame.max() == 0:
-        return 0, {"method": "estimated", "max_per_camera_histogram": {}}
-    k = int(np.ceil(np.quantile(per_frame, quantile) - 1e-9))
-    values, counts = np.unique(per_frame, return_counts=True)
-    return max(k, 1), {"method": f"estimated: {quantile:g}-quantile over frames of the max "
-                                 "per-camera count",
-                       "max_per_camera_histogram": {int(v): int(c) for v, c in zip(values, counts)}}
-
-
-def frame_cluster_bounds(n_samples: int, groups: np.ndarray, num_people: int) -> tuple[int, int, int]:
-    """(K_f, min_size, max_size) for one frame, always feasible.
-
-    K_f is K, raised to the largest per-camera count (the source constraint needs one cluster
-    per person of a camera), and lowered so every cluster can have two members, but never
-    below that count nor above the number of samples. min_size = 2 when feasible, else
-    n_samples // K_f; max_size = number of cameras in the frame.
-    """
-    n_cams = len(np.unique(groups))
-    most = int(np.bincount(np.unique(groups, return_inverse=True)[1]).max())
-    k = max(min(num_people, n_samples // 2), most)
-    k = min(max(k, 1), n_samples)
-    min_size = 2 if n_samples >= 2 * k else n_samples // k
-    return k, min_size, n_cams
-
-
-def unmatch_single_camera_clusters(labels: np.ndarray, groups: np.ndarray) -> np.ndarray:
-    """Clusters whose members all come from one camera are no cross-view match: -1."""
-    labels = labels.copy()
-    for c in np.unique(labels[labels >= 0]):
-        members = labels == c
-        if len(np.unique(groups[members])) < 2:
-            labels[members] = -1
-    return labels
-
-
-def cluster_frame(samples: FrameSamples, num_people: int, conf: dict,
-                  pair_cost: np.ndarray | None = None) -> np.ndarray:
-    """Per-frame labels [N] with the multi-step clustering; -1 = unmatched."""
-    from pme_sfm.matching.clustering import MultiStepClustering
-
-    n = len(samples)
-    if n == 0:
-        return np.zeros(0, dtype=int)
-    if len(np.unique(samples.groups)) < 2 or num_people < 1:
-        return np.full(n, -1, dtype=int)
-    k, min_size, max_size = frame_cluster_bounds(n, samples.groups, num_people)
-    est = MultiStepClustering(k, min_size=min_size, max_size=max_size, n_init=conf["n_init"],
-                              pair_weight=conf["geometry_weight"],
-                              random_state=conf["random_state"])
-    labels = est.fit_predict(samples.X, groups=samples.groups, pair_cost=pair_cost)
-    return unmatch_single_camera_clusters(labels, samples.groups)
-
-
-def build_tracks(scene: Scene, max_length: int | None) -> dict[str, list]:
-    from pme_sfm.matching.tracking import track_camera
-
-    return {cam: track_camera(scene.poses.get(cam, {}), cam, image_diagonal_px(scene.cameras[cam]),
-                              max_length=max_length)
-            for cam in scene.camera_names if scene.poses.get(cam)}
-
-
-def build_frame_samples(scene: Scene, features: dict | None,
-                        link_tracks: dict[str, list] | None = None, min_joints: int = 0,
-                        min_score: float = 0.0) -> list[FrameSamples]:
-    """One FrameSamples per frame (cameras in scene order, people in file order), holding the
-    detections with ``min_joints`` joints scoring >= ``min_score`` (the others stay -1)."""
-    tracklet_of: dict[tuple[str, int, int], int] = {}
-    for n, tr in enumerate(t for tracks in (link_tracks or {}).values() for t in tracks):
-        for f, d in zip(tr.frames, tr.detections):
-            tracklet_of[(tr.camera, f, d)] = n
-    cam_index = {c: i for i, c in enumerate(scene.camera_names)}
-    out = []
-    for f in scene.frames:
-        keys, groups, feats = [], [], []
-        for cam in scene.camera_names:
-            pf = scene.poses.get(cam, {}).get(f)
-            if pf is None or not len(pf):
-                continue
-            keep = np.flatnonzero(confident_detections(pf.keypoints, min_joints, min_score))
-            keys += [(cam, int(d)) for d in keep]
-            groups += [cam_index[cam]] * len(keep)
-            if features is not None:
-                feats.append(features[(cam, f)][keep])
-        X = np.concatenate(feats) if features is not None and feats else None
-        trk = np.array([tracklet_of.get((c, f, d), -1) for c, d in keys], dtype=int)
-        out.append(FrameSamples(f, keys, np.array(groups, dtype=int), X, trk))
-    return out
-
-
-def epipolar_pair_cost(scene: Scene, samples: FrameSamples, geometries: dict, conf: dict
-                       ) -> np.ndarray:
-    """[N x N] clipped, scaled epipolar distance between samples of different cameras; NaN = none."""
-    from pme_sfm.matching.geometric import epipolar_cost
-
-    n = len(samples)
-    cost = np.full((n, n), np.nan)
-    idx: dict[str, list] = {}
-    det: dict[str, list] = {}  # person entry of each sample: filtered detections are not samples
-    for i, (c, d) in enumerate(samples.keys):
-        idx.setdefault(c, []).append(i)
-        det.setdefault(c, []).append(d)
-    names = list(idx)
-    for ai, a in enumerate(names):
-        for b in names[ai + 1:]:
-            geo, flip = geometries.get((a, b)), False
-            if geo is None and (b, a) in geometries:
-                geo, flip = geometries[(b, a)], True
-            if geo is None:
-                continue
-            ia, ib = np.array(idx[a]), np.array(idx[b])
-            kps_a = scene.poses[a][samples.frame].keypoints[det[a]]
-            kps_b = scene.poses[b][samples.frame].keypoints[det[b]]
-            d = (epipolar_cost(scene.cameras[b], kps_b, scene.cameras[a], kps_a, geo).T if flip
-                 else epipolar_cost(scene.cameras[a], kps_a, scene.cameras[b], kps_b, geo))
-            scale = conf["epipolar_scale_frac"] * 0.5 * (image_diagonal_px(scene.cameras[a])
-                                                         + image_diagonal_px(scene.cameras[b]))
-            d = np.minimum(np.asarray(d, float) / scale, conf["epipolar_max_cost"])
-            d[~np.isfinite(d)] = conf["epipolar_max_cost"]
-            cost[np.ix_(ia, ib)] = d
-            cost[np.ix_(ib, ia)] = d.T
-    return cost
 
 
 def resolve_cues(requested: str, has_features: bool) -> list[str]:
@@ -273,12 +106,6 @@ def resolve_cues(requested: str, has_features: bool) -> list[str]:
                              "--cues geometry)")
         want.remove("appearance")
     return want
-
-
-def _partition(labels: np.ndarray) -> tuple:
-    """A label-permutation-free signature of a clustering."""
-    first = {}
-    return tuple(first.setdefault(int(v), len(first)) if v >= 0 else -1 for v in labels)
 
 
 # ----------------------------------------------------------------------------- stage
@@ -328,97 +155,11 @@ def match_scene(scene: Scene, conf: dict, progress: bool = True) -> tuple[dict, 
     return ids, report
 
 
-def pair_correspondences(scene: Scene, ids: dict[tuple[str, int], np.ndarray], cam_a: str, cam_b: str,
-                         min_score: float) -> tuple[np.ndarray, np.ndarray]:
-    """Joints [M x 2] of cam_a and cam_b that the same id holds in the same frame (both scoring
-    >= ``min_score``)."""
-    xy_a, xy_b = [], []
-    for f, pf_a in scene.poses.get(cam_a, {}).items():
-        pf_b = scene.poses.get(cam_b, {}).get(f)
-        ids_a, ids_b = ids.get((cam_a, f)), ids.get((cam_b, f))
-        if pf_b is None or ids_a is None or ids_b is None:
-            continue
-        for da, pid in enumerate(ids_a):
-            hits = np.flatnonzero(ids_b == pid) if pid >= 0 else ()
-            if len(hits) != 1:
-                continue
-            ka, kb = pf_a.keypoints[da], pf_b.keypoints[hits[0]]
-            ok = (ka[:, 2] >= min_score) & (kb[:, 2] >= min_score)
-            xy_a.append(ka[ok, :2])
-            xy_b.append(kb[ok, :2])
-    if not xy_a:
-        return np.zeros((0, 2)), np.zeros((0, 2))
-    return np.concatenate(xy_a), np.concatenate(xy_b)
-
-
-def unmatch_unsupported_cameras(scene: Scene, ids: dict[tuple[str, int], np.ndarray], min_inlier_ratio: float,
-                                min_score: float, max_points: int = 2000, noise_px: float = 3.0
-                                ) -> tuple[dict[str, float], dict[str, float]]:
-    """Leave unmatched (-1, in place) the cameras whose matches fit no two-view geometry.
-
-    Matching makes clusters of 2..N members whatever the cameras see: two cameras that share no
-    person still get "matches". The joints of true matches fit an essential matrix (inlier ratios
-    0.43-0.99 on pose2sim, Shelf, pizza and the synthetic scenes); those of people who are not the
-    same fit one at 0.18-0.79, so this catches only some such cameras (the reconstruction's rigidity
-    check catches the rest, docs/reliability.md). A camera none of whose pairs reaches
-    ``min_inlier_ratio`` is unmatched. Returns ({"a-b": inlier ratio}, {unmatched camera: its best ratio}).
-    """
-    from pme_sfm.geometry import estimate_essential
-
-    cams = [c for c in scene.camera_names if c in scene.poses]
-    ratios: dict[str, float] = {}
-    best = {c: None for c in cams}
-    for i, a in enumerate(cams):
-        for b in cams[i + 1:]:
-            xy_a, xy_b = pair_correspondences(scene, ids, a, b, min_score)
-            if len(xy_a) < 15:
-                continue
-            if len(xy_a) > max_points:  # evenly spread: RANSAC time grows with the points
-                keep = np.linspace(0, len(xy_a) - 1, max_points).astype(int)
-                xy_a, xy_b = xy_a[keep], xy_b[keep]
-            geo = estimate_essential(scene.cameras[a], scene.cameras[b], xy_a, xy_b, 3.0 * noise_px)
-            ratio = 0.0 if geo is None else float(geo.inliers.mean())
-            ratios[f"{a}-{b}"] = round(ratio, 3)
-            for c in (a, b):
-                best[c] = ratio if best[c] is None else max(best[c], ratio)
-    unsupported = {c: r for c, r in best.items() if r is not None and r < min_inlier_ratio}
-    for (cam, f), v in ids.items():
-        if cam in unsupported:
-            v[:] = -1
-    return ratios, unsupported
-
-
-def cap_people_per_view(scene: Scene, limit: int, min_joint_score: float
-                        ) -> tuple[Scene, dict[tuple[str, int], np.ndarray]]:
-    """The scene with at most ``limit`` detections per camera and frame (those with the most joints
-    scoring >= ``min_joint_score``, then the highest total score), and for each capped view the
-    indices of the kept entries in file order. The scene itself is returned when nothing is capped."""
-    kept: dict[tuple[str, int], np.ndarray] = {}
-    poses = {}
-    for cam, frames in scene.poses.items():
-        poses[cam] = dict(frames)
-        for f, pf in frames.items():
-            if len(pf) <= limit:
-                continue
-            scores = pf.keypoints[..., 2]
-            order = np.lexsort((-scores.sum(1), -(scores >= min_joint_score).sum(1)))
-            keep = np.sort(order[:limit])
-            kept[(cam, f)] = keep
-            poses[cam][f] = PoseFrame(pf.keypoints[keep], None if pf.features is None else pf.features[keep])
-    if not kept:
-        return scene, {}
-    return Scene(root=scene.root, cameras=scene.cameras, poses=poses), kept
-
-
 def _match_scene(scene: Scene, conf: dict, progress: bool = True) -> tuple[dict, dict]:
-    from pme_sfm.matching.identities import link_identities
-    from pme_sfm.matching.track_features import detection_track_features
-
     from pme_sfm.matching import geometric
 
     cues = resolve_cues(conf["cues"], scene.has_features)
     report: dict = {"cues": cues}
-
     if conf["num_people"] is not None:
         k, k_report = int(conf["num_people"]), {"method": "given (num_people)"}
     else:
@@ -428,6 +169,34 @@ def _match_scene(scene: Scene, conf: dict, progress: bool = True) -> tuple[dict,
     report["num_people"] = k
     report["num_people_source"] = k_report
     logger.info("matching with %s; K = %d (%s)", "+".join(cues), k, k_report["method"])
+    timing: dict = {}
+    if "appearance" not in cues:
+        t0 = time.perf_counter()
+        # The geometric matcher makes its own long tracklets (its tracking options).
+        result = geometric.match_by_geometry(scene.cameras, scene.poses, config=conf["geometric"])
+        ids = {key: np.asarray(v, dtype=int) for key, v in result.ids.items()}
+        report["tracking"] = {"enabled": True, "track_length": None, "track_feature": "none",
+                              "num_short_tracks": 0, "num_link_tracks": result.info["num_tracks"]}
+        report["num_pair_geometries"] = len(result.geometries)
+        report["geometry_info"] = result.info
+        timing["geometry_matching_s"] = time.perf_counter() - t0
+    else:
+        ids = _match_by_appearance(scene, conf, k, cues, report, timing, progress)
+    ids, report["short_lived_ids_dropped"] = drop_short_lived_ids(
+        ids, min(int(conf["min_identity_frames"]), len(scene.frames)))
+    # Every (camera, frame) of the scene gets a line, also frames with nobody.
+    for cam, frames in scene.poses.items():
+        for f, pf in frames.items():
+            ids.setdefault((cam, f), np.full(len(pf), -1, dtype=int))
+    report["timing"] = timing
+    return ids, report
+
+
+def _match_by_appearance(scene: Scene, conf: dict, k: int, cues: list[str], report: dict, timing: dict,
+                         progress: bool) -> dict:
+    """PME's matching: track features, per-frame clustering, ids over time; then the geometry rounds."""
+    from pme_sfm.matching.identities import link_identities
+    from pme_sfm.matching.track_features import detection_track_features
 
     method = conf["track_feature"]
     track_length = int(conf["track_length"])
@@ -439,92 +208,55 @@ def _match_scene(scene: Scene, conf: dict, progress: bool = True) -> tuple[dict,
                           "track_feature": method if tracking else "none",
                           "num_short_tracks": sum(map(len, short_tracks.values())),
                           "num_link_tracks": sum(map(len, link_tracks.values()))}
-    timing = {"tracking_s": time.perf_counter() - t0}
+    timing["tracking_s"] = time.perf_counter() - t0
+    features = detection_track_features(
+        scene.poses, [t for ts in short_tracks.values() for t in ts], method if tracking else "none")
+    samples = [s for s in build_frame_samples(scene, features, link_tracks, int(conf["min_confident_joints"]),
+                                              float(conf["min_joint_score"])) if len(s)]
+    t0 = time.perf_counter()
+    per_frame_ms = []
+    labels = {}
+    for s in bar(samples, progress, desc="matching frames", unit="frame"):
+        t1 = time.perf_counter()
+        labels[s.frame] = cluster_frame(s, k, conf)
+        per_frame_ms.append(1e3 * (time.perf_counter() - t1))
+    timing["clustering_s"] = time.perf_counter() - t0
+    timing["clustering_ms_per_frame_median"] = float(np.median(per_frame_ms)) if per_frame_ms else 0.0
+    gids = link_identities(labels, {s.frame: s.tracklets for s in samples},
+                           {s.frame: s.groups for s in samples}, int(conf["link_min_votes"]))
+    ids = to_ids(samples, gids, scene)
+    if "geometry" in cues:
+        t0 = time.perf_counter()
+        ids = _geometry_rounds(scene, conf, k, samples, labels, ids, link_tracks, report, progress)
+        timing["geometry_s"] = time.perf_counter() - t0
+    return ids
 
-    ids: dict[tuple[str, int], np.ndarray] = {}
-    if "appearance" not in cues:
-        t0 = time.perf_counter()
-        # The geometric matcher makes its own long tracklets (its tracking options).
-        result = geometric.match_by_geometry(scene.cameras, scene.poses, config=conf["geometric"])
-        ids = {key: np.asarray(v, dtype=int) for key, v in result.ids.items()}
-        report["num_pair_geometries"] = len(result.geometries)
-        report["geometry_info"] = result.info
-        timing["geometry_matching_s"] = time.perf_counter() - t0
-    else:
-        features = detection_track_features(
-            scene.poses, [t for ts in short_tracks.values() for t in ts], method if tracking else "none")
-        samples = [s for s in build_frame_samples(scene, features, link_tracks,
-                                                  int(conf["min_confident_joints"]),
-                                                  float(conf["min_joint_score"])) if len(s)]
-        t0 = time.perf_counter()
-        per_frame_ms = []
-        labels = {}
-        for s in bar(samples, progress, desc="matching frames", unit="frame"):
-            t1 = time.perf_counter()
-            labels[s.frame] = cluster_frame(s, k, conf)
-            per_frame_ms.append(1e3 * (time.perf_counter() - t1))
-        timing["clustering_s"] = time.perf_counter() - t0
-        timing["clustering_ms_per_frame_median"] = float(np.median(per_frame_ms)) if per_frame_ms else 0.0
+
+def _geometry_rounds(scene, conf, k, samples, labels, ids, link_tracks, report, progress) -> dict:
+    """Re-match with the epipolar costs of the pair geometries of the current matches, until stable."""
+    from pme_sfm.matching import geometric
+    from pme_sfm.matching.identities import link_identities
+
+    rounds, geometries = 0, None
+    for rounds in range(1, int(conf["geometry_iterations"]) + 1):
+        # refined from the previous round's (kept where the matches did not change)
+        geometries = geometric.estimate_pair_geometries(scene.cameras, scene.poses, link_tracks,
+                                                        config=conf["geometric"], labels=ids, previous=geometries)
+        changed = 0
+        new_labels = {}
+        for s in bar(samples, progress, desc=f"re-matching with geometry ({rounds})", unit="frame"):
+            pc = epipolar_pair_cost(scene, s, geometries, conf)
+            new_labels[s.frame] = cluster_frame(s, k, conf, pair_cost=pc)
+            changed += partition(new_labels[s.frame]) != partition(labels[s.frame])
+        labels = new_labels
         gids = link_identities(labels, {s.frame: s.tracklets for s in samples},
                                {s.frame: s.groups for s in samples}, int(conf["link_min_votes"]))
-        ids = _to_ids(samples, gids, scene)
-
-        if "geometry" in cues:
-            t0 = time.perf_counter()
-            rounds = 0
-            for rounds in range(1, int(conf["geometry_iterations"]) + 1):
-                geometries = geometric.estimate_pair_geometries(scene.cameras, scene.poses, link_tracks,
-                                                                config=conf["geometric"], labels=ids)
-                changed = 0
-                new_labels = {}
-                for s in bar(samples, progress, desc=f"re-matching with geometry ({rounds})", unit="frame"):
-                    pc = epipolar_pair_cost(scene, s, geometries, conf)
-                    new_labels[s.frame] = cluster_frame(s, k, conf, pair_cost=pc)
-                    changed += _partition(new_labels[s.frame]) != _partition(labels[s.frame])
-                labels = new_labels
-                gids = link_identities(labels, {s.frame: s.tracklets for s in samples},
-                                       {s.frame: s.groups for s in samples},
-                                       int(conf["link_min_votes"]))
-                ids = _to_ids(samples, gids, scene)
-                logger.info("geometry round %d: %d pair geometries, %d frames changed", rounds,
-                            len(geometries), changed)
-                if changed == 0:
-                    break
-            report["geometry_rounds"] = rounds
-            report["num_pair_geometries"] = len(geometries)
-            timing["geometry_s"] = time.perf_counter() - t0
-
-    ids, report["short_lived_ids_dropped"] = drop_short_lived_ids(
-        ids, min(int(conf["min_identity_frames"]), len(scene.frames)))
-    # Every (camera, frame) of the scene gets a line, also frames with nobody.
-    for cam, frames in scene.poses.items():
-        for f, pf in frames.items():
-            ids.setdefault((cam, f), np.full(len(pf), -1, dtype=int))
-    report["timing"] = timing
-    return ids, report
-
-
-def drop_short_lived_ids(ids: dict[tuple[str, int], np.ndarray], min_frames: int
-                         ) -> tuple[dict[tuple[str, int], np.ndarray], int]:
-    """Unmatch ids seen in fewer than ``min_frames`` frames and number the rest 0, 1, ...
-    by first appearance. Returns (ids, number of ids dropped)."""
-    frames_of: dict[int, set] = {}
-    for (_, f), v in ids.items():
-        for i in v[v >= 0]:
-            frames_of.setdefault(int(i), set()).add(f)
-    kept = sorted((min(fs), i) for i, fs in frames_of.items() if len(fs) >= min_frames)
-    new_id = {i: n for n, (_, i) in enumerate(kept)}
-    out = {key: np.array([new_id.get(int(i), -1) for i in v], dtype=int) for key, v in ids.items()}
-    return out, len(frames_of) - len(kept)
-
-
-def _to_ids(samples: list[FrameSamples], gids: dict[int, np.ndarray], scene: Scene) -> dict:
-    ids: dict[tuple[str, int], np.ndarray] = {}
-    for s in samples:
-        for (cam, d), g in zip(s.keys, gids[s.frame]):
-            if (cam, s.frame) not in ids:
-                ids[(cam, s.frame)] = np.full(len(scene.poses[cam][s.frame]), -1, dtype=int)
-            ids[(cam, s.frame)][d] = g
+        ids = to_ids(samples, gids, scene)
+        logger.info("geometry round %d: %d pair geometries, %d frames changed", rounds, len(geometries), changed)
+        if changed == 0:
+            break
+    report["geometry_rounds"] = rounds
+    report["num_pair_geometries"] = len(geometries or {})
     return ids
 
 

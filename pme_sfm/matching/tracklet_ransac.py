@@ -27,11 +27,13 @@ class TrackletPairGeometry(PairGeometry):
     num_inliers: joint correspondences within the RANSAC threshold of E.
     inlier_ratio: num_inliers / the correspondences E was refined on.
     num_inlier_pairs: tracklet pairs (or labelled person pairs) that agree with E.
+    correspondence_key: identifies the labelled correspondences it was estimated from.
     """
 
     num_inliers: int = 0
     inlier_ratio: float = 0.0
     num_inlier_pairs: int = 0
+    correspondence_key: int = 0  # hash of the correspondences it was refined on (reuse across rounds)
 
 
 def joint_mask(conf: dict) -> np.ndarray:
@@ -98,6 +100,18 @@ class _PairCorrespondences:
     pair_groups: np.ndarray  # [T] number of groups (common frames) per tracklet pair
     pair_slices: list        # per tracklet pair: slice into xa / xb
     pairs: list              # per tracklet pair: (track a, track b)
+    group_frame: np.ndarray  # [G] frame of each group
+    key: int = 0             # hash of the (frame, det_a, det_b) it was collected from
+
+    def score_bound(self) -> int:
+        """The most common frames any E can make agree when each detection has one partner: per frame,
+        the smaller of the numbers of distinct tracklets of a and of b in it."""
+        pa = np.array([p[0] if isinstance(p, tuple) else p for p in self.pairs])[self.group_pair]
+        pb = np.array([p[1] if isinstance(p, tuple) else p for p in self.pairs])[self.group_pair]
+        frames = np.unique(self.group_frame, return_inverse=True)[1]
+        na = np.bincount(np.unique(np.c_[frames, pa], axis=0)[:, 0])
+        nb = np.bincount(np.unique(np.c_[frames, pb], axis=0)[:, 0], minlength=len(na))
+        return int(np.minimum(na, nb[:len(na)]).sum())
 
 
 def _collect(cam_a, cam_b, tracks, norm, conf, detection_pairs=None) -> _PairCorrespondences | None:
@@ -117,7 +131,7 @@ def _collect(cam_a, cam_b, tracks, norm, conf, detection_pairs=None) -> _PairCor
                 pair_ids.append((i, j))
     else:
         pair_ids = list(range(len(detection_pairs)))
-    xa, xb, group, group_pair, pair_groups, slices, pairs = [], [], [], [], [], [], []
+    xa, xb, group, group_pair, pair_groups, slices, pairs, frames = [], [], [], [], [], [], [], []
     n = g = 0
     for pid, triples in zip(pair_ids, detection_pairs):
         start, n_groups = n, 0
@@ -128,14 +142,15 @@ def _collect(cam_a, cam_b, tracks, norm, conf, detection_pairs=None) -> _PairCor
             if k < conf["min_common_joints"]:
                 continue
             xa.append(pa[da][both]); xb.append(pb[db][both])
-            group.append(np.full(k, g)); group_pair.append(len(pairs))
+            group.append(np.full(k, g)); group_pair.append(len(pairs)); frames.append(f)
             g += 1; n += k; n_groups += 1
         if n_groups:
             slices.append(slice(start, n)); pairs.append(pid); pair_groups.append(n_groups)
     if not pairs:
         return None
     return _PairCorrespondences(np.concatenate(xa), np.concatenate(xb), np.concatenate(group),
-                                np.array(group_pair), np.array(pair_groups), slices, pairs)
+                                np.array(group_pair), np.array(pair_groups), slices, pairs, np.array(frames),
+                                hash(tuple(map(tuple, detection_pairs))))
 
 
 def _spread(sel: np.ndarray, max_points: int) -> np.ndarray:
@@ -145,58 +160,133 @@ def _spread(sel: np.ndarray, max_points: int) -> np.ndarray:
     return sel[np.linspace(0, len(sel) - 1, max_points).round().astype(int)]
 
 
-def _refine_pose(xa, xb, R, t, fa, fb, scale_px):
-    """Robust least squares of the symmetric epipolar distance (px) over R, t (|t| = 1)."""
-    from scipy.optimize import least_squares
-    from scipy.spatial.transform import Rotation
+def _rotation(w: np.ndarray) -> np.ndarray:
+    """Rotation matrix of the rotation vector w [3] (Rodrigues)."""
+    angle = float(np.linalg.norm(w))
+    if angle < 1e-12:
+        return np.eye(3) + skew(w)
+    k = skew(w / angle)
+    return np.eye(3) + np.sin(angle) * k + (1 - np.cos(angle)) * k @ k
 
-    def residuals(x):
-        E = skew(x[3:] / np.linalg.norm(x[3:])) @ Rotation.from_rotvec(x[:3]).as_matrix()
-        return symmetric_epipolar_px(E, xa, xb, fa, fb)
 
-    x0 = np.concatenate([Rotation.from_matrix(R).as_rotvec(), t / np.linalg.norm(t)])
-    sol = least_squares(residuals, x0, loss="soft_l1", f_scale=scale_px, max_nfev=100)
+def _refine_pose(xa, xb, R, t, fa, fb, scale_px, max_iterations: int = 20):
+    """Robust least squares of the symmetric epipolar distance (px) over R, t (|t| = 1).
+
+    Levenberg-Marquardt on the soft-L1 cost (scale ``scale_px``) by reweighted Gauss-Newton steps, over
+    a rotation update (3) and a step of t in its tangent plane (2); the Jacobian by forward differences."""
+    def pose(d, R0, t0, basis):
+        t1 = t0 + basis @ d[3:]
+        return _rotation(d[:3]) @ R0, t1 / np.linalg.norm(t1)
+
+    def residuals(R1, t1):
+        return symmetric_epipolar_px(skew(t1) @ R1, xa, xb, fa, fb)
+
+    def cost(r):
+        return float(np.sum(2 * scale_px ** 2 * (np.sqrt(1 + (r / scale_px) ** 2) - 1)))
+
+    R0, t0 = np.asarray(R, float), np.asarray(t, float) / np.linalg.norm(t)
+    r0 = residuals(R0, t0)
+    Rk, tk, rk, ck, lam = R0, t0, r0, cost(r0), 1e-3
+    for _ in range(max_iterations):
+        basis = np.linalg.svd(tk[None])[2][1:].T  # [3 x 2] orthogonal to t
+        h = 1e-6
+        J = np.stack([(residuals(*pose(h * e, Rk, tk, basis)) - rk) / h for e in np.eye(5)], 1)
+        w = 1 / np.sqrt(1 + (rk / scale_px) ** 2)  # IRLS weight of the soft-L1 loss
+        A, g = J.T @ (w[:, None] * J), J.T @ (w * rk)
+        for _ in range(10):
+            step = np.linalg.solve(A + lam * np.diag(np.diag(A) + 1e-12), -g)
+            Rn, tn = pose(step, Rk, tk, basis)
+            rn = residuals(Rn, tn)
+            cn = cost(rn)
+            if cn < ck:
+                break
+            lam *= 10
+        else:
+            break
+        # converged: the cost barely moves (relative, or at 1e-6 px per residual) or the step is tiny
+        done = ck - cn < max(1e-6 * ck, 1e-12 * len(rk)) or np.abs(step).max() < 1e-9
+        Rk, tk, rk, ck, lam = Rn, tn, rn, cn, max(lam / 10, 1e-9)
+        if done:
+            break
     # the refinement must not make things worse (it can only fail on degenerate input)
-    if np.sum(np.minimum(sol.fun, 3 * scale_px)) > np.sum(np.minimum(residuals(x0), 3 * scale_px)):
-        return R, t / np.linalg.norm(t)
-    return Rotation.from_rotvec(sol.x[:3]).as_matrix(), sol.x[3:] / np.linalg.norm(sol.x[3:])
+    if np.sum(np.minimum(rk, 3 * scale_px)) > np.sum(np.minimum(r0, 3 * scale_px)):
+        return R0, t0
+    return Rk, tk
 
 
-def _agreement(E, corr: _PairCorrespondences, fa, fb, conf):
+def _agreement(E, corr: _PairCorrespondences, fa, fb, conf, subset: np.ndarray | None = None):
     """Per tracklet pair: the fraction of its common frames that agree with E [T];
-    per (pair, frame) group: whether it agrees [G]."""
-    d = symmetric_epipolar_px(E, corr.xa, corr.xb, fa, fb)
+    per (pair, frame) group: whether it agrees [G]. subset: the correspondences to use (None = all)."""
+    xa, xb, group = (corr.xa, corr.xb, corr.group) if subset is None else \
+        (corr.xa[subset], corr.xb[subset], corr.group[subset])
+    d = symmetric_epipolar_px(E, xa, xb, fa, fb)
     n_groups = len(corr.group_pair)
-    frame_mean = (np.bincount(corr.group, weights=d, minlength=n_groups)
-                  / np.maximum(np.bincount(corr.group, minlength=n_groups), 1))
+    frame_mean = (np.bincount(group, weights=d, minlength=n_groups)
+                  / np.maximum(np.bincount(group, minlength=n_groups), 1))
     good = frame_mean < conf["agree_threshold_px"]
     fraction = np.bincount(corr.group_pair, weights=good.astype(float),
                            minlength=len(corr.pairs)) / corr.pair_groups
     return fraction, good
 
 
-def _fit_pair(cam_a: Camera, cam_b: Camera, corr: _PairCorrespondences, conf,
-              hypotheses: list[np.ndarray]) -> TrackletPairGeometry | None:
-    """RANSAC over hypotheses (each: indices of the correspondences E is fitted on)."""
+def _search_subset(corr: _PairCorrespondences, per_group: int = 4) -> np.ndarray:
+    """At most ``per_group`` correspondences of each (pair, frame) group, spread over its joints: the
+    hypotheses are ranked on these (3x fewer distances), the winner is refined on all."""
+    starts = np.r_[0, np.flatnonzero(np.diff(corr.group)) + 1]
+    sizes = np.diff(np.r_[starts, len(corr.group)])
+    rank = np.arange(len(corr.group)) - np.repeat(starts, sizes)
+    size = np.repeat(sizes, sizes)
+    return np.flatnonzero((rank == 0) | ((rank * per_group) // size != ((rank - 1) * per_group) // size))
+
+
+def _search(corr: _PairCorrespondences, conf, hypotheses, fa, fb):
+    """The hypothesis whose E makes the most common frames agree: (E, score) or (None, -1).
+
+    hypotheses: [(tracklet-pair indices, correspondence indices)]. A hypothesis made only of pairs that
+    already agree with the best E is skipped (its E would be that one again). The search stops once the
+    best E makes as many frames agree as any E can (``score_bound``), or, as RANSAC does, once the
+    hypotheses tried would have held one of the best E's agreeing pairs with probability
+    ``hypothesis_confidence`` (an inlier share w among the hypotheses: n >= log(1 - confidence) / log(1 - w))."""
+    focal = (fa + fb) / 2
+    best, best_score, best_agree = None, -1.0, np.zeros(len(corr.pairs), bool)
+    bound = corr.score_bound()
+    log_miss = np.log(1 - conf["hypothesis_confidence"])
+    subset = _search_subset(corr)
+    singles = sum(len(used) == 1 for used, _ in hypotheses)
+    tried = 0
+    for used, sel in hypotheses:
+        if best is not None and best_agree[list(used)].all():
+            continue
+        tried += 1
+        sel = _spread(sel, conf["max_fit_points"])
+        E, _ = find_essential(corr.xa[sel], corr.xb[sel], conf["ransac_threshold_px"] / focal, 0.999,
+                              conf["ransac_iterations"], min_points=8, method="usac")
+        if E is None:
+            continue
+        agree = _agreement(E, corr, fa, fb, conf, subset)[0] >= conf["agree_min_fraction"]
+        # score = common frames of agreeing pairs: long consistent overlaps count most
+        score = float(corr.pair_groups[agree].sum())
+        if score > best_score:
+            best, best_score, best_agree = E, score, agree
+        inlier_share = min(best_agree[:len(corr.pairs)].sum() / max(singles, 1), 1.0)
+        if best_score >= bound or (inlier_share >= 1.0 or
+                                   (inlier_share > 0 and tried >= log_miss / np.log(1 - inlier_share))):
+            break
+    return best, best_score
+
+
+def _fit_pair(cam_a: Camera, cam_b: Camera, corr: _PairCorrespondences, conf, hypotheses,
+              start: np.ndarray | None = None) -> TrackletPairGeometry | None:
+    """RANSAC over hypotheses (``_search``), or from the model ``start`` (e.g. the previous round's E),
+    then refined on the correspondences of the agreeing pairs."""
     import cv2
 
     fa, fb = focal_px(cam_a), focal_px(cam_b)
     focal = (fa + fb) / 2
-    best, best_score = None, -1.0
-    for sel in hypotheses:
-        sel = _spread(sel, conf["max_fit_points"])
-        E, _ = find_essential(corr.xa[sel], corr.xb[sel], conf["ransac_threshold_px"] / focal, 0.999,
-                              conf["ransac_iterations"], min_points=8)
-        if E is None:
-            continue
-        agree = _agreement(E, corr, fa, fb, conf)[0] >= conf["agree_min_fraction"]
-        # score = common frames of agreeing pairs: long consistent overlaps count most
-        score = float(corr.pair_groups[agree].sum())
-        if score > best_score:
-            best, best_score = E, score
-    if best is None:
+    E = start if start is not None else _search(corr, conf, hypotheses, fa, fb)[0]
+    if E is None:
         return None
-    E, sel = best, None
+    sel = None
     for _ in range(max(conf["refine_iterations"], 1)):
         fraction, good = _agreement(E, corr, fa, fb, conf)
         agree = fraction >= conf["agree_min_fraction"]
@@ -206,7 +296,7 @@ def _fit_pair(cam_a: Camera, cam_b: Camera, corr: _PairCorrespondences, conf,
         sel_new = np.flatnonzero(agree[corr.group_pair[corr.group]] & good[corr.group])
         fit = _spread(sel_new, 5 * conf["max_fit_points"])
         E_new, _ = find_essential(corr.xa[fit], corr.xb[fit], conf["ransac_threshold_px"] / focal, 0.999,
-                                  min_points=8)
+                                  min_points=8, method="usac")
         if E_new is None:
             break
         E, sel = E_new, sel_new
@@ -226,51 +316,23 @@ def _fit_pair(cam_a: Camera, cam_b: Camera, corr: _PairCorrespondences, conf,
     d = symmetric_epipolar_px(E, corr.xa[sel], corr.xb[sel], fa, fb)
     inl = sel[d < conf["ransac_threshold_px"]]
     agree = _agreement(E, corr, fa, fb, conf)[0] >= conf["agree_min_fraction"]
-    return TrackletPairGeometry(E=E, R=R, t=t, num_inliers=len(inl),
-                        inlier_ratio=len(inl) / len(sel), num_inlier_pairs=int(agree.sum()))
+    return TrackletPairGeometry(E=E, R=R, t=t, num_inliers=len(inl), inlier_ratio=len(inl) / len(sel),
+                                num_inlier_pairs=int(agree.sum()), correspondence_key=corr.key)
 
 
-def estimate_all(cameras, poses, tracks, conf, norm, labels=None):
-    """``geometric.estimate_pair_geometries`` on a checked ``conf`` and normalised keypoints ``norm``."""
-    names = [c for c in cameras if c in poses]
-    out = {}
-    for cam_a, cam_b in itertools.combinations(names, 2):
-        if labels is not None:
-            corr = _collect(cam_a, cam_b, None, norm, conf, _labelled_pairs(cam_a, cam_b, poses, labels))
-            pair_conf = {**conf, "min_agreeing_pairs": 1}  # one labelled person can suffice
-        else:
-            corr, pair_conf = _collect(cam_a, cam_b, tracks, norm, conf), conf
-        if corr is None:
-            logger.info("cameras %s-%s: no common tracklets", cam_a, cam_b)
-            continue
-        if labels is not None:
-            # the labelled correspondences are trusted: one hypothesis made of all of them
-            hyps = [np.arange(len(corr.xa))]
-        else:
-            hyps = _hypotheses(corr, conf)
-        geom = _fit_pair(cameras[cam_a], cameras[cam_b], corr, pair_conf, hyps)
-        if geom is None:
-            logger.info("cameras %s-%s: no consistent epipolar geometry", cam_a, cam_b)
-            continue
-        logger.info("cameras %s-%s: %d agreeing pairs, %d inlier joints (%.0f%%)", cam_a, cam_b,
-                    geom.num_inlier_pairs, geom.num_inliers, 100 * geom.inlier_ratio)
-        out[(cam_a, cam_b)] = geom
-    return out
-
-
-def _hypotheses(corr: _PairCorrespondences, conf) -> list[np.ndarray]:
-    """Correspondence index sets to fit E on: single tracklet pairs (longest overlap first),
+def _hypotheses(corr: _PairCorrespondences, conf) -> list[tuple[tuple[int, ...], np.ndarray]]:
+    """(tracklet pairs, correspondence indices) to fit E on: single tracklet pairs (longest overlap first),
     then unions of two pairs of distinct people (a person standing still alone is a nearly
     degenerate structure; two people apart constrain E much better)."""
     order = np.argsort(-corr.pair_groups, kind="stable")
     span = [np.arange(corr.pair_slices[p].start, corr.pair_slices[p].stop) for p in range(len(corr.pairs))]
-    hyps = [span[p] for p in order[:conf["max_hypotheses"]]]
+    hyps = [((int(p),), span[p]) for p in order[:conf["max_hypotheses"]]]
     top = order[:conf["max_pair_hypotheses"]]
     for p, q in itertools.combinations(top, 2):
         (ia, ib), (ja, jb) = corr.pairs[p], corr.pairs[q]
         if ia != ja and ib != jb:
             half = conf["max_fit_points"] // 2
-            hyps.append(np.concatenate([_spread(span[p], half), _spread(span[q], half)]))
+            hyps.append(((int(p), int(q)), np.concatenate([_spread(span[p], half), _spread(span[q], half)])))
     return hyps
 
 
