@@ -172,13 +172,21 @@ def estimate_essential(cam_a: Camera, cam_b: Camera, xy_a: np.ndarray, xy_b: np.
 
 def symmetric_epipolar_px(E: np.ndarray, xa: np.ndarray, xb: np.ndarray, fa: float,
                            fb: float) -> np.ndarray:
-    """Symmetric epipolar distance (px) of normalised correspondences xa, xb [... x 2] (broadcast)."""
+    """Symmetric epipolar distance (px) of normalised correspondences xa, xb [... x 2] (broadcast).
+
+    E: [3 x 3], or a stack [K x 3 x 3] with one E per leading index of the points ([K x ... x 2]);
+    fa, fb: numbers, or arrays that broadcast with the result."""
     E = np.asarray(E, float)
     a0, a1, b0, b1 = xa[..., 0], xa[..., 1], xb[..., 0], xb[..., 1]
+    tail = (1,) * (max(np.ndim(a0), np.ndim(b0)) - 1)
+
+    def e(i, j):
+        return E[i, j] if E.ndim == 2 else E[:, i, j].reshape((-1,) + tail)
+
     # E x_a: the line in b; E^T x_b: the line in a (written out: no homogeneous copies of the points)
-    lb0, lb1 = E[0, 0] * a0 + E[0, 1] * a1 + E[0, 2], E[1, 0] * a0 + E[1, 1] * a1 + E[1, 2]
-    lb2 = E[2, 0] * a0 + E[2, 1] * a1 + E[2, 2]
-    la0, la1 = E[0, 0] * b0 + E[1, 0] * b1 + E[2, 0], E[0, 1] * b0 + E[1, 1] * b1 + E[2, 1]
+    lb0, lb1 = e(0, 0) * a0 + e(0, 1) * a1 + e(0, 2), e(1, 0) * a0 + e(1, 1) * a1 + e(1, 2)
+    lb2 = e(2, 0) * a0 + e(2, 1) * a1 + e(2, 2)
+    la0, la1 = e(0, 0) * b0 + e(1, 0) * b1 + e(2, 0), e(0, 1) * b0 + e(1, 1) * b1 + e(2, 1)
     num = np.abs(b0 * lb0 + b1 * lb1 + lb2)
     d_b = num / np.maximum(np.sqrt(lb0 * lb0 + lb1 * lb1), 1e-12) * fb
     d_a = num / np.maximum(np.sqrt(la0 * la0 + la1 * la1), 1e-12) * fa

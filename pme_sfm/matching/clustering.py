@@ -96,16 +96,27 @@ def size_constrained_assignment(cost: np.ndarray, min_size: int, max_size: int,
     raise ValueError(f"{solver=} but expected one of {SOLVERS}.")
 
 
-def kmeans_plusplus_seeds(X: np.ndarray, n_clusters: int, rng: np.random.Generator) -> np.ndarray:
-    """k-means++ seeding (Arthur & Vassilvitskii 2007): indices [K] of the initial centres."""
+def kmeans_plusplus_seeds(X: np.ndarray, n_clusters: int, rng: np.random.Generator,
+                          sq_dist: np.ndarray | None = None) -> np.ndarray:
+    """k-means++ seeding (Arthur & Vassilvitskii 2007): indices [K] of the initial centres.
+
+    sq_dist: [N x N] squared distances between the samples, when computed once for several seedings."""
     n = len(X)
+
+    def from_sample(i):
+        return sq_dist[i] if sq_dist is not None else ((X - X[i]) ** 2).sum(1)
+
     seeds = [int(rng.integers(n))]
-    d2 = ((X - X[seeds[0]]) ** 2).sum(1)
+    d2 = from_sample(seeds[0])
     for _ in range(1, n_clusters):
         total = d2.sum()
-        nxt = int(rng.choice(n, p=d2 / total)) if total > 0 else int(rng.integers(n))
+        if total > 0:  # rng.choice(n, p=d2 / total), written out (the same draw, without its checks)
+            cdf = np.cumsum(d2 / total)
+            nxt = min(int(np.searchsorted(cdf / cdf[-1], rng.random(), side="right")), n - 1)
+        else:
+            nxt = int(rng.integers(n))
         seeds.append(nxt)
-        d2 = np.minimum(d2, ((X - X[nxt]) ** 2).sum(1))
+        d2 = np.minimum(d2, from_sample(nxt))
     return np.array(seeds)
 
 
@@ -113,8 +124,9 @@ def cluster_means(X: np.ndarray, labels: np.ndarray, fallback: np.ndarray) -> np
     """Mean of each cluster's members [K x D]; clusters without members keep ``fallback``."""
     k = len(fallback)
     valid = labels >= 0
-    sums = np.zeros_like(fallback)
-    np.add.at(sums, labels[valid], X[valid])
+    member = np.zeros((k, len(X)))
+    member[labels[valid], np.flatnonzero(valid)] = 1.0  # one matrix product instead of np.add.at (20x slower)
+    sums = member @ X
     counts = np.bincount(labels[valid], minlength=k)
     out = fallback.copy()
     has = counts > 0
@@ -123,18 +135,20 @@ def cluster_means(X: np.ndarray, labels: np.ndarray, fallback: np.ndarray) -> np
 
 
 def pair_cost_to_clusters(pair_cost: np.ndarray, labels: np.ndarray, groups: np.ndarray,
-                          n_clusters: int, neutral: float) -> np.ndarray:
+                          n_clusters: int, neutral: float, usable: np.ndarray | None = None) -> np.ndarray:
     """Mean pairwise cost [N x K] of each sample to the other-camera members of each cluster.
 
-    pair_cost [N x N] (NaN = unknown); a cluster with no usable member gets ``neutral``.
-    """
+    pair_cost [N x N] (NaN = unknown); a cluster with no usable member gets ``neutral``. usable: the
+    [N x N] mask of known costs between different cameras, when computed once for many calls (then
+    ``pair_cost`` may hold anything where it is False)."""
     n = len(labels)
     onehot = np.zeros((n, n_clusters))
     valid = labels >= 0
     onehot[np.flatnonzero(valid), labels[valid]] = 1.0
-    usable = np.isfinite(pair_cost) & (groups[:, None] != groups[None, :])
-    c = np.where(usable, pair_cost, 0.0)
-    total = c @ onehot
+    if usable is None:
+        usable = np.isfinite(pair_cost) & (groups[:, None] != groups[None, :])
+        pair_cost = np.where(usable, pair_cost, 0.0)
+    total = pair_cost @ onehot
     count = usable.astype(float) @ onehot
     return np.where(count > 0, total / np.maximum(count, 1), neutral)
 
@@ -275,16 +289,14 @@ class MultiStepClustering(ClusterMixin, BaseEstimator):
                              f"{REASSIGN_ORDERS}.")
         return X, groups, pair_cost, k, min_size, max_size
 
-    def _kmeans(self, X, groups, pair_cost, k, min_size, max_size, rng):
-        centers = X[kmeans_plusplus_seeds(X, k, rng)].copy()
+    def _kmeans(self, X, groups, pair, k, min_size, max_size, rng, sq_dist):
+        """One restart. pair: None or (pair_cost with 0 where unusable, usable mask, neutral cost)."""
+        centers = X[kmeans_plusplus_seeds(X, k, rng, sq_dist)].copy()
         labels = None
-        neutral = float(np.nanmedian(pair_cost)) if pair_cost is not None and \
-            np.isfinite(pair_cost).any() else 0.0
         for it in range(1, int(self.max_iter) + 1):
             cost = half_sq_distances(X, centers)
-            if pair_cost is not None and labels is not None:
-                cost = cost + self.pair_weight * pair_cost_to_clusters(pair_cost, labels, groups,
-                                                                       k, neutral)
+            if pair is not None and labels is not None:
+                cost = cost + self.pair_weight * pair_cost_to_clusters(pair[0], labels, groups, k, pair[2], pair[1])
             new = size_constrained_assignment(cost, min_size, max_size, self.solver)
             centers = cluster_means(X, new, centers)
             if labels is not None and np.array_equal(new, labels):
@@ -292,9 +304,8 @@ class MultiStepClustering(ClusterMixin, BaseEstimator):
                 break
             labels = new
         cost = half_sq_distances(X, centers)
-        if pair_cost is not None:
-            cost = cost + self.pair_weight * pair_cost_to_clusters(pair_cost, labels, groups, k,
-                                                                   neutral)
+        if pair is not None:
+            cost = cost + self.pair_weight * pair_cost_to_clusters(pair[0], labels, groups, k, pair[2], pair[1])
         return labels, centers, float(cost[np.arange(len(X)), labels].sum()), it, cost
 
     def fit(self, X, y=None, groups=None, pair_cost=None):
@@ -306,9 +317,17 @@ class MultiStepClustering(ClusterMixin, BaseEstimator):
         """
         X, groups, pair_cost, k, min_size, max_size = self._validate(X, groups, pair_cost)
         rng = np.random.default_rng(self.random_state)
+        pair = None
+        if pair_cost is not None:  # what every restart and iteration needs, once
+            usable = np.isfinite(pair_cost) & (groups[:, None] != groups[None, :])
+            neutral = float(np.nanmedian(pair_cost)) if np.isfinite(pair_cost).any() else 0.0
+            pair = (np.where(usable, pair_cost, 0.0), usable, neutral)
+        sq = (X * X).sum(1)
+        # squared distances for the k-means++ seedings of all restarts (one product, not N per restart)
+        sq_dist = np.maximum(sq[:, None] - 2.0 * X @ X.T + sq[None], 0.0) if len(X) <= 4000 else None
         best = None
         for _ in range(max(int(self.n_init), 1)):
-            run = self._kmeans(X, groups, pair_cost, k, min_size, max_size, rng)
+            run = self._kmeans(X, groups, pair, k, min_size, max_size, rng, sq_dist)
             if best is None or run[2] < best[2] - 1e-12:
                 best = run
         labels, centers, self.inertia_, self.n_iter_, cost = best
@@ -323,10 +342,8 @@ class MultiStepClustering(ClusterMixin, BaseEstimator):
             kept[violators] = -1
             centers = cluster_means(X, kept, centers)
             cost = half_sq_distances(X, centers)
-            if pair_cost is not None:
-                neutral = float(np.nanmedian(pair_cost)) if np.isfinite(pair_cost).any() else 0.0
-                cost = cost + self.pair_weight * pair_cost_to_clusters(pair_cost, kept, groups, k,
-                                                                       neutral)
+            if pair is not None:
+                cost = cost + self.pair_weight * pair_cost_to_clusters(pair[0], kept, groups, k, pair[2], pair[1])
             dist = np.sqrt(2.0 * np.maximum(cost, 0.0))
             labels = reassign_violators(dist, kept, groups, violators, max_size,
                                         self.reassign_order)

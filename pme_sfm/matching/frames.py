@@ -151,35 +151,42 @@ def build_frame_samples(scene: Scene, features: dict | None,
 
 def epipolar_pair_cost(scene: Scene, samples: FrameSamples, geometries: dict, conf: dict
                        ) -> np.ndarray:
-    """[N x N] clipped, scaled epipolar distance between samples of different cameras; NaN = none."""
-    from pme_sfm.matching.geometric import epipolar_cost
+    """[N x N] clipped, scaled epipolar distance between samples of different cameras; NaN = none.
+
+    The distances are ``geometric.epipolar_cost``'s (mean symmetric epipolar distance over the joints
+    both see, its default joint score and joints), for every pair of samples whose cameras have a
+    geometry at once: one stack of essential matrices, no loop over camera pairs."""
+    from pme_sfm.geometry import symmetric_epipolar_px
+    from pme_sfm.matching.geometric import default_conf as geometric_conf
+    from pme_sfm.matching.tracklet_ransac import focal_px, joint_mask, normalise_keypoints
 
     n = len(samples)
     cost = np.full((n, n), np.nan)
-    idx: dict[str, list] = {}
-    det: dict[str, list] = {}  # person entry of each sample: filtered detections are not samples
-    for i, (c, d) in enumerate(samples.keys):
-        idx.setdefault(c, []).append(i)
-        det.setdefault(c, []).append(d)
-    names = list(idx)
-    for ai, a in enumerate(names):
-        for b in names[ai + 1:]:
-            geo, flip = geometries.get((a, b)), False
-            if geo is None and (b, a) in geometries:
-                geo, flip = geometries[(b, a)], True
-            if geo is None:
-                continue
-            ia, ib = np.array(idx[a]), np.array(idx[b])
-            kps_a = scene.poses[a][samples.frame].keypoints[det[a]]
-            kps_b = scene.poses[b][samples.frame].keypoints[det[b]]
-            d = (epipolar_cost(scene.cameras[b], kps_b, scene.cameras[a], kps_a, geo).T if flip
-                 else epipolar_cost(scene.cameras[a], kps_a, scene.cameras[b], kps_b, geo))
-            scale = conf["epipolar_scale_frac"] * 0.5 * (image_diagonal_px(scene.cameras[a])
-                                                         + image_diagonal_px(scene.cameras[b]))
-            d = np.minimum(np.asarray(d, float) / scale, conf["epipolar_max_cost"])
-            d[~np.isfinite(d)] = conf["epipolar_max_cost"]
-            cost[np.ix_(ia, ib)] = d
-            cost[np.ix_(ib, ia)] = d.T
+    cams = list(dict.fromkeys(c for c, _ in samples.keys))  # scene order, as the geometries' keys
+    cam_of = np.array([cams.index(c) for c, _ in samples.keys], dtype=int)
+    pair_index = np.full((len(cams), len(cams)), -1)
+    stack = []
+    for (a, b), geo in geometries.items():
+        if a in cams and b in cams:
+            pair_index[cams.index(a), cams.index(b)] = len(stack)
+            stack.append(geo.E)
+    I, J = np.triu_indices(n, 1)
+    which = pair_index[cam_of[I], cam_of[J]]
+    I, J, which = I[which >= 0], J[which >= 0], which[which >= 0]
+    if not len(I):
+        return cost
+    joints = joint_mask({"use_face_joints": False})
+    xy, seen = zip(*(normalise_keypoints(scene.cameras[c], scene.poses[c][samples.frame].keypoints[[d]],
+                                         geometric_conf["min_joint_score"], joints) for c, d in samples.keys))
+    xy, seen = np.concatenate(xy), np.concatenate(seen)
+    focal = np.array([focal_px(scene.cameras[c]) for c in cams])[cam_of]
+    diag = np.array([image_diagonal_px(scene.cameras[c]) for c in cams])[cam_of]
+    dist = symmetric_epipolar_px(np.stack(stack)[which], xy[I], xy[J], focal[I, None], focal[J, None])
+    both = seen[I] & seen[J]
+    mean = np.where(both, dist, 0.0).sum(1) / np.maximum(both.sum(1), 1)
+    scale = conf["epipolar_scale_frac"] * 0.5 * (diag[I] + diag[J])
+    d = np.where(both.any(1), np.minimum(mean / scale, conf["epipolar_max_cost"]), conf["epipolar_max_cost"])
+    cost[I, J] = cost[J, I] = d
     return cost
 
 
