@@ -74,6 +74,29 @@ def test_assignment_is_exact(min_size, max_size):
     assert cost[np.arange(n), a].sum() == pytest.approx(cost[np.arange(n), b].sum())
 
 
+@pytest.mark.parametrize("seed", range(4))
+def test_nearest_cluster_shortcut_is_the_exact_optimum(seed):
+    """Separated clusters: every sample's nearest cluster meets the bounds, and the shortcut that returns
+    it without solving gives the optimum the LP finds."""
+    rng = np.random.default_rng(seed)
+    k = 3
+    cost = rng.random((31 * k, k)) + 5.0
+    truth = rng.permutation(np.repeat(np.arange(k), 31))
+    cost[np.arange(len(truth)), truth] -= 5.0
+    labels = size_constrained_assignment(cost, 2, 31, "assignment")
+    lp = size_constrained_assignment(cost, 2, 31, "linprog")
+    np.testing.assert_array_equal(labels, truth)
+    np.testing.assert_array_equal(labels, lp)
+    # bounds the nearest clusters break (50 nearest to one cluster of at most 40): solved, still exact
+    crowd = rng.permutation(np.repeat(np.arange(k), [50, 30, 13]))
+    cost = rng.random((len(crowd), k)) + 5.0
+    cost[np.arange(len(crowd)), crowd] -= 5.0
+    tight = size_constrained_assignment(cost, 2, 40, "assignment")
+    assert np.bincount(tight, minlength=k).max() <= 40
+    assert cost[np.arange(len(crowd)), tight].sum() == pytest.approx(
+        cost[np.arange(len(crowd)), size_constrained_assignment(cost, 2, 40, "linprog")].sum())
+
+
 def test_assignment_matches_brute_force():
     rng = np.random.default_rng(3)
     cost = rng.random((7, 3))

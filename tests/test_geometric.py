@@ -196,3 +196,57 @@ def test_shelf_keypoints_only_high_f_score(tmp_path):
         (np.concatenate([result.ids[(c, f)] for c in poses]),
          np.concatenate([gt.identities[(c, f)] for c in poses])) for f in frames)
     assert scores["f_score"] >= 0.95, scores
+
+
+def test_camera_graph_matches_as_well_as_every_pair(synth_scene):
+    """With many cameras a spanning set of strong pairs (pair_graph_degree) is enough to match the people."""
+    from pme_sfm.metrics import pooled_clustering_scores
+    from pme_sfm.scene import load_scene, read_gt
+
+    root = synth_scene("default", num_frames=30, num_cameras=10, features=False)
+    scene, gt = load_scene(root), read_gt(root)
+    scores, pairs = {}, {}
+    for degree in (None, 3):
+        result = match_by_geometry(scene.cameras, scene.poses, config={"pair_graph_degree": degree})
+        scores[degree] = pooled_clustering_scores(
+            (np.concatenate([result.ids[(c, f)] for c in scene.camera_names]),
+             np.concatenate([gt.identities[(c, f)] for c in scene.camera_names])) for f in scene.frames)["f_score"]
+        pairs[degree] = result.info["num_camera_pairs_with_geometry"]
+    assert pairs[3] <= 0.6 * pairs[None], pairs  # of the 45 pairs of 10 cameras
+    assert scores[3] >= scores[None] - 0.02 and scores[3] >= 0.9, (scores, pairs)
+
+
+def test_labelled_geometries_are_kept_or_refined_from_the_previous_round(scene):
+    cameras, poses, truth, extr = scene
+    first = estimate_pair_geometries(cameras, poses, labels=truth)
+    again = estimate_pair_geometries(cameras, poses, labels=truth, previous=first)
+    assert all(again[p] is first[p] for p in first)  # same matches: same geometry, nothing re-estimated
+    fewer = {k: np.where(np.arange(len(v)) == 0, -1, v) if k[1] % 2 else v for k, v in truth.items()}
+    refined = estimate_pair_geometries(cameras, poses, labels=fewer, previous=first)
+    fresh = estimate_pair_geometries(cameras, poses, labels=fewer)
+    assert set(refined) == set(fresh) == set(first)
+    for (a, b), g in refined.items():
+        R_true, _ = relative_pose(extr, a, b)
+        assert rotation_error_deg(g.R, R_true) <= rotation_error_deg(fresh[(a, b)].R, R_true) + 0.2
+
+
+def test_short_recording_matches_with_the_defaults(tmp_path):
+    """A real dome (CMU Panoptic HD cameras), 3 people, 2 frames: the defaults suit a 2-frame recording."""
+    from pme_sfm.datasets import convert
+    from pme_sfm.metrics import pooled_clustering_scores
+    from pme_sfm.scene import load_scene, read_gt
+
+    src = SHARED / "data" / "panoptic" / "160906_band1"
+    if not src.is_dir():
+        pytest.skip(f"real data not available: {src} is missing (set PME_SFM_SHARED)")
+    root = convert.main("panoptic", src, tmp_path / "dome", {"num_cameras": 12, "noise_px": 2.0})
+    scene, gt = load_scene(root), read_gt(root)
+    result = match_by_geometry(scene.cameras, scene.poses)
+    ids = np.concatenate([v for v in result.ids.values()])
+    assert (ids >= 0).mean() > 0.9 and len(np.unique(ids[ids >= 0])) == 3
+    score = pooled_clustering_scores(
+        (np.concatenate([result.ids[(c, f)] for c in scene.camera_names]),
+         np.concatenate([gt.identities[(c, f)] for c in scene.camera_names])) for f in scene.frames)
+    assert score["f_score"] >= 0.95, score
+    with pytest.raises(ValueError, match="min_common_frames"):
+        match_by_geometry(scene.cameras, scene.poses, config={"min_common_frames": 1})

@@ -87,3 +87,47 @@ def test_smoothed_costs_equal_the_loop_version(window):
     for (a, b, f) in raw:
         want = raw[(a, b, f)] if window == 0 else reference_smoothed(raw, a, b, f, owner, per_track, window)
         np.testing.assert_allclose(got[(a, b, f)], want, rtol=1e-12)
+
+
+def test_epipolar_pair_cost_equals_the_per_pair_costs(synth_scene):
+    """The stacked epipolar costs of a frame are geometric.epipolar_cost's, pair by pair, clipped and scaled."""
+    from types import SimpleNamespace
+
+    from pme_sfm.matching.frames import build_frame_samples, epipolar_pair_cost, image_diagonal_px
+    from pme_sfm.matching.geometric import epipolar_cost
+    from pme_sfm.matching.match_people import merge_conf
+    from pme_sfm.scene import load_scene, read_gt
+
+    root = synth_scene("default", num_frames=6, num_cameras=6)
+    scene, gt = load_scene(root), read_gt(root)
+    conf = merge_conf({})
+    rng = np.random.default_rng(0)
+    names = scene.camera_names
+    # some pairs without a geometry; the E's need not be true ones for the comparison
+    geometries = {(a, b): SimpleNamespace(E=rng.normal(size=(3, 3)) if k % 3 else gt_E(gt, a, b))
+                  for k, (a, b) in enumerate(itertools.combinations(names, 2)) if k % 4}
+    for s in build_frame_samples(scene, None, None, 5, 0.3):
+        got = epipolar_pair_cost(scene, s, geometries, conf)
+        want = np.full_like(got, np.nan)
+        for (a, b), geo in geometries.items():
+            ia = [i for i, (c, _) in enumerate(s.keys) if c == a]
+            ib = [i for i, (c, _) in enumerate(s.keys) if c == b]
+            if not ia or not ib:
+                continue
+            d = epipolar_cost(scene.cameras[a], scene.poses[a][s.frame].keypoints[[s.keys[i][1] for i in ia]],
+                              scene.cameras[b], scene.poses[b][s.frame].keypoints[[s.keys[i][1] for i in ib]], geo)
+            scale = conf["epipolar_scale_frac"] * 0.5 * (image_diagonal_px(scene.cameras[a])
+                                                         + image_diagonal_px(scene.cameras[b]))
+            d = np.minimum(d / scale, conf["epipolar_max_cost"])
+            d[~np.isfinite(d)] = conf["epipolar_max_cost"]
+            want[np.ix_(ia, ib)] = d
+            want[np.ix_(ib, ia)] = d.T
+        np.testing.assert_allclose(got, want, rtol=1e-12, equal_nan=True)
+
+
+def gt_E(gt, a, b):
+    from pme_sfm.geometry import skew
+
+    (Ra, ta), (Rb, tb) = gt.cam_from_world[a], gt.cam_from_world[b]
+    R = Rb @ Ra.T
+    return skew(tb - R @ ta) @ R
