@@ -9,7 +9,10 @@ For users with keypoints only (e.g. Shelf: OpenPose detections, no images). Thre
    the common frames of all the other tracklet pairs whose joints agree with it (symmetric
    epipolar distance in pixels) over most of their common frames; the best one is refined on
    the correspondences of all its agreeing pairs. With labels from an appearance matching,
-   the labelled correspondences are used instead of hypotheses.
+   the labelled correspondences are used instead of hypotheses (and an earlier round's geometry
+   is kept, or refined from, when given). Cost (docs/scale.md): the search skips hypotheses its best
+   E already explains and stops as RANSAC does; with many cameras only a spanning set of strong
+   camera pairs gets a geometry (``pair_graph``).
 2. Per frame, the cross-view cost of two detections is the mean symmetric epipolar distance
    of the joints both see, smoothed over a short window along their tracklets (median), and
    detections are grouped across cameras by average-linkage agglomeration under the source
