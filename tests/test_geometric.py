@@ -216,7 +216,7 @@ def test_camera_graph_matches_as_well_as_every_pair(synth_scene):
     assert scores[3] >= scores[None] - 0.02 and scores[3] >= 0.9, (scores, pairs)
 
 
-def test_labelled_geometries_are_kept_or_refined_from_the_previous_round(scene):
+def test_labelled_geometries_are_kept_from_the_previous_round_when_unchanged(scene):
     cameras, poses, truth, extr = scene
     first = estimate_pair_geometries(cameras, poses, labels=truth)
     again = estimate_pair_geometries(cameras, poses, labels=truth, previous=first)

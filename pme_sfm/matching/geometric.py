@@ -10,7 +10,7 @@ For users with keypoints only (e.g. Shelf: OpenPose detections, no images). Thre
    epipolar distance in pixels) over most of their common frames; the best one is refined on
    the correspondences of all its agreeing pairs. With labels from an appearance matching,
    the labelled correspondences are used instead of hypotheses (and an earlier round's geometry
-   is kept, or refined from, when given). Cost (docs/scale.md): the search skips hypotheses its best
+   is kept for a pair whose correspondences did not change). Cost (docs/scale.md): the search skips hypotheses its best
    E already explains and stops as RANSAC does; with many cameras only a spanning set of strong
    camera pairs gets a geometry (``pair_graph``).
 2. Per frame, the cross-view cost of two detections is the mean symmetric epipolar distance
@@ -175,7 +175,7 @@ def estimate_pair_geometries(cameras: dict[str, Camera], poses: dict[str, dict[i
     correspondences (one "pair" per person and camera pair) instead of tracklet hypotheses.
     Camera pairs without a consistent geometry are left out of the result. previous: the result of
     an earlier call with other labels; pairs whose labelled correspondences did not change keep their
-    geometry, the others are refined from it.
+    geometry, the others are estimated afresh.
     """
     poses = _check_poses(cameras, poses)
     conf = for_recording(_config(config), poses)

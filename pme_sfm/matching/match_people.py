@@ -239,7 +239,7 @@ def _geometry_rounds(scene, conf, k, samples, labels, ids, link_tracks, report, 
 
     rounds, geometries = 0, None
     for rounds in range(1, int(conf["geometry_iterations"]) + 1):
-        # refined from the previous round's (kept where the matches did not change)
+        # a pair whose matches did not change keeps the previous round's geometry
         geometries = geometric.estimate_pair_geometries(scene.cameras, scene.poses, link_tracks,
                                                         config=conf["geometric"], labels=ids, previous=geometries)
         changed = 0

@@ -27,7 +27,7 @@ def estimate_all(cameras, poses, tracks, conf, norm, labels=None, previous=None)
     only tried while one of its cameras has fewer than k geometries, and then pairs joining
     disconnected parts of the camera graph (a spanning set of strong pairs, not all C(C-1)/2).
     previous: {(cam_a, cam_b): TrackletPairGeometry} of an earlier round; with labels, a pair whose
-    labelled correspondences did not change keeps its geometry, the others are refined from it.
+    labelled correspondences did not change keeps its geometry (the others are estimated afresh).
     """
     names = [c for c in cameras if c in poses]
     candidates = []
@@ -79,11 +79,12 @@ def _estimate_pair(cameras, cam_a, cam_b, corr, conf, labelled: bool, previous) 
     if labelled and previous is not None and previous.correspondence_key == corr.key:
         return previous  # the same correspondences as in the previous round: the same geometry
     if labelled:
-        # the labelled correspondences are trusted: one hypothesis made of all of them, or the last model
+        # The labelled correspondences are trusted: one hypothesis made of all of them. OpenCV's RANSAC as
+        # before: on pizza (one instant, ~40 correspondences per pair) USAC's fits, or a start from the
+        # previous round's E, end in other matches that leave a camera unregistered.
         pair_conf = {**conf, "min_agreeing_pairs": 1}  # one labelled person can suffice
         hyps = [(tuple(range(len(corr.pairs))), np.arange(len(corr.xa)))]
-        geom = _fit_pair(cameras[cam_a], cameras[cam_b], corr, pair_conf, hyps,
-                         start=None if previous is None else previous.E)
+        geom = _fit_pair(cameras[cam_a], cameras[cam_b], corr, pair_conf, hyps, method="ransac")
     else:
         geom = _fit_pair(cameras[cam_a], cameras[cam_b], corr, conf, _hypotheses(corr, conf))
     if geom is not None:

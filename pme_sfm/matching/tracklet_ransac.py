@@ -276,14 +276,20 @@ def _search(corr: _PairCorrespondences, conf, hypotheses, fa, fb):
 
 
 def _fit_pair(cam_a: Camera, cam_b: Camera, corr: _PairCorrespondences, conf, hypotheses,
-              start: np.ndarray | None = None) -> TrackletPairGeometry | None:
-    """RANSAC over hypotheses (``_search``), or from the model ``start`` (e.g. the previous round's E),
-    then refined on the correspondences of the agreeing pairs."""
+              method: str = "usac") -> TrackletPairGeometry | None:
+    """RANSAC over hypotheses (``_search``), then refined on the correspondences of the agreeing pairs.
+    method: the essential-matrix RANSAC of the refits (``geometry.find_essential``)."""
     import cv2
 
     fa, fb = focal_px(cam_a), focal_px(cam_b)
     focal = (fa + fb) / 2
-    E = start if start is not None else _search(corr, conf, hypotheses, fa, fb)[0]
+    if len(hypotheses) == 1:  # one hypothesis (labelled correspondences): fitted as the refits are
+        used, sel = hypotheses[0]
+        E = find_essential(corr.xa[_spread(sel, conf["max_fit_points"])], corr.xb[_spread(sel, conf["max_fit_points"])],
+                           conf["ransac_threshold_px"] / focal, 0.999, conf["ransac_iterations"], min_points=8,
+                           method=method)[0]
+    else:
+        E = _search(corr, conf, hypotheses, fa, fb)[0]
     if E is None:
         return None
     sel = None
@@ -296,7 +302,7 @@ def _fit_pair(cam_a: Camera, cam_b: Camera, corr: _PairCorrespondences, conf, hy
         sel_new = np.flatnonzero(agree[corr.group_pair[corr.group]] & good[corr.group])
         fit = _spread(sel_new, 5 * conf["max_fit_points"])
         E_new, _ = find_essential(corr.xa[fit], corr.xb[fit], conf["ransac_threshold_px"] / focal, 0.999,
-                                  min_points=8, method="usac")
+                                  min_points=8, method=method)
         if E_new is None:
             break
         E, sel = E_new, sel_new
