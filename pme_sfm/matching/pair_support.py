@@ -60,7 +60,7 @@ def unmatch_unsupported_cameras(scene: Scene, ids: dict[tuple[str, int], np.ndar
             if len(xy_a) > max_points:  # evenly spread: RANSAC time grows with the points
                 keep = np.linspace(0, len(xy_a) - 1, max_points).astype(int)
                 xy_a, xy_b = xy_a[keep], xy_b[keep]
-            geo = estimate_essential(scene.cameras[a], scene.cameras[b], xy_a, xy_b, 3.0 * noise_px, method="usac")
+            geo = estimate_essential(scene.cameras[a], scene.cameras[b], xy_a, xy_b, 3.0 * noise_px)
             ratio = 0.0 if geo is None else float(geo.inliers.mean())
             ratios[f"{a}-{b}"] = round(ratio, 3)
             for c in (a, b):
