@@ -34,6 +34,16 @@ def test_bench_scale_prints_a_row_per_setting(tmp_path):
     assert [r.split("|")[2].strip() for r in rows] == ["none", "10"]
 
 
+@pytest.mark.slow
+def test_bench_scale_cameras_row_runs_the_dome_end_to_end(tmp_path):
+    from conftest import shared_path
+
+    shared_path("data", "panoptic", "160906_band1")
+    out = run_tool(tool("bench_scale.py"), "--frames", "none", "--cameras", "5", "--work", str(tmp_path))
+    row = next(line for line in out.splitlines() if line.startswith("| 5 |")).split("|")
+    assert row[8].strip() == "5/5" and float(row[9]) < 1.0  # every camera registered, within 1 degree
+
+
 def test_bench_blas_threads_compares_both_settings(synth_scene):
     scene = synth_scene("easy", num_frames=10)
     out = run_tool(tool("bench_blas_threads.py"), str(scene), "--repeats", "1")
