@@ -9,7 +9,10 @@ For users with keypoints only (e.g. Shelf: OpenPose detections, no images). Thre
    the common frames of all the other tracklet pairs whose joints agree with it (symmetric
    epipolar distance in pixels) over most of their common frames; the best one is refined on
    the correspondences of all its agreeing pairs. With labels from an appearance matching,
-   the labelled correspondences are used instead of hypotheses.
+   the labelled correspondences are used instead of hypotheses (and an earlier round's geometry
+   is kept for a pair whose correspondences did not change). Cost (docs/scale.md): the search skips hypotheses its best
+   E already explains and stops as RANSAC does; with many cameras only a spanning set of strong
+   camera pairs gets a geometry (``pair_graph``).
 2. Per frame, the cross-view cost of two detections is the mean symmetric epipolar distance
    of the joints both see, smoothed over a short window along their tracklets (median), and
    detections are grouped across cameras by average-linkage agglomeration under the source
@@ -29,11 +32,12 @@ import logging
 from dataclasses import dataclass, field
 
 import numpy as np
-from scipy.optimize import linear_sum_assignment
-
-from pme_sfm.geometry import PairGeometry, symmetric_epipolar_px
+from pme_sfm.geometry import PairGeometry
+from pme_sfm.matching.grouping import (assign_ids, cluster_tracklets, cost_normalised, frame_costs,  # noqa: F401
+                                       group_frame, group_frames)
 from pme_sfm.matching.tracking import Track, track_camera
-from pme_sfm.matching.tracklet_ransac import (NormalisedKeypoints, TrackletPairGeometry, estimate_all, focal_px,
+from pme_sfm.matching.pair_graph import estimate_all
+from pme_sfm.matching.tracklet_ransac import (NormalisedKeypoints, TrackletPairGeometry, focal_px,
                                               joint_mask, normalise_keypoints, track_maps)
 from pme_sfm.options import BOOL, COUNT, FRACTION, OBJECT, Number, merge_options
 from pme_sfm.scene import Camera, PoseFrame
@@ -48,9 +52,12 @@ default_conf = {
     "agree_threshold_px": 15.0,    # a frame of a tracklet pair agrees with E when its mean
                                    # symmetric epipolar distance (px) is below this ...
     "agree_min_fraction": 0.7,     # ... and the pair agrees when this fraction of its common frames do
-    "min_common_frames": 10,       # tracklet pairs sharing fewer frames neither hypothesise nor vote
+    "min_common_frames": None,     # tracklet pairs sharing fewer frames neither hypothesise nor vote;
+                                   # None = min(10, max(2, recording frames // 2)) (2 on a 2-frame scene)
     "max_hypotheses": 50,          # single tracklet-pair hypotheses per camera pair (longest first)
     "max_pair_hypotheses": 12,     # ... plus unions of two of the this many longest tracklet pairs
+    "hypothesis_confidence": 0.999,  # stop trying hypotheses once one of the best E's agreeing pairs would
+                                   # have been among those tried with this probability (as RANSAC)
     "max_fit_points": 400,         # E is fitted on at most this many correspondences, evenly
                                    # spread over the frames (RANSAC time grows with the points)
     "min_agreeing_pairs": 2,       # a camera pair needs this many agreeing tracklet pairs (else no E)
@@ -59,7 +66,11 @@ default_conf = {
     "match_threshold_px": 40.0,    # a group's mean cross-view cost must be below this (px) ...
     "link_threshold_px": 80.0,     # ... and every single cross-camera link of it below this (px)
     "temporal_window": 5,          # cost = median over +- this many frames along both tracklets
-    "min_link_votes": 3,           # tracklets join one person when grouped together in >= this many frames
+    "min_link_votes": None,        # tracklets join one person when grouped together in >= this many
+                                   # frames; None = min(3, recording frames)
+    "pair_graph_degree": 6,        # camera pairs get a geometry strongest first while one of their cameras
+                                   # has fewer than this many, then only to connect the camera graph;
+                                   # None = every pair (with <= 7 cameras every pair anyway)
     "tracking": {"max_length": None, "max_gap_frames": 2},  # passed to track_camera
 }
 
@@ -88,9 +99,10 @@ option_constraints = {
     "ransac_iterations": Number(1, 10**5, integer=True),
     "agree_threshold_px": _PX,
     "agree_min_fraction": FRACTION,
-    "min_common_frames": Number(2, 10**6, integer=True),
+    "min_common_frames": (Number(2, 10**6, integer=True), None),
     "max_hypotheses": Number(1, 10**4, integer=True),
     "max_pair_hypotheses": Number(0, 1000, integer=True),
+    "hypothesis_confidence": Number(0, 1, low_open=True, high_open=True),
     "max_fit_points": Number(8, 10**6, integer=True),
     "min_agreeing_pairs": Number(1, 1000, integer=True),
     "refine_iterations": Number(0, 100, integer=True),
@@ -98,7 +110,8 @@ option_constraints = {
     "match_threshold_px": _PX,
     "link_threshold_px": _PX,
     "temporal_window": Number(0, 1000, integer=True),
-    "min_link_votes": Number(1, 10**6, integer=True),
+    "min_link_votes": (Number(1, 10**6, integer=True), None),
+    "pair_graph_degree": (Number(1, 10**4, integer=True), None),
     "tracking": OBJECT,
 }
 tracking_constraints = {"max_length": (COUNT, None), "max_gap_frames": Number(0, 1000, integer=True)}
@@ -113,6 +126,14 @@ def _config(config: dict | None) -> dict:
     return {**merge_options(config, default_conf, "geometric matching", option_constraints), "tracking": tracking}
 
 
+def for_recording(conf: dict, poses: dict) -> dict:
+    """``conf`` with the options left None ("auto") set from the recording's length: a 2-frame recording
+    cannot have tracklet pairs sharing 10 frames nor tracklets grouped together in 3."""
+    frames = len({f for per in poses.values() for f in per})
+    auto = {"min_common_frames": min(10, max(2, frames // 2)), "min_link_votes": max(1, min(3, frames))}
+    return {**conf, **{k: v for k, v in auto.items() if conf[k] is None}}
+
+
 def _check_poses(cameras: dict[str, Camera], poses: dict) -> dict:
     """The poses in camera order; a camera without intrinsics is an error."""
     unknown = sorted(set(poses) - set(cameras))
@@ -120,20 +141,6 @@ def _check_poses(cameras: dict[str, Camera], poses: dict) -> dict:
         raise ValueError(f"poses of camera(s) {unknown} but no intrinsics for them "
                          f"(cameras: {sorted(cameras)}).")
     return {cam: poses[cam] for cam in cameras if cam in poses}
-
-
-def _cost_normalised(xa, sa, xb, sb, E, fa, fb, min_common_joints: int = 1) -> np.ndarray:
-    """[Pa x Pb] mean symmetric epipolar distance (px) over shared joints; inf without enough."""
-    out = np.full((len(xa), len(xb)), np.inf)
-    if not len(xa) or not len(xb):
-        return out
-    d = symmetric_epipolar_px(E, xa[:, None], xb[None], fa, fb)  # [Pa x Pb x J]
-    both = sa[:, None] & sb[None]
-    n = both.sum(-1)
-    mean = np.where(both, d, 0.0).sum(-1) / np.maximum(n, 1)
-    ok = n >= max(min_common_joints, 1)
-    out[ok] = mean[ok]
-    return out
 
 
 def epipolar_cost(camera_a: Camera, kps_a: np.ndarray, camera_b: Camera, kps_b: np.ndarray,
@@ -150,7 +157,7 @@ def epipolar_cost(camera_a: Camera, kps_a: np.ndarray, camera_b: Camera, kps_b: 
     joints = joint_mask({"use_face_joints": use_face_joints})
     xa, sa = normalise_keypoints(camera_a, kps_a, min_score, joints)
     xb, sb = normalise_keypoints(camera_b, kps_b, min_score, joints)
-    return _cost_normalised(xa, sa, xb, sb, geometry.E, focal_px(camera_a), focal_px(camera_b),
+    return cost_normalised(xa, sa, xb, sb, geometry.E, focal_px(camera_a), focal_px(camera_b),
                             min_common_joints)
 
 
@@ -159,20 +166,22 @@ def epipolar_cost(camera_a: Camera, kps_a: np.ndarray, camera_b: Camera, kps_b: 
 def estimate_pair_geometries(cameras: dict[str, Camera], poses: dict[str, dict[int, PoseFrame]],
                              tracks: dict[str, list[Track]] | None = None, config: dict | None = None,
                              labels: dict[tuple[str, int], np.ndarray] | None = None,
-                             ) -> dict[tuple[str, str], TrackletPairGeometry]:
+                             previous: dict | None = None) -> dict[tuple[str, str], TrackletPairGeometry]:
     """One essential matrix per camera pair (cam_a < cam_b in ``cameras`` order).
 
     poses: {camera: {frame: PoseFrame}}. tracks: {camera: [Track]} (long tracklets; made with
     ``track_camera(max_length=None)`` when None). labels: {(camera, frame): [P] person ids,
     -1 = none} from another matching; when given, the detections sharing an id give the
     correspondences (one "pair" per person and camera pair) instead of tracklet hypotheses.
-    Camera pairs without a consistent geometry are left out of the result.
+    Camera pairs without a consistent geometry are left out of the result. previous: the result of
+    an earlier call with other labels; pairs whose labelled correspondences did not change keep their
+    geometry, the others are estimated afresh.
     """
-    conf = _config(config)
     poses = _check_poses(cameras, poses)
+    conf = for_recording(_config(config), poses)
     if tracks is None and labels is None:
         tracks = _make_tracks(cameras, poses, conf)
-    return estimate_all(cameras, poses, tracks, conf, NormalisedKeypoints(cameras, poses, conf), labels)
+    return estimate_all(cameras, poses, tracks, conf, NormalisedKeypoints(cameras, poses, conf), labels, previous)
 
 
 def make_tracks(cameras: dict[str, Camera], poses: dict[str, dict[int, PoseFrame]],
@@ -189,158 +198,6 @@ def _make_tracks(cameras, poses, conf) -> dict[str, list[Track]]:
 
 # ----------------------------------------------------------------------------- matching
 
-def _frame_costs(cameras, poses, geometries, norm, conf):
-    """Raw per-frame costs {(cam_a, cam_b, frame): [Pa x Pb]} for the pairs with a geometry."""
-    raw = {}
-    for (cam_a, cam_b), geom in geometries.items():
-        fa, fb = focal_px(cameras[cam_a]), focal_px(cameras[cam_b])
-        for f in sorted(set(poses[cam_a]) & set(poses[cam_b])):
-            (xa, sa), (xb, sb) = norm[(cam_a, f)], norm[(cam_b, f)]
-            raw[(cam_a, cam_b, f)] = _cost_normalised(xa, sa, xb, sb, geom.E, fa, fb,
-                                                      conf["min_common_joints"])
-    return raw
-
-
-def _smoothed_cost(raw, cam_a, cam_b, f, owner, per_track, window: int) -> np.ndarray:
-    """Median of the raw cost along both tracklets over frames f - window .. f + window."""
-    cost = raw[(cam_a, cam_b, f)]
-    if window <= 0:
-        return cost
-    out = np.full(cost.shape, np.inf)
-    for da, db in itertools.product(range(cost.shape[0]), range(cost.shape[1])):
-        ma = per_track[(cam_a, owner[(cam_a, f, da)])]
-        mb = per_track[(cam_b, owner[(cam_b, f, db)])]
-        vals = [raw[(cam_a, cam_b, g)][ma[g], mb[g]] for g in range(f - window, f + window + 1)
-                if g in ma and g in mb and (cam_a, cam_b, g) in raw]
-        vals = [v for v in vals if np.isfinite(v)]
-        if vals and np.isfinite(cost[da, db]):
-            out[da, db] = float(np.median(vals))
-    return out
-
-
-def group_frame(nodes: list[tuple[str, int]], cost: np.ndarray, match_threshold_px: float,
-                link_threshold_px: float) -> list[list[int]]:
-    """Group the detections of one frame across cameras.
-
-    nodes: [(camera, detection)] N entries; cost: [N x N] symmetric cross-view cost (px), inf
-    where unknown (same camera, no geometry, no shared joints).
-    Average-linkage agglomeration under the source constraint: two groups merge when they
-    share no camera, the mean of their finite cross costs is below ``match_threshold_px`` and
-    every finite cross cost is below ``link_threshold_px`` (cycle consistency).
-    Returns groups (lists of node indices) with >= 2 cameras, each sorted.
-    """
-    clusters = [[i] for i in range(len(nodes))]
-    cams = [{nodes[i][0]} for i in range(len(nodes))]
-    while True:
-        best, best_ij = match_threshold_px, None
-        for i, j in itertools.combinations(range(len(clusters)), 2):
-            if cams[i] & cams[j]:
-                continue
-            cross = cost[np.ix_(clusters[i], clusters[j])]
-            finite = cross[np.isfinite(cross)]
-            if not finite.size or finite.max() >= link_threshold_px:
-                continue
-            mean = float(finite.mean())
-            if mean < best:
-                best, best_ij = mean, (i, j)
-        if best_ij is None:
-            break
-        i, j = best_ij
-        clusters[i] = sorted(clusters[i] + clusters[j])
-        cams[i] |= cams[j]
-        del clusters[j], cams[j]
-    return [c for c in clusters if len(c) >= 2]
-
-
-def _cluster_tracklets(votes: dict, per_track: dict, min_votes: int) -> dict:
-    """Union tracklets (cam, k) into people, strongest votes first, never joining two
-    tracklets of one camera that overlap in time. Returns {(cam, k): person index}."""
-    parent = {t: t for t in per_track}
-    frames_of = {t: {t[0]: set(per_track[t])} for t in per_track}  # root -> {cam: frames}
-
-    def root(t):
-        while parent[t] != t:
-            parent[t] = parent[parent[t]]
-            t = parent[t]
-        return t
-
-    for (ta, tb), n in sorted(votes.items(), key=lambda kv: (-kv[1], kv[0])):
-        if n < min_votes:
-            break
-        ra, rb = root(ta), root(tb)
-        if ra == rb:
-            continue
-        fa, fb = frames_of[ra], frames_of[rb]
-        if any(fa[c] & fb[c] for c in fa.keys() & fb.keys()):
-            continue
-        parent[rb] = ra
-        for c, fr in fb.items():
-            fa.setdefault(c, set()).update(fr)
-        del frames_of[rb]
-    roots = sorted({root(t) for t in per_track})
-    index = {r: k for k, r in enumerate(roots)}
-    return {t: index[root(t)] for t in per_track}
-
-
-def _group_frames(poses, geometries, raw, owner, per_track, conf):
-    """Step 1: per frame, the groups of detections across cameras ({frame: [[(camera, det)]]}) and
-    the votes for tracklet links they cast ({((cam, k), (cam, k)): frames grouped together})."""
-    groups_by_frame: dict[int, list[list[tuple[str, int]]]] = {}
-    votes: dict = {}
-    for f in sorted({f for frames in poses.values() for f in frames}):
-        nodes = [(cam, d) for cam in poses if f in poses[cam] for d in range(len(poses[cam][f]))]
-        index = {n: i for i, n in enumerate(nodes)}
-        cost = np.full((len(nodes), len(nodes)), np.inf)
-        for cam_a, cam_b in geometries:
-            if (cam_a, cam_b, f) not in raw:
-                continue
-            c = _smoothed_cost(raw, cam_a, cam_b, f, owner, per_track, conf["temporal_window"])
-            for da, db in zip(*np.nonzero(np.isfinite(c))):
-                i, j = index[(cam_a, da)], index[(cam_b, db)]
-                cost[i, j] = cost[j, i] = c[da, db]
-        groups = [[nodes[i] for i in g] for g in group_frame(nodes, cost, conf["match_threshold_px"],
-                                                            conf["link_threshold_px"])]
-        groups_by_frame[f] = groups
-        for g in groups:
-            members = sorted((cam, owner[(cam, f, d)]) for cam, d in g)
-            for ta, tb in itertools.combinations(members, 2):
-                votes[(ta, tb)] = votes.get((ta, tb), 0) + 1
-    return groups_by_frame, votes
-
-
-def _assign_ids(poses, groups_by_frame, person_of, owner):
-    """Step 2: each frame's groups take the person id of their tracklets (Hungarian assignment on
-    the votes); ids renumbered 0..K-1 by first appearance. Returns (ids, groups, fresh groups)."""
-    next_id = max(person_of.values(), default=-1) + 1
-    ids = {(cam, f): np.full(len(pf), -1, dtype=int) for cam, frames in poses.items()
-           for f, pf in frames.items()}
-    num_groups = num_fresh = 0
-    for f, groups in groups_by_frame.items():
-        if not groups:
-            continue
-        num_groups += len(groups)
-        people = sorted({person_of[(cam, owner[(cam, f, d)])] for g in groups for cam, d in g})
-        support = np.zeros((len(groups), len(people)))
-        for gi, g in enumerate(groups):
-            for cam, d in g:
-                support[gi, people.index(person_of[(cam, owner[(cam, f, d)])])] += 1
-        rows, cols = linear_sum_assignment(-support)
-        gid = {r: people[c] for r, c in zip(rows, cols) if support[r, c] > 0}
-        for gi, g in enumerate(groups):
-            if gi not in gid:
-                gid[gi], next_id, num_fresh = next_id, next_id + 1, num_fresh + 1
-            for cam, d in g:
-                ids[(cam, f)][d] = gid[gi]
-    # renumber 0..K-1 by first appearance so ids do not depend on tracklet numbering
-    order = {}
-    for key in sorted(ids, key=lambda k: (k[1], k[0])):
-        for v in ids[key]:
-            if v >= 0 and v not in order:
-                order[v] = len(order)
-    ids = {k: np.array([order.get(v, -1) for v in arr], dtype=int) for k, arr in ids.items()}
-    return ids, num_groups, num_fresh
-
-
 def match_by_geometry(cameras: dict[str, Camera], poses: dict[str, dict[int, PoseFrame]],
                       tracks: dict[str, list[Track]] | None = None,
                       config: dict | None = None) -> GeometricMatching:
@@ -353,8 +210,8 @@ def match_by_geometry(cameras: dict[str, Camera], poses: dict[str, dict[int, Pos
     entry in file order (-1 = unmatched; ids are consistent over the sequence),
     ``.geometries`` the camera-pair geometries, ``.tracks`` the tracklets, ``.info`` counts.
     """
-    conf = _config(config)
     poses = _check_poses(cameras, poses)
+    conf = for_recording(_config(config), poses)
     if tracks is None:
         tracks = _make_tracks(cameras, poses, conf)
     owner, per_track = track_maps(tracks)
@@ -366,10 +223,10 @@ def match_by_geometry(cameras: dict[str, Camera], poses: dict[str, dict[int, Pos
                                      "tracks must cover every detection (see track_camera).")
     norm = NormalisedKeypoints(cameras, poses, conf)
     geometries = estimate_all(cameras, poses, tracks, conf, norm)
-    raw = _frame_costs(cameras, poses, geometries, norm, conf)
-    groups_by_frame, votes = _group_frames(poses, geometries, raw, owner, per_track, conf)
-    person_of = _cluster_tracklets(votes, per_track, conf["min_link_votes"])
-    ids, num_groups, num_fresh = _assign_ids(poses, groups_by_frame, person_of, owner)
+    raw = frame_costs(cameras, poses, geometries, norm, conf)
+    groups_by_frame, votes = group_frames(poses, geometries, raw, owner, conf)
+    person_of = cluster_tracklets(votes, per_track, conf["min_link_votes"])
+    ids, num_groups, num_fresh = assign_ids(poses, groups_by_frame, person_of, owner)
     info = {
         "num_camera_pairs": len(list(itertools.combinations(poses, 2))),
         "num_camera_pairs_with_geometry": len(geometries),
