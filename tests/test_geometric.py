@@ -202,7 +202,7 @@ def test_shelf_keypoints_only_high_f_score(tmp_path):
 
 def test_camera_graph_matches_as_well_as_every_pair(synth_scene):
     """With many cameras a spanning set of strong pairs (pair_graph_degree) is enough to match the people."""
-    from pme_sfm.metrics import pooled_clustering_scores
+    from pme_sfm.evaluation.metrics import pooled_clustering_scores
     from pme_sfm.scene import load_scene, read_gt
 
     root = synth_scene("default", num_frames=30, num_cameras=10, features=False)
@@ -235,7 +235,7 @@ def test_labelled_geometries_are_kept_from_the_previous_round_when_unchanged(sce
 def test_short_recording_matches_with_the_defaults(tmp_path):
     """A real dome (CMU Panoptic HD cameras), 3 people, 2 frames: the defaults suit a 2-frame recording."""
     from pme_sfm.datasets import convert
-    from pme_sfm.metrics import pooled_clustering_scores
+    from pme_sfm.evaluation.metrics import pooled_clustering_scores
     from pme_sfm.scene import load_scene, read_gt
 
     src = SHARED / "data" / "panoptic" / "160906_band1"

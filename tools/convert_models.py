@@ -251,7 +251,7 @@ def real_crops(data: Path, models: Path):
     """[(image BGR, person boxes [N x 5])] of the pizza views, boxes from YOLOX-Nano."""
     import cv2
 
-    import plugins
+    from pme_sfm import plugins
 
     det = plugins.create("detector", "yolox", {}, models_dir=models, num_threads=2)
     views = sorted((data / "panoptic_pizza").glob("view_*.jpg"))
@@ -262,7 +262,7 @@ def real_crops(data: Path, models: Path):
 
 def compare(new: Path, ref: Path, crops) -> dict:
     """Keypoint differences (px, joints scoring >= 0.3 in the reference) or re-ID cosines."""
-    import plugins
+    from pme_sfm import plugins
 
     kind, backend = {OUTPUTS["lightning"]: ("pose", "movenet"), OUTPUTS["thunder"]: ("pose", "movenet_thunder"),
                      OUTPUTS["reid"]: ("reid", "reid_onnx")}[new.name]

@@ -400,7 +400,7 @@ def principal_point_check(model_dir: Path, scene: Path) -> str:
 
     truth = json.loads((Path(scene) / "cameras.json").read_text())["cameras"]
     from pme_sfm.reconstruction.intrinsics import _squared_error
-    from pme_sfm.metrics import camera_errors
+    from pme_sfm.evaluation.metrics import camera_errors
     from pme_sfm.scene import read_gt
 
     gt = read_gt(scene).cam_from_world

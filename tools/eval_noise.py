@@ -53,7 +53,7 @@ def noisy_scene(base, gt, size_px: float, seed: int, out: Path, frames: list[int
 
 def matching_f_score(identities: dict, gt_identities: dict) -> float:
     """Pairwise F-score of the matching per frame (pooled), GT non-people left out."""
-    from pme_sfm.metrics import pooled_clustering_scores
+    from pme_sfm.evaluation.metrics import pooled_clustering_scores
 
     per_frame: dict[int, tuple[list, list]] = {}
     for (cam, f), truth in gt_identities.items():
@@ -66,7 +66,7 @@ def matching_f_score(identities: dict, gt_identities: dict) -> float:
 
 def figures(scene: Path, out: Path) -> dict:
     """The table's figures of one reconstruction OUT of SCENE."""
-    from pme_sfm.evaluation import evaluate
+    from pme_sfm.evaluation.ground_truth import evaluate
 
     res = evaluate(scene, out)
     per_actor = res.get("pcp_per_actor", {})
