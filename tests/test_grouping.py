@@ -10,7 +10,7 @@ import itertools
 import numpy as np
 import pytest
 
-from pme_sfm.matching.geometric import NormalisedKeypoints, _config, estimate_pair_geometries, make_tracks
+from pme_sfm.matching.geometric import NormalisedKeypoints, _config, estimate_pair_geometries, make_tracklets
 from pme_sfm.matching.grouping import frame_costs, group_frame, smoothed_costs
 from pme_sfm.matching.tracklet_ransac import track_maps
 
@@ -78,7 +78,7 @@ def test_group_frame_equals_the_loop_version(seed):
 def test_smoothed_costs_equal_the_loop_version(window):
     cameras, poses, _, _ = synthetic_scene(num_people=3, num_frames=40, seed=3)
     conf = _config({"temporal_window": window})
-    tracks = make_tracks(cameras, poses)
+    tracks = make_tracklets(cameras, poses)
     owner, per_track = track_maps(tracks)
     geometries = estimate_pair_geometries(cameras, poses, tracks)
     raw = frame_costs(cameras, poses, geometries, NormalisedKeypoints(cameras, poses, conf), conf)

@@ -1,4 +1,4 @@
-"""Track features: max of sign voting and its ablation variants (paper Sec. 3.1, Table 4)."""
+"""Tracklet features: max of sign voting and its ablation variants (paper Sec. 3.1, Table 4)."""
 from __future__ import annotations
 
 import numpy as np
@@ -6,7 +6,7 @@ import pytest
 
 from pme_sfm.matching.track_features import (TRACK_FEATURE_METHODS, detection_track_features,
                                              dominant_sign, pool_track_features)
-from pme_sfm.matching.tracking import Track
+from pme_sfm.matching.tracking import Tracklet
 from pme_sfm.scene import PoseFrame
 
 # A track of three frames, four dimensions. Per dimension:
@@ -81,7 +81,7 @@ def test_detection_features_take_their_tracks_pooled_feature():
                    1: PoseFrame(np.zeros((1, 17, 3)), TRACK[1:2] * 5.0),
                    2: PoseFrame(np.zeros((1, 17, 3)), TRACK[2:3])}}
     # Person 1 of frame 0 continues in frames 1, 2; person 0 of frame 0 is alone.
-    tracks = [Track("a", [0], [0]), Track("a", [0, 1, 2], [1, 0, 0])]
+    tracks = [Tracklet("a", [0], [0]), Tracklet("a", [0, 1, 2], [1, 0, 0])]
     out = detection_track_features(poses, tracks, "max_sign_voting")
     np.testing.assert_allclose(out[("a", 0)][0], unit(TRACK[0]))
     pooled = pool_track_features(np.stack([unit(TRACK[1]), unit(TRACK[1]), unit(TRACK[2])]))

@@ -4,7 +4,7 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from pme_sfm.matching.tracking import Track, track_camera
+from pme_sfm.matching.tracking import Tracklet, track_camera
 from pme_sfm.scene import PoseFrame
 
 DIAG = 1000.0
@@ -38,11 +38,11 @@ def crossing(num_frames: int = 11, features: bool = False, swap_order: bool = Tr
     return frames, truth
 
 
-def identities(tracks: list[Track], truth) -> list[set[int]]:
+def identities(tracks: list[Tracklet], truth) -> list[set[int]]:
     return [{truth[f][d] for f, d in zip(t.frames, t.detections)} for t in tracks]
 
 
-def assert_partition(tracks: list[Track], frames: dict[int, PoseFrame]):
+def assert_partition(tracks: list[Tracklet], frames: dict[int, PoseFrame]):
     seen = [(f, d) for t in tracks for f, d in zip(t.frames, t.detections)]
     expected = [(f, d) for f, pf in frames.items() for d in range(len(pf))]
     assert sorted(seen) == sorted(expected), "every detection must be in exactly one track"

@@ -35,7 +35,7 @@ import numpy as np
 from pme_sfm.geometry import PairGeometry
 from pme_sfm.matching.grouping import (assign_ids, cluster_tracklets, cost_normalised, frame_costs,  # noqa: F401
                                        group_frame, group_frames)
-from pme_sfm.matching.tracking import Track, track_camera
+from pme_sfm.matching.tracking import Tracklet, track_camera
 from pme_sfm.matching.pair_graph import estimate_all
 from pme_sfm.matching.tracklet_ransac import (NormalisedKeypoints, TrackletPairGeometry, focal_px,
                                               joint_mask, normalise_keypoints, track_maps)
@@ -81,13 +81,13 @@ class GeometricMatching:
 
     ids: {(camera, frame): [P] person id per pose entry in file order, -1 = unmatched}.
     geometries: {(cam_a, cam_b): TrackletPairGeometry} for the camera pairs with a geometry.
-    tracks: {camera: [Track]} the tracklets used.
+    tracks: {camera: [Tracklet]} the tracklets used.
     info: diagnostics (counts of groups, people, camera pairs without geometry, ...).
     """
 
     ids: dict[tuple[str, int], np.ndarray]
     geometries: dict[tuple[str, str], TrackletPairGeometry]
-    tracks: dict[str, list[Track]]
+    tracks: dict[str, list[Tracklet]]
     info: dict = field(default_factory=dict)
 
 
@@ -164,12 +164,12 @@ def epipolar_cost(camera_a: Camera, kps_a: np.ndarray, camera_b: Camera, kps_b: 
 # ----------------------------------------------------------------------------- pair geometry
 
 def estimate_pair_geometries(cameras: dict[str, Camera], poses: dict[str, dict[int, PoseFrame]],
-                             tracks: dict[str, list[Track]] | None = None, config: dict | None = None,
+                             tracks: dict[str, list[Tracklet]] | None = None, config: dict | None = None,
                              labels: dict[tuple[str, int], np.ndarray] | None = None,
                              previous: dict | None = None) -> dict[tuple[str, str], TrackletPairGeometry]:
     """One essential matrix per camera pair (cam_a < cam_b in ``cameras`` order).
 
-    poses: {camera: {frame: PoseFrame}}. tracks: {camera: [Track]} (long tracklets; made with
+    poses: {camera: {frame: PoseFrame}}. tracks: {camera: [Tracklet]} (long tracklets; made with
     ``track_camera(max_length=None)`` when None). labels: {(camera, frame): [P] person ids,
     -1 = none} from another matching; when given, the detections sharing an id give the
     correspondences (one "pair" per person and camera pair) instead of tracklet hypotheses.
@@ -180,17 +180,17 @@ def estimate_pair_geometries(cameras: dict[str, Camera], poses: dict[str, dict[i
     poses = _check_poses(cameras, poses)
     conf = for_recording(_config(config), poses)
     if tracks is None and labels is None:
-        tracks = _make_tracks(cameras, poses, conf)
+        tracks = _make_tracklets(cameras, poses, conf)
     return estimate_all(cameras, poses, tracks, conf, NormalisedKeypoints(cameras, poses, conf), labels, previous)
 
 
-def make_tracks(cameras: dict[str, Camera], poses: dict[str, dict[int, PoseFrame]],
-                config: dict | None = None) -> dict[str, list[Track]]:
+def make_tracklets(cameras: dict[str, Camera], poses: dict[str, dict[int, PoseFrame]],
+                config: dict | None = None) -> dict[str, list[Tracklet]]:
     """Long single-view tracklets per camera (``config["tracking"]`` is passed to track_camera)."""
-    return _make_tracks(cameras, poses, _config(config))
+    return _make_tracklets(cameras, poses, _config(config))
 
 
-def _make_tracks(cameras, poses, conf) -> dict[str, list[Track]]:
+def _make_tracklets(cameras, poses, conf) -> dict[str, list[Tracklet]]:
     return {cam: track_camera(poses[cam], cam, float(np.hypot(cameras[cam].width, cameras[cam].height)),
                               **conf["tracking"])
             for cam in cameras if cam in poses}
@@ -199,7 +199,7 @@ def _make_tracks(cameras, poses, conf) -> dict[str, list[Track]]:
 # ----------------------------------------------------------------------------- matching
 
 def match_by_geometry(cameras: dict[str, Camera], poses: dict[str, dict[int, PoseFrame]],
-                      tracks: dict[str, list[Track]] | None = None,
+                      tracks: dict[str, list[Tracklet]] | None = None,
                       config: dict | None = None) -> GeometricMatching:
     """Match people across cameras from keypoints and time alone.
 
@@ -213,7 +213,7 @@ def match_by_geometry(cameras: dict[str, Camera], poses: dict[str, dict[int, Pos
     poses = _check_poses(cameras, poses)
     conf = for_recording(_config(config), poses)
     if tracks is None:
-        tracks = _make_tracks(cameras, poses, conf)
+        tracks = _make_tracklets(cameras, poses, conf)
     owner, per_track = track_maps(tracks)
     for cam, frames in poses.items():
         for f, pf in frames.items():

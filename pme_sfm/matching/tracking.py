@@ -25,7 +25,7 @@ _FORBIDDEN = 1e6
 
 
 @dataclass
-class Track:
+class Tracklet:
     """One person followed in one camera.
 
     frames:     frame indices, increasing.
@@ -96,7 +96,7 @@ def track_camera(frames: dict[int, PoseFrame], camera: str, image_diag_px: float
                  max_length: int | None = 10, appearance_weight: float = 0.5,
                  geometry_weight: float = 0.5, max_cost: float = 0.5, max_gap_frames: int = 1,
                  max_geometric_distance: float = 0.75, min_score: float = 0.1,
-                 min_size_frac: float = 0.02) -> list[Track]:
+                 min_size_frac: float = 0.02) -> list[Tracklet]:
     """Split the detections of one camera into short tracks.
 
     frames: {frame index: PoseFrame} of the camera (frames may be missing).
@@ -125,9 +125,9 @@ def track_camera(frames: dict[int, PoseFrame], camera: str, image_diag_px: float
                          "with a positive sum.")
     min_size_px = min_size_frac * image_diag_px
 
-    done: list[Track] = []
+    done: list[Tracklet] = []
     # Open tracks with the keypoints / feature of their last detection.
-    open_tracks: list[Track] = []
+    open_tracks: list[Tracklet] = []
     last_kps: list[np.ndarray] = []
     last_feat: list[np.ndarray | None] = []
 
@@ -171,7 +171,7 @@ def track_camera(frames: dict[int, PoseFrame], camera: str, image_diag_px: float
                 open_tracks[r].detections.append(d)
                 last_kps[r], last_feat[r] = kps[d], feat_d
             else:
-                open_tracks.append(Track(camera=camera, frames=[int(f)], detections=[d]))
+                open_tracks.append(Tracklet(camera=camera, frames=[int(f)], detections=[d]))
                 last_kps.append(kps[d])
                 last_feat.append(feat_d)
 

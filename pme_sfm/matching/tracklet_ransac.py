@@ -14,7 +14,7 @@ import numpy as np
 
 from pme_sfm import skeleton
 from pme_sfm.geometry import PairGeometry, find_essential, skew, symmetric_epipolar_px
-from pme_sfm.matching.tracking import Track
+from pme_sfm.matching.tracking import Tracklet
 from pme_sfm.scene import Camera
 
 logger = logging.getLogger(__name__)
@@ -78,7 +78,7 @@ class NormalisedKeypoints:
         return self.data[key]
 
 
-def track_maps(tracks: dict[str, list[Track]]):
+def track_maps(tracks: dict[str, list[Tracklet]]):
     """{(cam, frame, det): track index in its camera} and per track {frame: det}."""
     owner, per_track = {}, {}
     for cam, tlist in tracks.items():
