@@ -188,12 +188,66 @@ def sampson_error_px(geo: PairGeometry, cam_a: Camera, cam_b: Camera, xy_a: np.n
 
 # ----------------------------------------------------------------------------- triangulation
 
+def _adjugate_4x4(m: list) -> list:
+    """The adjugate of 4 x 4 matrices given as m[i][j] = [N] arrays (Laplace expansion over 2 x 2 minors)."""
+    s = [m[0][a] * m[1][b] - m[1][a] * m[0][b] for a, b in _PAIRS_4]
+    c = [m[2][a] * m[3][b] - m[3][a] * m[2][b] for a, b in _PAIRS_4]
+    # s[k], c[k]: minors of rows (0, 1) and (2, 3) on the column pair _PAIRS_4[k]
+    s0, s1, s2, s3, s4, s5 = s
+    c0, c1, c2, c3, c4, c5 = c
+    return [[m[1][1] * c5 - m[1][2] * c4 + m[1][3] * c3, -m[0][1] * c5 + m[0][2] * c4 - m[0][3] * c3,
+             m[3][1] * s5 - m[3][2] * s4 + m[3][3] * s3, -m[2][1] * s5 + m[2][2] * s4 - m[2][3] * s3],
+            [-m[1][0] * c5 + m[1][2] * c2 - m[1][3] * c1, m[0][0] * c5 - m[0][2] * c2 + m[0][3] * c1,
+             -m[3][0] * s5 + m[3][2] * s2 - m[3][3] * s1, m[2][0] * s5 - m[2][2] * s2 + m[2][3] * s1],
+            [m[1][0] * c4 - m[1][1] * c2 + m[1][3] * c0, -m[0][0] * c4 + m[0][1] * c2 - m[0][3] * c0,
+             m[3][0] * s4 - m[3][1] * s2 + m[3][3] * s0, -m[2][0] * s4 + m[2][1] * s2 - m[2][3] * s0],
+            [-m[1][0] * c3 + m[1][1] * c1 - m[1][2] * c0, m[0][0] * c3 - m[0][1] * c1 + m[0][2] * c0,
+             -m[3][0] * s3 + m[3][1] * s1 - m[3][2] * s0, m[2][0] * s3 - m[2][1] * s1 + m[2][2] * s0]]
+
+
+_PAIRS_4 = ((0, 1), (0, 2), (0, 3), (1, 2), (1, 3), (2, 3))
+
+
+def smallest_right_singular_vectors(A: np.ndarray, tol: float = 1e-15, max_iterations: int = 50) -> np.ndarray:
+    """Unit vectors x [N x 4] minimising |A x| for A [N x R x 4]: the last row of SVD's V^T (up to sign).
+
+    Inverse iteration with the adjugate of A^T A (so no per-matrix LAPACK call: numpy's batched SVD
+    costs about 10 us per small matrix, most of a long recording's triangulation), from the adjugate's
+    column with the largest diagonal, until no entry moves by more than ``tol``; rows that do not
+    converge (nearly equal smallest singular values) or are not finite get the SVD. Within 2e-13
+    (relative, points) of the SVD on the 3000-frame synthetic scene.
+    """
+    A = np.asarray(A, float)
+    n = len(A)
+    g = [[None] * 4 for _ in range(4)]
+    for i in range(4):
+        for j in range(i, 4):
+            g[i][j] = g[j][i] = np.einsum("nr,nr->n", A[:, :, i], A[:, :, j])
+    adj = np.stack([np.stack(row, -1) for row in _adjugate_4x4(g)], 1)          # [N x 4 x 4]
+    x = adj[np.arange(n), :, np.abs(np.einsum("nii->ni", adj)).argmax(1)]
+    todo = np.arange(n)
+    for _ in range(max_iterations):
+        if not len(todo):
+            break
+        cur = x[todo]
+        cur = cur / np.linalg.norm(cur, axis=1, keepdims=True)
+        nxt = np.einsum("nij,nj->ni", adj[todo], cur)
+        nxt /= np.linalg.norm(nxt, axis=1, keepdims=True)
+        nxt *= np.where((nxt * cur).sum(1, keepdims=True) < 0, -1.0, 1.0)
+        x[todo] = nxt
+        todo = todo[~(np.abs(nxt - cur).max(1) <= tol)]
+    redo = ~np.isfinite(x).all(1)
+    redo[todo] = True
+    if redo.any():
+        x[redo] = np.linalg.svd(A[redo])[2][:, -1]
+    return x
+
+
 def linear_triangulation(P: np.ndarray, uv: np.ndarray, w: np.ndarray) -> np.ndarray:
     """Linear triangulation of N points: P [C x 3 x 4], uv [N x C x 2], w [N x C] row weights (0 = unused)."""
     rows_u = (uv[..., 0:1] * P[None, :, 2] - P[None, :, 0]) * w[..., None]
     rows_v = (uv[..., 1:2] * P[None, :, 2] - P[None, :, 1]) * w[..., None]
-    _, _, vt = np.linalg.svd(np.concatenate([rows_u, rows_v], axis=1))
-    Xh = vt[:, -1]
+    Xh = smallest_right_singular_vectors(np.concatenate([rows_u, rows_v], axis=1))
     with np.errstate(divide="ignore", invalid="ignore"):
         return Xh[:, :3] / Xh[:, 3:4]
 

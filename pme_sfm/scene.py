@@ -189,11 +189,28 @@ MAX_DISTORTION_COEFF = 100.0       # |k|, |p| of the distortion models
 
 
 def _unique_keys(pairs):
-    keys = [k for k, _ in pairs]
-    if len(set(keys)) != len(keys):
+    out = dict(pairs)
+    if len(out) != len(pairs):
+        keys = [k for k, _ in pairs]
         dup = sorted({k for k in keys if keys.count(k) > 1})
         raise InputError(f"duplicate key(s) {dup} in one object")
-    return dict(pairs)
+    return out
+
+
+_JSON_NUMBER_TYPES = {int, float}
+
+
+def _finite_floats(values: list) -> np.ndarray | None:
+    """A JSON list of numbers as float [N] (``real_number`` of each element, at C speed), or None
+    when an element is not a finite number: a bool, string, null, list, NaN or an integer beyond
+    float range."""
+    if not set(map(type, values)) <= _JSON_NUMBER_TYPES:
+        return None
+    try:
+        arr = np.array(values, dtype=float)
+    except OverflowError:
+        return None
+    return arr if np.isfinite(arr).all() else None
 
 
 def load_json(path: Path, what: str | None = None):
@@ -323,20 +340,20 @@ def read_openpose_json(path: str | Path) -> PoseFrame:
         if len(kp) % 3 or len(kp) // 3 not in skeleton.LAYOUT_BY_COUNT:
             raise InputError(f"{path}: person {i} has {len(kp)} values in pose_keypoints_2d; expected "
                              "3 x 25 (BODY_25), 3 x 18 (COCO-18) or 3 x 17 (COCO-17)")
-        values = [real_number(v) for v in kp]
-        if None in values:
+        arr = _finite_floats(kp)
+        if arr is None:
+            values = [real_number(v) for v in kp]
             raise InputError(f"{path}: person {i} has keypoint values that are not finite numbers "
                              f"(e.g. {kp[values.index(None)]!r})")
-        arr = np.array(values, dtype=float).reshape(-1, 3)
+        arr = arr.reshape(-1, 3)
         if (np.abs(arr[:, :2]) > 10 * MAX_IMAGE_SIDE_PX).any() or (arr[:, 2] < 0).any():
             raise InputError(f"{path}: person {i} has a joint far outside any image or a negative score")
         keypoints.append(skeleton.to_coco17(arr, skeleton.LAYOUT_BY_COUNT[len(arr)]))
         feat = person.get("feature")
         if feat is not None:
-            values = [real_number(v) for v in feat] if isinstance(feat, list) and feat else [None]
-            if None in values:
+            feat = _finite_floats(feat) if isinstance(feat, list) and feat else None
+            if feat is None:
                 raise InputError(f"{path}: person {i}: feature must be a non-empty flat list of finite numbers")
-            feat = np.array(values, dtype=float)
         features.append(feat)
     have = [f is not None for f in features]
     if any(have) and not all(have):
@@ -380,8 +397,11 @@ def find_media(root: Path, camera: str) -> Path | None:
     return p if p.is_dir() else None
 
 
-def load_scene(root: str | Path, require_poses: bool = True) -> Scene:
-    """Read and validate a scene folder. Raises ``InputError`` naming the file at fault."""
+def load_scene(root: str | Path, require_poses: bool = True, features: bool = True) -> Scene:
+    """Read and validate a scene folder. Raises ``InputError`` naming the file at fault.
+
+    ``features=False``: the re-ID features are checked but not kept (``PoseFrame.features`` None),
+    for stages that do not use them: 256 floats per person are most of a long recording's memory."""
     root = Path(root)
     if not root.is_dir():
         raise InputError(f"{root}: scene folder not found")
@@ -415,7 +435,7 @@ def load_scene(root: str | Path, require_poses: bool = True) -> Scene:
                 feature_dims.setdefault(pf.features.shape[1], path)
             elif len(pf):
                 without_features = without_features or path
-            per_cam[f], origin[f] = pf, path
+            per_cam[f], origin[f] = pf if features else PoseFrame(pf.keypoints), path
         scene.poses[cam_dir.name] = per_cam
     if len(feature_dims) > 1:
         raise InputError(f"features of different lengths in {sorted(map(str, feature_dims.values()))}")
@@ -513,8 +533,9 @@ def check_identities(path: Path, identities: dict[tuple[str, int], np.ndarray], 
 def write_skeletons(path: str | Path, skeletons: dict[int, dict[int, np.ndarray]]) -> Path:
     """skeletons.jsonl: {"frame": f, "people": [{"id": k, "joints": [[x, y, z] | null, ...]}]}."""
     def person(pid, joints):
-        return {"id": int(pid), "joints": [None if not np.isfinite(j).all() else
-                                           [round(float(v), 5) for v in j] for j in joints]}
+        seen = np.isfinite(joints).all(1).tolist()
+        return {"id": int(pid), "joints": [[round(v, 5) for v in j] if ok else None
+                                           for j, ok in zip(np.asarray(joints, float).tolist(), seen)]}
     rows = ({"frame": int(f), "people": [person(k, j) for k, j in sorted(people.items())]}
             for f, people in sorted(skeletons.items()))
     return write_jsonl(path, rows)

@@ -6,6 +6,8 @@ reading with ``to_coco17``; joints a layout does not have become missing
 """
 from __future__ import annotations
 
+import functools
+
 import numpy as np
 
 COCO17_JOINTS = (
@@ -75,10 +77,16 @@ LAYOUT_BY_COUNT = {25: "BODY25", 18: "COCO18", 17: "COCO17"}
 
 def coco17_index_map(layout: str) -> np.ndarray:
     """For each COCO-17 joint, its index in ``layout`` or -1 when the layout lacks it. [17]"""
+    return np.array(_coco17_indices(layout))
+
+
+@functools.lru_cache(maxsize=None)
+def _coco17_indices(layout: str) -> tuple[int, ...]:
+    # cached: every pose file of a scene is converted (150,000 files for 30,000 frames x 5 cameras)
     if layout not in LAYOUTS:
         raise ValueError(f"unknown joint layout {layout!r}; known: {sorted(LAYOUTS)}")
     names = LAYOUTS[layout]
-    return np.array([names.index(n) if n in names else -1 for n in COCO17_JOINTS])
+    return tuple(names.index(n) if n in names else -1 for n in COCO17_JOINTS)
 
 
 def to_coco17(joints: np.ndarray, layout: str, missing: float = 0.0) -> np.ndarray:

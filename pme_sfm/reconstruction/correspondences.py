@@ -90,6 +90,35 @@ def min_score_per_joint(min_score) -> np.ndarray:
     return arr
 
 
+def _matched_entries(poses: dict, identities: dict, cam: str):
+    """The pose entries of one camera that have an id list of the right length, stacked:
+    (frames [E], ids [E], keypoints [E x 17 x 3], number of (camera, frame) skipped for a wrong length)."""
+    frames, ids, kps, mismatched = [], [], [], 0
+    for frame, pf in sorted(poses.items()):
+        frame_ids = identities.get((cam, frame))
+        if frame_ids is None or len(pf) == 0:
+            continue
+        if len(frame_ids) != len(pf):
+            mismatched += 1
+            continue
+        frames.append(np.full(len(pf), frame, np.int64))
+        ids.append(np.asarray(frame_ids, dtype=int))
+        kps.append(pf.keypoints)
+    if not frames:
+        return np.zeros(0, np.int64), np.zeros(0, int), np.zeros((0, skeleton.NUM_JOINTS, 3)), mismatched
+    return np.concatenate(frames), np.concatenate(ids), np.concatenate(kps), mismatched
+
+
+def _repeated_in_frame(frames: np.ndarray, ids: np.ndarray) -> np.ndarray:
+    """[E] True for the entries with an id >= 0 that another entry of the same frame also has."""
+    valid = ids >= 0
+    packed = (frames[valid] << _PERSON_BITS) | ids[valid]
+    _, inverse, counts = np.unique(packed, return_inverse=True, return_counts=True)
+    out = np.zeros(len(ids), bool)
+    out[valid] = counts[inverse] > 1
+    return out
+
+
 def build_observations(scene: Scene, identities: dict[tuple[str, int], np.ndarray],
                        joints=tuple(range(skeleton.NUM_JOINTS)), min_score=0.3) -> Observations:
     """Collect every matched joint with score >= its threshold, per camera.
@@ -103,44 +132,20 @@ def build_observations(scene: Scene, identities: dict[tuple[str, int], np.ndarra
     obs = Observations()
     mismatched = 0
     for cam in scene.camera_names:
-        rows_k, rows_xy, rows_s = [], [], []
-        dup = 0
-        for frame, pf in sorted(scene.poses.get(cam, {}).items()):
-            ids = identities.get((cam, frame))
-            if ids is None or len(pf) == 0:
-                continue
-            ids = np.asarray(ids, dtype=int)
-            if len(ids) != len(pf):
-                mismatched += 1
-                continue
-            valid = ids >= 0
-            uniq, counts = np.unique(ids[valid], return_counts=True)
-            repeated = uniq[counts > 1]
-            if len(repeated):
-                dup += int(np.isin(ids, repeated).sum())
-                valid &= ~np.isin(ids, repeated)
-            for p in np.flatnonzero(valid):
-                kp = pf.keypoints[p]
-                ok = (kp[joints, 2] >= thresholds[joints]) & (kp[joints, 2] > 0)
-                ok &= np.isfinite(kp[joints, :2]).all(axis=1)
-                js = joints[ok]
-                if len(js) == 0:
-                    continue
-                rows_k.append(np.stack([np.full(len(js), frame), np.full(len(js), ids[p]), js], 1))
-                rows_xy.append(kp[js, :2])
-                rows_s.append(kp[js, 2])
-        if rows_k:
-            keys = np.concatenate(rows_k).astype(np.int64)
-            order = np.lexsort((keys[:, 2], keys[:, 1], keys[:, 0]))
-            obs.keys[cam] = keys[order]
-            obs.xy[cam] = np.concatenate(rows_xy)[order].astype(float)
-            obs.score[cam] = np.concatenate(rows_s)[order].astype(float)
-        else:
-            obs.keys[cam] = np.zeros((0, 3), np.int64)
-            obs.xy[cam] = np.zeros((0, 2))
-            obs.score[cam] = np.zeros(0)
-        if dup:
-            obs.duplicate_ids[cam] = dup
+        frames, ids, kps, skipped = _matched_entries(scene.poses.get(cam, {}), identities, cam)
+        mismatched += skipped
+        repeated = _repeated_in_frame(frames, ids)
+        keep = (ids >= 0) & ~repeated
+        kp = kps[keep][:, joints]                                      # [E' x J' x 3]
+        ok = (kp[..., 2] >= thresholds[joints]) & (kp[..., 2] > 0) & np.isfinite(kp[..., :2]).all(-1)
+        entry, col = np.nonzero(ok)                                    # entry by entry, joints ascending
+        keys = np.stack([frames[keep][entry], ids[keep][entry], joints[col]], 1).astype(np.int64)
+        order = np.lexsort((keys[:, 2], keys[:, 1], keys[:, 0]))
+        obs.keys[cam] = keys[order]
+        obs.xy[cam] = kp[entry, col, :2][order].astype(float)
+        obs.score[cam] = kp[entry, col, 2][order].astype(float)
+        if repeated.any():
+            obs.duplicate_ids[cam] = dup = int(repeated.sum())
             logger.warning("camera %s: %d pose entries dropped because their id occurs twice in one frame",
                            cam, dup)
     if mismatched:

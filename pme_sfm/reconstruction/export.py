@@ -8,6 +8,7 @@ from __future__ import annotations
 
 import json
 import logging
+import math
 import time
 from pathlib import Path
 
@@ -168,7 +169,7 @@ def trc_text(name: str, frames: np.ndarray, joints: np.ndarray, marker_names: li
              "\t".join(["", ""] + [f"X{i}\tY{i}\tZ{i}" for i in range(1, m + 1)]),
              ""]
     for f, pts in zip(frames, joints):
-        cells = ["NaN" if not np.isfinite(v) else f"{v:.6f}" for v in pts.ravel()]
+        cells = [f"{v:.6f}" if math.isfinite(v) else "NaN" for v in pts.ravel().tolist()]
         lines.append("\t".join([str(int(f) + 1), f"{f / fps:.6f}"] + cells))
     return "\n".join(lines) + "\n"
 

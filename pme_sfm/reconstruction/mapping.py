@@ -15,7 +15,7 @@ from pme_sfm.atomic import write_colmap_model
 from pme_sfm.errors import ReconstructionError
 from pme_sfm.metrics import rotation_error_deg
 from pme_sfm.reconstruction.correspondences import Observations
-from pme_sfm.reconstruction.skeletons import triangulate_keys
+from pme_sfm.reconstruction.triangulation import triangulate_keys
 from pme_sfm.scene import Camera, opencv_to_colmap_px
 
 logger = logging.getLogger(__name__)

@@ -307,7 +307,7 @@ def main(scene_dir, identities_path, out_dir, config: dict | None = None) -> Pat
     """Reconstruct cameras and people into ``out_dir`` (each output appears complete, report.json
     last; other files there, e.g. the matching stage's, stay). Returns ``out_dir``."""
     conf = merge_conf(config)
-    scene = load_scene(scene_dir)
+    scene = load_scene(scene_dir, features=False)  # the features are the matching stage's
     identities = read_identities(identities_path)
     check_camera_names(conf, scene)
     check_identities(Path(identities_path), identities, scene)

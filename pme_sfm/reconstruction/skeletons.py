@@ -4,7 +4,7 @@ repair, and per-person clean-up over the sequence.
 Skeletons are ``{frame: {person id: [17 x 3]}}`` (COCO-17, NaN = missing). The order of work
 (``reconstruct`` calls it in this order):
 
-- ``triangulate_skeletons``: robust DLT of every joint (``triangulate_keys``) from the adjusted
+- ``triangulate_skeletons``: robust DLT of every joint (``triangulation.triangulate_keys``) from the adjusted
   poses, after relabelling joints whose left/right label is swapped in a view
   (``fix_left_right_swaps``); COLMAP's model points replace the DLT where given;
 - ``reject_bone_outliers``: a person's bones keep their length; a joint that makes its bones far
@@ -23,49 +23,23 @@ from __future__ import annotations
 import numpy as np
 
 from pme_sfm import skeleton
-from pme_sfm.geometry import triangulate_dlt
 from pme_sfm.reconstruction.correspondences import Observations, pack_keys, unpack_keys
+from pme_sfm.reconstruction.triangulation import retriangulate_changed, triangulate_keys
 from pme_sfm.scene import Camera
 
 # ----------------------------------------------------------------------------- triangulation
 
-def gather_views(obs: Observations, cameras: dict[str, Camera], names: list[str], with_scores: bool = False):
-    """All keys seen by at least one of ``names``: (packed keys [N], uv normalised [N x C x 2], valid [N x C])
-    and, with ``with_scores``, the detector scores [N x C] (0 where not seen)."""
-    packed = {c: obs.packed(c) for c in names}
-    allk = np.unique(np.concatenate([packed[c] for c in names])) if names else np.zeros(0, np.int64)
-    uv = np.zeros((len(allk), len(names), 2))
-    valid = np.zeros((len(allk), len(names)), bool)
-    score = np.zeros((len(allk), len(names)))
-    for ci, c in enumerate(names):
-        idx = np.searchsorted(allk, packed[c])
-        uv[idx, ci] = cameras[c].undistort_to_normalized(obs.xy[c])
-        valid[idx, ci] = True
-        score[idx, ci] = obs.score[c]
-    return (allk, uv, valid, score) if with_scores else (allk, uv, valid)
-
-
-def triangulate_keys(obs: Observations, cameras: dict[str, Camera],
-                     poses: dict[str, tuple[np.ndarray, np.ndarray]], max_error_px: float,
-                     min_angle_deg: float):
-    """DLT-triangulate every key seen by >= 2 posed cameras.
-
-    Returns (packed keys [N], points [N x 3] NaN when rejected, views [N x C] bool, camera names).
-    """
-    names = [c for c in obs.cameras if c in poses]
-    allk, uv, valid, score = gather_views(obs, cameras, names, with_scores=True)
-    if len(names) < 2 or len(allk) == 0:
-        return allk, np.full((len(allk), 3), np.nan), valid, names
-    P = np.stack([np.c_[poses[c][0], poses[c][1]] for c in names])
-    focal = np.array([0.5 * (cameras[c].K[0, 0] + cameras[c].K[1, 1]) for c in names])
-    X = np.full((len(allk), 3), np.nan)
-    used = np.zeros_like(valid)
-    chunk = 20000  # bounds the memory of the batched SVD
-    for s in range(0, len(allk), chunk):
-        X[s:s + chunk], used[s:s + chunk], _ = triangulate_dlt(P, uv[s:s + chunk], valid[s:s + chunk],
-                                                               focal, max_error_px, min_angle_deg,
-                                                               weights=score[s:s + chunk])
-    return allk, X, used, names
+def skeletons_from_points(allk: np.ndarray, X: np.ndarray) -> dict[int, dict[int, np.ndarray]]:
+    """Packed keys [N] (sorted) and their points [N x 3] -> {frame: {id: [17 x 3]}} (NaN = missing)."""
+    keys = unpack_keys(allk)
+    starts = np.r_[True, (np.diff(keys[:, 0]) != 0) | (np.diff(keys[:, 1]) != 0)] if len(keys) else np.zeros(0, bool)
+    group = np.cumsum(starts) - 1                                   # one (frame, person) per group
+    joints = np.full((int(starts.sum()), skeleton.NUM_JOINTS, 3), np.nan)
+    joints[group, keys[:, 2]] = X
+    out: dict[int, dict[int, np.ndarray]] = {}
+    for g, (f, p) in enumerate(keys[starts, :2].tolist()):
+        out.setdefault(f, {})[p] = joints[g]
+    return out
 
 
 def triangulate_skeletons(obs: Observations, cameras: dict[str, Camera],
@@ -79,9 +53,9 @@ def triangulate_skeletons(obs: Observations, cameras: dict[str, Camera],
     swaps: dict[str, int] = {}
     if fix_left_right:
         ok = np.isfinite(X).all(1)
-        obs, swaps = fix_left_right_swaps(obs, cameras, poses, dict(zip(allk[ok], X[ok])), max_error_px)
+        fixed, swaps = fix_left_right_swaps(obs, cameras, poses, (allk[ok], X[ok]), max_error_px)
         if sum(swaps.values()):
-            allk, X, _, _ = triangulate_keys(obs, cameras, poses, max_error_px, min_angle_deg)
+            allk, X = retriangulate_changed(obs, fixed, allk, X, cameras, poses, max_error_px, min_angle_deg)
     source = np.where(np.isfinite(X).all(1), 2, 0)  # 2 = DLT
     if model_points:
         mk = np.fromiter(model_points, np.int64)
@@ -90,16 +64,10 @@ def triangulate_skeletons(obs: Observations, cameras: dict[str, Camera],
         pts = np.stack([model_points[k] for k in mk])
         X[idx[inside]] = pts[inside]
         source[idx[inside]] = 1  # 1 = model point
-    keys = unpack_keys(allk)
-    out: dict[int, dict[int, np.ndarray]] = {}
-    for (f, p, j), x, s in zip(keys, X, source):
-        if s == 0:
-            continue
-        out.setdefault(int(f), {}).setdefault(int(p), np.full((skeleton.NUM_JOINTS, 3), np.nan))[j] = x
-    return out, {"joints_from_model_points": int((source == 1).sum()),
-                 "joints_from_dlt": int((source == 2).sum()),
-                 "joints_not_triangulated": int((source == 0).sum()),
-                 "left_right_relabelled": swaps}
+    found = source > 0
+    return skeletons_from_points(allk[found], X[found]), {
+        "joints_from_model_points": int((source == 1).sum()), "joints_from_dlt": int((source == 2).sum()),
+        "joints_not_triangulated": int((source == 0).sum()), "left_right_relabelled": swaps}
 
 
 # ----------------------------------------------------------------------------- left/right swaps
@@ -112,12 +80,16 @@ def mirror_joints() -> np.ndarray:
                      for i, n in enumerate(names)])
 
 
-def _point_lookup(points: dict[int, np.ndarray]):
-    """A function packed keys [N] -> points [N x 3] (NaN for keys not in ``points``)."""
-    keys_all = np.fromiter(points, np.int64, len(points))
-    order = np.argsort(keys_all)
-    keys_sorted = keys_all[order]
-    pts = np.stack([points[k] for k in keys_all[order]]) if len(keys_all) else np.zeros((0, 3))
+def _point_lookup(points):
+    """A function packed keys [N] -> points [N x 3] (NaN for keys not in ``points``, a dict {packed
+    key: xyz} or a tuple (packed keys [K] ascending, points [K x 3]))."""
+    if isinstance(points, tuple):
+        keys_sorted, pts = np.asarray(points[0], np.int64), np.asarray(points[1], float).reshape(-1, 3)
+    else:
+        keys_all = np.fromiter(points, np.int64, len(points))
+        order = np.argsort(keys_all)
+        keys_sorted = keys_all[order]
+        pts = np.stack([points[k] for k in keys_all[order]]) if len(keys_all) else np.zeros((0, 3))
 
     def lookup(packed):
         idx = np.clip(np.searchsorted(keys_sorted, packed), 0, max(len(keys_sorted) - 1, 0))
@@ -175,11 +147,12 @@ def _sorted_unique_rows(keys: np.ndarray) -> np.ndarray:
 
 
 def fix_left_right_swaps(obs: Observations, cameras: dict[str, Camera],
-                         poses: dict[str, tuple[np.ndarray, np.ndarray]], points: dict[int, np.ndarray],
+                         poses: dict[str, tuple[np.ndarray, np.ndarray]], points,
                          max_error_px: float) -> tuple[Observations, dict[str, int]]:
     """Relabel joints whose left/right label is swapped in one view (2D detectors do this often).
 
-    points: {packed key: 3D point} triangulated without trusting any single view (the robust DLT).
+    points: {packed key: 3D point}, or (packed keys ascending, points [K x 3]), triangulated without
+    trusting any single view (the robust DLT).
     A detection labelled j is relabelled as its mirror joint j' when it reprojects beyond
     ``max_error_px`` from the point of j but within it from the point of j' (and, when j' is
     detected too, the exchanged pair fits better than the given one: both move together).
@@ -217,17 +190,22 @@ BODY_BONES = tuple(b for b in skeleton.COCO17_BONES if not set(b) & set(skeleton
 
 
 def person_tracks(skeletons: dict[int, dict[int, np.ndarray]]) -> dict[int, tuple[np.ndarray, np.ndarray]]:
-    """{person id: (frames [F] ascending, joints [F x 17 x 3])} (copies)."""
+    """{person id: (frames [F] ascending, joints [F x 17 x 3])} (copies), people by ascending id."""
+    seen: dict[int, list] = {}
+    for f, people in skeletons.items():
+        for pid, joints in people.items():
+            seen.setdefault(pid, []).append((f, joints))
     out = {}
-    for pid in sorted({p for people in skeletons.values() for p in people}):
-        frames = np.array(sorted(f for f, people in skeletons.items() if pid in people), dtype=int)
-        out[pid] = frames, np.stack([np.asarray(skeletons[f][pid], float) for f in frames])
+    for pid in sorted(seen):
+        entries = sorted(seen[pid], key=lambda e: e[0])
+        out[pid] = (np.array([f for f, _ in entries], dtype=int),
+                    np.stack([np.asarray(j, float) for _, j in entries]))
     return out
 
 
 def _write_back(skeletons, pid, frames, J) -> None:
-    for i, f in enumerate(frames):
-        skeletons[int(f)][pid] = J[i]
+    for i, f in enumerate(frames.tolist()):
+        skeletons[f][pid] = J[i]
 
 
 def bone_outlier_mask(J: np.ndarray, bones=BODY_BONES, max_rel_dev: float = 0.3,
@@ -313,13 +291,14 @@ def bone_length_cv(skeletons: dict[int, dict[int, np.ndarray]], bones=BODY_BONES
 
 def _running_median(frames: np.ndarray, X: np.ndarray, half: int) -> np.ndarray:
     """Centred running median of the rows of X [F x D] at ``frames`` (ascending, all rows finite)."""
+    i = np.arange(len(frames))
+    before = i - np.searchsorted(frames, frames - half)
+    after = np.searchsorted(frames, frames + half, side="right") - 1 - i
+    h = np.minimum(before, after)  # as many samples after as before: a ramp stays exact at ends and gaps
     out = X.copy()
-    for i, f in enumerate(frames):
-        before = i - np.searchsorted(frames, f - half)
-        after = np.searchsorted(frames, f + half, side="right") - 1 - i
-        h = min(before, after)  # as many samples after as before: a ramp stays exact at ends and gaps
-        if h > 0:
-            out[i] = np.median(X[i - h:i + h + 1], axis=0)
+    for width in range(1, int(h.max(initial=0)) + 1):
+        at = np.flatnonzero(h == width)
+        out[at] = np.median(X[at[:, None] + np.arange(-width, width + 1)], axis=1)
     return out
 
 
@@ -353,19 +332,20 @@ def interpolate_gaps(skeletons: dict[int, dict[int, np.ndarray]], max_gap_frames
     if max_gap_frames <= 0:
         return 0
     filled = 0
-    ids = {p for people in skeletons.values() for p in people}
-    for pid in ids:
-        frames = np.array(sorted(f for f, people in skeletons.items() if pid in people))
-        J = np.stack([skeletons[f][pid] for f in frames])  # [F x 17 x 3]
+    for pid, (frames, J) in person_tracks(skeletons).items():
         for j in range(J.shape[1]):
-            ok = np.isfinite(J[:, j]).all(1)
-            known = np.flatnonzero(ok)
-            for a, b in zip(known[:-1], known[1:]):
-                if b - a <= 1 or frames[b] - frames[a] - 1 > max_gap_frames:
-                    continue
-                w = (frames[a + 1:b] - frames[a]) / (frames[b] - frames[a])
-                J[a + 1:b, j] = (1 - w)[:, None] * J[a, j] + w[:, None] * J[b, j]
-                filled += int(b - a - 1)
-        for i, f in enumerate(frames):
-            skeletons[f][pid] = J[i]
+            known = np.flatnonzero(np.isfinite(J[:, j]).all(1))
+            a, b = known[:-1], known[1:]
+            gap = (b - a > 1) & (frames[b] - frames[a] - 1 <= max_gap_frames)
+            a, b = a[gap], b[gap]
+            if len(a) == 0:
+                continue
+            lengths = b - a - 1
+            at = np.arange(lengths.sum()) - np.repeat(np.cumsum(lengths) - lengths, lengths)  # 0.. per gap
+            a, b = np.repeat(a, lengths), np.repeat(b, lengths)
+            at += a + 1
+            w = (frames[at] - frames[a]) / (frames[b] - frames[a])
+            J[at, j] = (1 - w)[:, None] * J[a, j] + w[:, None] * J[b, j]
+            filled += int(lengths.sum())
+        _write_back(skeletons, pid, frames, J)
     return filled
