@@ -226,16 +226,17 @@ def smallest_right_singular_vectors(A: np.ndarray, tol: float = 1e-15, max_itera
     adj = np.stack([np.stack(row, -1) for row in _adjugate_4x4(g)], 1)          # [N x 4 x 4]
     x = adj[np.arange(n), :, np.abs(np.einsum("nii->ni", adj)).argmax(1)]
     todo = np.arange(n)
-    for _ in range(max_iterations):
-        if not len(todo):
-            break
-        cur = x[todo]
-        cur = cur / np.linalg.norm(cur, axis=1, keepdims=True)
-        nxt = np.einsum("nij,nj->ni", adj[todo], cur)
-        nxt /= np.linalg.norm(nxt, axis=1, keepdims=True)
-        nxt *= np.where((nxt * cur).sum(1, keepdims=True) < 0, -1.0, 1.0)
-        x[todo] = nxt
-        todo = todo[~(np.abs(nxt - cur).max(1) <= tol)]
+    with np.errstate(divide="ignore", invalid="ignore"):  # a zero adjugate (rank < 3): the SVD below
+        for _ in range(max_iterations):
+            if not len(todo):
+                break
+            cur = x[todo]
+            cur = cur / np.linalg.norm(cur, axis=1, keepdims=True)
+            nxt = np.einsum("nij,nj->ni", adj[todo], cur)
+            nxt /= np.linalg.norm(nxt, axis=1, keepdims=True)
+            nxt *= np.where((nxt * cur).sum(1, keepdims=True) < 0, -1.0, 1.0)
+            x[todo] = nxt
+            todo = todo[~(np.abs(nxt - cur).max(1) <= tol)]
     redo = ~np.isfinite(x).all(1)
     redo[todo] = True
     if redo.any():

@@ -17,6 +17,7 @@ Reading validates everything and raises ``InputError`` naming the file and the p
 """
 from __future__ import annotations
 
+import itertools
 import json
 import logging
 import re
@@ -332,6 +333,9 @@ def read_openpose_json(path: str | Path) -> PoseFrame:
     if len(data["people"]) > MAX_PEOPLE_PER_FILE:
         raise InputError(f"{path}: {len(data['people'])} people in one frame; at most {MAX_PEOPLE_PER_FILE} "
                          "are read (is this a detector's raw output?)")
+    fast = _regular_people(data["people"])
+    if fast is not None:
+        return fast
     keypoints, features = [], []
     for i, person in enumerate(data["people"]):
         kp = person.get("pose_keypoints_2d") if isinstance(person, dict) else None
@@ -365,6 +369,38 @@ def read_openpose_json(path: str | Path) -> PoseFrame:
         feats = np.stack(features)
     kps = np.stack(keypoints) if keypoints else np.zeros((0, skeleton.NUM_JOINTS, 3))
     return PoseFrame(keypoints=kps, features=feats)
+
+
+def _regular_people(people: list) -> PoseFrame | None:
+    """``read_openpose_json``'s result for the usual file, all its people checked at once: every person
+    with keypoints of one layout and valid values, and features of one length or none. None for
+    anything else (the person-by-person reading then finds the fault or handles the mix)."""
+    if not people:
+        return PoseFrame(keypoints=np.zeros((0, skeleton.NUM_JOINTS, 3)))
+    if not all(type(p) is dict for p in people):
+        return None
+    kps = [p.get("pose_keypoints_2d") for p in people]
+    feats = [p.get("feature") for p in people]
+    if not all(type(k) is list for k in kps) or len({len(k) for k in kps}) != 1:
+        return None
+    if len(kps[0]) % 3 or len(kps[0]) // 3 not in skeleton.LAYOUT_BY_COUNT:
+        return None
+    arr = _finite_floats(list(itertools.chain.from_iterable(kps)))
+    if arr is None:
+        return None
+    arr = arr.reshape(len(people), -1, 3)
+    if (np.abs(arr[..., :2]) > 10 * MAX_IMAGE_SIDE_PX).any() or (arr[..., 2] < 0).any():
+        return None
+    features = None
+    if any(f is not None for f in feats):
+        if not all(type(f) is list for f in feats) or len({len(f) for f in feats}) != 1 or not feats[0]:
+            return None
+        features = _finite_floats(list(itertools.chain.from_iterable(feats)))
+        if features is None:
+            return None
+        features = features.reshape(len(people), -1)
+    layout = skeleton.LAYOUT_BY_COUNT[arr.shape[1]]
+    return PoseFrame(keypoints=arr if layout == "COCO17" else skeleton.to_coco17(arr, layout), features=features)
 
 
 def openpose_json(frame: PoseFrame) -> dict:
@@ -425,7 +461,7 @@ def load_scene(root: str | Path, require_poses: bool = True, features: bool = Tr
         camera = cameras[cam_dir.name]
         per_cam: dict[int, PoseFrame] = {}
         origin: dict[int, Path] = {}
-        for path in sorted(cam_dir.glob("*.json")):
+        for path in sorted(cam_dir.glob("*.json"), key=lambda p: p.name):  # a Path's own order is slow
             f = frame_index_from_name(path)
             if f in per_cam:
                 raise InputError(f"{path}: frame {f} already read from {origin[f]}")

@@ -47,13 +47,12 @@ from pme_sfm.errors import InputError, ReconstructionError
 from pme_sfm.options import (BOOL, FRACTION, OBJECT, POSITIVE, TEXT, Items, ListOf, Number, OneOf,
                              merge_options)
 from pme_sfm.reconstruction import export, mapping
-from pme_sfm.reconstruction.correspondences import Observations, build_observations, min_score_per_joint
+from pme_sfm.reconstruction.correspondences import Observations
 from pme_sfm.reconstruction.database import build_database
 from pme_sfm.reconstruction.pairs import find_correspondences, verify_pairs
 from pme_sfm.reconstruction.restarts import map_cameras
 from pme_sfm.reconstruction.scale import metric_world_frame
-from pme_sfm.reconstruction.skeletons import (bone_length_cv, interpolate_gaps, median_filter, reject_bone_outliers,
-                                             triangulate_skeletons)
+from pme_sfm.reconstruction.skeletons import clean_people, triangulate_people
 from pme_sfm.scene import Scene, check_identities, load_scene, read_identities
 
 logger = logging.getLogger(__name__)
@@ -186,14 +185,6 @@ class Reconstruction:
     scene_rows: object = None                       # database.SceneRows when background SIFT was used
 
 
-@dataclass
-class People:
-    """Step 6: the 3D people in the model frame."""
-
-    skeletons: dict[int, dict[int, np.ndarray]]     # {frame: {person id: [17 x 3]}, NaN = missing}
-    stats: dict                                     # report.json "skeletons" (without num_frames)
-
-
 def merge_conf(config: dict | None) -> dict:
     """``default_conf`` updated by ``config``, every value checked against ``option_constraints``
     and the pycolmap overrides against pycolmap's own options (InputError before any work)."""
@@ -229,41 +220,39 @@ def check_camera_names(conf: dict, scene: Scene) -> None:
 
 # ----------------------------------------------------------------------------- the in-memory part
 
-def triangulate_people(scene: Scene, identities, model, db, poses, conf: dict) -> People:
-    """Every joint down to ``skeleton_min_score``, in every frame, triangulated from the adjusted poses
-    and cleaned over the sequence (``skeletons``); people whose bones are not rigid refuse the model."""
-    obs_skel = build_observations(scene, identities, joints=range(skeleton.NUM_JOINTS),
-                                  min_score=np.minimum(min_score_per_joint(conf["min_score"]),
-                                                       conf["skeleton_min_score"]))
-    model_points = (mapping.model_joint_points(model, db.image_keys, conf["min_track_length"])
-                    if conf["skeleton_source"] == "model" else None)
-    skeletons, stats = triangulate_skeletons(obs_skel, scene.cameras, poses,
-                                             conf["triangulation_max_error"] * float(conf["joint_noise_px"]),
-                                             conf["min_tri_angle_deg"], conf["fix_left_right"], model_points)
-    stats["joints_bone_outliers"] = reject_bone_outliers(skeletons, conf["bone_outlier_rel"])
-    stats["joints_interpolated"] = interpolate_gaps(skeletons, conf["max_gap_frames"])
-    stats["joints_median_filtered"] = median_filter(skeletons, conf["median_filter_frames"])
-    stats["bone_length_cv"] = cv = bone_length_cv(skeletons)
-    limit = conf["max_bone_length_cv"]
-    if cv is not None and limit is not None and cv > limit and not conf["fixed_cam_from_world"]:
-        raise ReconstructionError(
-            f"the reconstructed people are not rigid: their bones change length by {100 * cv:.0f}% over time "
-            f"(median; real people {100 * 0.05:.0f}% or less, max_bone_length_cv {limit}): the "
-            f"cameras {sorted(poses)} probably do not see the same people, or the matching failed")
-    return People(skeletons, stats)
-
-
 class _Laps:
-    """Seconds per step, for report.json's "timings_s"."""
+    """Per step: seconds, CPU seconds (this process and its finished children, e.g. COLMAP's mapper:
+    on a shared machine the steadier figure) and the peak memory so far, for report.json's
+    "timings_s", "cpu_s" and "peak_memory_mb"."""
 
     def __init__(self):
         self.timings: dict[str, float] = {}
-        self._tic = time.perf_counter()
+        self.cpu: dict[str, float] = {}
+        self.peak_mb: dict[str, float] = {}
+        self._tic, self._cpu = time.perf_counter(), cpu_seconds()
 
     def __call__(self, name: str) -> None:
-        now = time.perf_counter()
+        now, cpu = time.perf_counter(), cpu_seconds()
         self.timings[name] = round(now - self._tic, 3)
-        self._tic = now
+        self.cpu[name] = round(cpu - self._cpu, 3)
+        self.peak_mb[name] = peak_memory_mb()
+        self._tic, self._cpu = now, cpu
+
+
+def cpu_seconds() -> float:
+    """User + system CPU seconds of this process and of its children that have ended."""
+    import resource
+
+    return sum(u.ru_utime + u.ru_stime for u in map(resource.getrusage, (resource.RUSAGE_SELF,
+                                                                         resource.RUSAGE_CHILDREN)))
+
+
+def peak_memory_mb() -> float:
+    """The largest resident size of this process or of its largest finished child so far, MB (Linux)."""
+    import resource
+
+    return round(max(resource.getrusage(who).ru_maxrss for who in
+                     (resource.RUSAGE_SELF, resource.RUSAGE_CHILDREN)) / 1024, 1)
 
 
 def run_reconstruction(scene: Scene, identities: dict[tuple[str, int], np.ndarray], work_dir: Path,
@@ -290,11 +279,14 @@ def run_reconstruction(scene: Scene, identities: dict[tuple[str, int], np.ndarra
     lap("bundle_adjustment_s")
     people = triangulate_people(scene, identities, mapped.model, db, refined.cam_from_world, conf)
     lap("triangulation_s")
+    people = clean_people(people, refined.cam_from_world, conf)
+    lap("skeleton_cleanup_s")
     world = metric_world_frame(mapped.model, db.image_ids, refined.cam_from_world, people.skeletons,
                                scene.camera_names, conf)
     lap("scale_s")
     trc = export.trc_settings(scene, conf["fps"], world.world_frame)
     report = export.report_of(scene, conf, corr, pairs, db, mapped, refined, people, world, trc, lap.timings)
+    report["cpu_s"], report["peak_memory_mb"] = lap.cpu, lap.peak_mb
     return Reconstruction(model=mapped.model, cam_from_world=world.cam_from_world, skeletons=world.skeletons,
                           image_ids=db.image_ids, observations=corr.observations, world_frame=world.world_frame,
                           origin_camera=world.origin_camera, trc_fps=trc["fps"], report=report,
@@ -307,15 +299,18 @@ def main(scene_dir, identities_path, out_dir, config: dict | None = None) -> Pat
     """Reconstruct cameras and people into ``out_dir`` (each output appears complete, report.json
     last; other files there, e.g. the matching stage's, stay). Returns ``out_dir``."""
     conf = merge_conf(config)
+    t0 = time.perf_counter()
     scene = load_scene(scene_dir, features=False)  # the features are the matching stage's
     identities = read_identities(identities_path)
     check_camera_names(conf, scene)
     check_identities(Path(identities_path), identities, scene)
+    reading = round(time.perf_counter() - t0, 3), peak_memory_mb()  # report.json "reading_s", peak "reading"
     out_dir = Path(out_dir)
-    t0 = time.perf_counter()
     with staged_outputs(out_dir, overwrite=conf["overwrite"], inputs=[scene_dir, identities_path],
                         expected=["sparse", "skeletons.jsonl", "report.json"]) as tmp:
         res = run_reconstruction(scene, identities, tmp, conf)
+        res.report["reading_s"] = reading[0]  # before the steps of "timings_s"
+        res.report["peak_memory_mb"] = {"reading": reading[1], **res.report["peak_memory_mb"]}
         shutil.rmtree(tmp / ".work", ignore_errors=True)
         export.write_outputs(res, scene.cameras, tmp, text=conf["text"])
     logger.info("reconstruct: %d/%d cameras registered, %d points, reprojection %.2f px, scale x%.4g, "

@@ -53,22 +53,31 @@ def scale_from_lower_legs(skeletons, lower_leg_m: float = 0.43, min_count: int =
 LEG_BONES_STATURE_FRACTION = ((skeleton.LOWER_LEGS, 0.246), (skeleton.THIGHS, 0.245))
 
 
+def _vector_lengths(d: np.ndarray) -> np.ndarray:
+    """[N] lengths of the rows of d [N x 3], each the dot product ``np.linalg.norm`` takes of one
+    vector (bit for bit; its ``axis=`` form sums otherwise and differs in the last digit)."""
+    return np.sqrt((d[:, None, :] @ d[:, :, None])[:, 0, 0])
+
+
 def person_statures(skeletons, min_measures: int = 10) -> dict[int, float]:
     """{person id: stature estimate} in model units, from the person's legs.
 
     Per person, the median knee-ankle and the median hip-knee length (both sides, all frames) are
     divided by their stature fractions and averaged. People with fewer than ``min_measures`` leg
     lengths (fragments, short-lived ids) are left out, unless no one has that many (one instant).
+    People in the order they first appear.
     """
-    lengths: dict[int, dict[int, list[float]]] = {}
+    joints: dict[int, list[np.ndarray]] = {}
     for people in skeletons.values():
-        for pid, joints in people.items():
-            joints = np.asarray(joints, float)
-            for b, (pairs, _) in enumerate(LEG_BONES_STATURE_FRACTION):
-                for a, c in pairs:
-                    d = float(np.linalg.norm(joints[a] - joints[c]))
-                    if np.isfinite(d):
-                        lengths.setdefault(pid, {}).setdefault(b, []).append(d)
+        for pid, j in people.items():
+            joints.setdefault(pid, []).append(j)
+    lengths: dict[int, dict[int, np.ndarray]] = {}
+    for pid, per_frame in joints.items():
+        J = np.asarray(per_frame, float)                                  # [F x 17 x 3]
+        for b, (pairs, _) in enumerate(LEG_BONES_STATURE_FRACTION):
+            d = np.concatenate([_vector_lengths(J[:, a] - J[:, c]) for a, c in pairs])
+            if np.isfinite(d).any():
+                lengths.setdefault(pid, {})[b] = d[np.isfinite(d)]
     counts = {pid: sum(len(v) for v in per.values()) for pid, per in lengths.items()}
     keep = [p for p, n in counts.items() if n >= min_measures] or list(counts)
     return {pid: float(np.mean([np.median(v) / LEG_BONES_STATURE_FRACTION[b][1]

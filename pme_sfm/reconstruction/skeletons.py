@@ -20,12 +20,17 @@ median length) or in frames.
 """
 from __future__ import annotations
 
+from dataclasses import dataclass
+
 import numpy as np
 
 from pme_sfm import skeleton
-from pme_sfm.reconstruction.correspondences import Observations, pack_keys, unpack_keys
+from pme_sfm.errors import ReconstructionError
+from pme_sfm.reconstruction import mapping
+from pme_sfm.reconstruction.correspondences import (Observations, build_observations, min_score_per_joint, pack_keys,
+                                                    unpack_keys)
 from pme_sfm.reconstruction.triangulation import retriangulate_changed, triangulate_keys
-from pme_sfm.scene import Camera
+from pme_sfm.scene import Camera, Scene
 
 # ----------------------------------------------------------------------------- triangulation
 
@@ -349,3 +354,44 @@ def interpolate_gaps(skeletons: dict[int, dict[int, np.ndarray]], max_gap_frames
             filled += int(lengths.sum())
         _write_back(skeletons, pid, frames, J)
     return filled
+
+
+# ----------------------------------------------------------------------------- step 6 of reconstruct
+
+@dataclass
+class People:
+    """Step 6: the 3D people in the model frame."""
+
+    skeletons: dict[int, dict[int, np.ndarray]]     # {frame: {person id: [17 x 3]}, NaN = missing}
+    stats: dict                                     # report.json "skeletons" (without num_frames)
+
+
+def triangulate_people(scene: Scene, identities, model, db, poses, conf: dict) -> People:
+    """Every joint down to ``skeleton_min_score``, in every frame, triangulated from the adjusted poses
+    (``triangulate_skeletons``: DLT, left/right repair, the model's points where it has them)."""
+    obs_skel = build_observations(scene, identities, joints=range(skeleton.NUM_JOINTS),
+                                  min_score=np.minimum(min_score_per_joint(conf["min_score"]),
+                                                       conf["skeleton_min_score"]))
+    model_points = (mapping.model_joint_points(model, db.image_keys, conf["min_track_length"])
+                    if conf["skeleton_source"] == "model" else None)
+    skeletons, stats = triangulate_skeletons(obs_skel, scene.cameras, poses,
+                                             conf["triangulation_max_error"] * float(conf["joint_noise_px"]),
+                                             conf["min_tri_angle_deg"], conf["fix_left_right"], model_points)
+    return People(skeletons, stats)
+
+
+def clean_people(people: People, poses, conf: dict) -> People:
+    """The people cleaned over the sequence (in place: bone outliers, gaps, running median); people
+    whose bones are not rigid refuse the model."""
+    skeletons, stats = people.skeletons, people.stats
+    stats["joints_bone_outliers"] = reject_bone_outliers(skeletons, conf["bone_outlier_rel"])
+    stats["joints_interpolated"] = interpolate_gaps(skeletons, conf["max_gap_frames"])
+    stats["joints_median_filtered"] = median_filter(skeletons, conf["median_filter_frames"])
+    stats["bone_length_cv"] = cv = bone_length_cv(skeletons)
+    limit = conf["max_bone_length_cv"]
+    if cv is not None and limit is not None and cv > limit and not conf["fixed_cam_from_world"]:
+        raise ReconstructionError(
+            f"the reconstructed people are not rigid: their bones change length by {100 * cv:.0f}% over time "
+            f"(median; real people {100 * 0.05:.0f}% or less, max_bone_length_cv {limit}): the "
+            f"cameras {sorted(poses)} probably do not see the same people, or the matching failed")
+    return people
