@@ -218,25 +218,31 @@ def smallest_right_singular_vectors(A: np.ndarray, tol: float = 1e-15, max_itera
     (relative, points) of the SVD on the 3000-frame synthetic scene.
     """
     A = np.asarray(A, float)
-    n = len(A)
     g = [[None] * 4 for _ in range(4)]
     for i in range(4):
         for j in range(i, 4):
             g[i][j] = g[j][i] = np.einsum("nr,nr->n", A[:, :, i], A[:, :, j])
-    adj = np.stack([np.stack(row, -1) for row in _adjugate_4x4(g)], 1)          # [N x 4 x 4]
-    x = adj[np.arange(n), :, np.abs(np.einsum("nii->ni", adj)).argmax(1)]
-    todo = np.arange(n)
+    adj = np.stack([np.stack(row) for row in _adjugate_4x4(g)])                # [4 x 4 x N]
+    start = np.abs(np.stack([adj[i, i] for i in range(4)])).argmax(0)
+    x = np.take_along_axis(adj, start[None, None], axis=1)[:, 0]                 # [4 x N]
+    todo = np.arange(len(A))
     with np.errstate(divide="ignore", invalid="ignore"):  # a zero adjugate (rank < 3): the SVD below
-        for _ in range(max_iterations):
+        for it in range(max_iterations):
             if not len(todo):
                 break
-            cur = x[todo]
-            cur = cur / np.linalg.norm(cur, axis=1, keepdims=True)
-            nxt = np.einsum("nij,nj->ni", adj[todo], cur)
-            nxt /= np.linalg.norm(nxt, axis=1, keepdims=True)
-            nxt *= np.where((nxt * cur).sum(1, keepdims=True) < 0, -1.0, 1.0)
-            x[todo] = nxt
-            todo = todo[~(np.abs(nxt - cur).max(1) <= tol)]
+            # the first iterations on every row (no gather: most rows converge in 2-4), then on the rest
+            sub = adj if it < 4 else adj[:, :, todo]
+            cur = x if it < 4 else x[:, todo]
+            cur = cur / np.sqrt((cur * cur).sum(0))
+            nxt = (sub * cur[None]).sum(1)
+            nxt /= np.sqrt((nxt * nxt).sum(0))
+            nxt *= np.where((nxt * cur).sum(0) < 0, -1.0, 1.0)
+            moved = np.abs(nxt - cur).max(0) > tol
+            if it < 4:
+                x, todo = nxt, np.flatnonzero(moved)
+            else:
+                x[:, todo], todo = nxt, todo[moved]
+    x = x.T
     redo = ~np.isfinite(x).all(1)
     redo[todo] = True
     if redo.any():

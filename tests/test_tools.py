@@ -28,10 +28,23 @@ def tool(name: str) -> Path:
 
 @pytest.mark.slow
 def test_bench_scale_prints_a_row_per_setting(tmp_path):
-    out = run_tool(tool("bench_scale.py"), "--frames", "20", "--max-mapping-frames", "none,10",
+    out = run_tool(tool("bench_scale.py"), "subset", "--frames", "20", "--max-mapping-frames", "none,10",
                    "--work", str(tmp_path))
     rows = [line for line in out.splitlines() if line.startswith("| 20 |")]
     assert [r.split("|")[2].strip() for r in rows] == ["none", "10"]
+
+
+@pytest.mark.slow
+def test_bench_scale_frames_times_every_stage_of_each_length(tmp_path):
+    out = run_tool(tool("bench_scale.py"), "frames", "--frames", "30,60", "--identities", "gt",
+                   "--reference", "60", "--work", str(tmp_path))
+    lines = [line.split("|")[1:-1] for line in out.splitlines() if line.startswith("| ")]
+    tables = [lines[0:3], lines[3:6]]
+    for table in tables:  # seconds, then peak memory: a header and a row per length
+        assert table[0][0].strip() == "frames" and [r[0].strip() for r in table[1:]] == ["30", "60"]
+        assert all(float(c) >= 0 for r in table[1:] for c in r[1:] if c.strip() not in ("-", "all", "gt ids"))
+    seconds = {h.strip(): c.strip() for h, c in zip(tables[0][0], tables[0][2])}
+    assert seconds["rotation change vs 60 deg"] == "0.0000" and float(seconds["rotation_deg_max"]) < 0.5
 
 
 def test_bench_blas_threads_compares_both_settings(synth_scene):

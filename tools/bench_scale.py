@@ -1,26 +1,163 @@
 #!/usr/bin/env python
-"""Long recordings: the cost and accuracy of `reconstruct` as the recording grows, with the mapper
-on every frame or on an evenly spread subset (``max_mapping_frames``). Prints a markdown table.
+"""Scale: where time and memory go as the problem grows. Prints markdown tables (docs/scale.md).
 
-    .venv/bin/python tools/bench_scale.py --frames 200,1000 --max-mapping-frames none,500,200
-    .venv/bin/python tools/bench_scale.py --frames 3000 --repeats 3
+    .venv/bin/python tools/bench_scale.py frames --frames 300,3000,30000 --repeats 3
+    .venv/bin/python tools/bench_scale.py frames --frames 30000 --identities gt
+    .venv/bin/python tools/bench_scale.py subset --frames 200,1000 --max-mapping-frames none,500,200
 
-Synthetic `default` scenes (5 cameras, 3 people); matching runs once per length (its time is shown
-too) and each reconstruction reuses its identities. Times are medians over ``--repeats``; peak
-memory is the largest resident size of the reconstruction's process (ru_maxrss). Camera errors
-against the scene's ground truth, so speed never hides a loss.
+``frames``: synthetic `default` scenes (5 cameras, 3 people) of each length. Every stage runs in a
+child process of its own, so its peak memory (the largest resident size, ru_maxrss) is its own:
+the synthesis, matching (once per length, or the scene's ground-truth identities with
+``--identities gt``), and ``reconstruct`` ``--repeats`` times (medians; its report.json gives the
+seconds, CPU seconds and peak memory of each step, COLMAP's mapper child included). Camera errors against the ground truth next to
+the times, and the largest change of a relative camera rotation against the run on the reference
+length (``--reference``, 3000 frames), so that speed never hides a loss.
+
+``subset``: the mapper on every frame or on an evenly spread subset (``max_mapping_frames``).
 """
 from __future__ import annotations
 
 import argparse
 import json
-import resource
 import statistics
 import subprocess
 import sys
 import tempfile
 import time
 from pathlib import Path
+
+# ----------------------------------------------------------------------------- child processes
+
+CHILD = """
+import json, sys, time
+import pme_sfm
+from pme_sfm.usage import cpu_seconds, peak_memory_mb
+t0 = time.perf_counter()
+result = {STAGE}
+print(json.dumps({"s": time.perf_counter() - t0, "cpu_s": cpu_seconds(), "peak_mb": peak_memory_mb(),
+                  "result": result}))
+"""
+STAGES = {
+    "synth": "str(__import__('pme_sfm.synth.synthesize', fromlist=['main']).main(sys.argv[1], "
+             "overrides=json.loads(sys.argv[2])))",
+    "match": "str(__import__('pme_sfm.matching.match_people', fromlist=['main']).main(sys.argv[1], sys.argv[2], "
+             "json.loads(sys.argv[3])))",
+    "reconstruct": "str(__import__('pme_sfm.reconstruction.reconstruct', fromlist=['main']).main(sys.argv[1], "
+                   "sys.argv[2], sys.argv[3], json.loads(sys.argv[4])))",
+}
+
+
+def run_child(stage: str, *args: str) -> dict:
+    """One stage in a fresh Python: {"s", "cpu_s", "peak_mb", "result"}."""
+    proc = subprocess.run([sys.executable, "-c", CHILD.replace("{STAGE}", STAGES[stage]), *args],
+                          capture_output=True, text=True)
+    if proc.returncode:
+        raise RuntimeError(f"{stage} failed ({proc.returncode}): {proc.stderr[-2000:]}")
+    return json.loads(proc.stdout.strip().splitlines()[-1])
+
+
+# ----------------------------------------------------------------------------- frames grid
+
+def relative_rotation_change_deg(poses_a: dict, poses_b: dict) -> float:
+    """Largest angle between the relative rotations R_j R_i^T of two runs (gauge-free), degrees."""
+    from pme_sfm.metrics import rotation_error_deg
+
+    names = sorted(set(poses_a) & set(poses_b))
+    return max((rotation_error_deg(poses_a[j][0] @ poses_a[i][0].T, poses_b[j][0] @ poses_b[i][0].T)
+                for k, i in enumerate(names) for j in names[k + 1:]), default=float("nan"))
+
+
+def bench_length(work: Path, frames: int, identities: str, repeats: int) -> dict:
+    """Synthesis, matching and ``repeats`` reconstructions of one recording length."""
+    from pme_sfm.evaluation import evaluate, read_poses
+
+    scene = work / f"scene{frames}"
+    row = {"frames": frames, "synth": run_child("synth", str(scene), json.dumps({"num_frames": frames, "seed": 0}))}
+    if identities == "gt":
+        ids, row["match"] = scene / "gt" / "identities.jsonl", None
+    else:
+        row["match"] = run_child("match", str(scene), str(work / f"ids{frames}"), json.dumps({"overwrite": True}))
+        ids = work / f"ids{frames}" / "identities.jsonl"
+    out = work / f"out{frames}"
+    runs = []
+    for _ in range(repeats):
+        run = run_child("reconstruct", str(scene), str(ids), str(out), json.dumps({"overwrite": True}))
+        run["report"] = report = json.loads((out / "report.json").read_text())
+        mappers = report["mapper_runs"]  # forkserver children: not in the process's own usage
+        run["cpu_s"] += sum(m["cpu_s"] for m in mappers)
+        run["peak_mb"] = max([run["peak_mb"]] + [m["peak_memory_mb"] for m in mappers])
+        runs.append(run)
+    row["runs"], row["figures"], row["poses"] = runs, evaluate(scene, out), read_poses(out)
+    return row
+
+
+def _median(values) -> float:
+    return statistics.median(values)
+
+
+STEP_GROUPS = (  # table column: report.json steps (reading_s is the report's own key)
+    ("reading", ("reading_s",)),
+    ("pairs + database", ("correspondences_s", "two_view_geometry_s", "database_s")),
+    ("mapping", ("mapping_s",)),
+    ("BA", ("bundle_adjustment_s",)),
+    ("triangulation", ("triangulation_s",)),
+    ("clean-up", ("skeleton_cleanup_s",)),
+    ("scale", ("scale_s",)),
+    ("export", ("export_s",)),
+)
+
+
+def _step_seconds(report: dict, key: str, steps) -> float:
+    table = {"reading_s": report["reading_s"], **report["timings_s"]} if key == "timings_s" else \
+        {"reading_s": report["reading_s"], **report[key]}
+    return sum(table[s] for s in steps)
+
+
+def frames_table(rows: list[dict], reference: int) -> str:
+    """Two tables: seconds per stage (medians; CPU seconds of the whole reconstruct next to its
+    wall time) with accuracy, and the peak memory after each stage."""
+    ref = next((r for r in rows if r["frames"] == reference), None)
+    head = ["frames", "synth s", "match s"] + [f"{g} s" for g, _ in STEP_GROUPS] + \
+        ["reconstruct s", "reconstruct CPU s", "peak MB", "mapping frames", "rotation_deg_max",
+         f"rotation change vs {reference} deg", "mpjpe_mm"]
+    lines = ["| " + " | ".join(head) + " |", "|" + "---|" * len(head)]
+    for r in rows:
+        runs, fig = r["runs"], r["figures"]
+        cells = [f"{r['frames']}", f"{r['synth']['s']:.1f}", "gt ids" if r["match"] is None else f"{r['match']['s']:.1f}"]
+        cells += [f"{_median(_step_seconds(x['report'], 'timings_s', steps) for x in runs):.1f}" for _, steps in STEP_GROUPS]
+        subset = runs[0]["report"]["mapping_frames"]["frames"]
+        change = relative_rotation_change_deg(r["poses"], ref["poses"]) if ref else float("nan")
+        cells += [f"{_median(x['s'] for x in runs):.1f}", f"{_median(x['cpu_s'] for x in runs):.1f}",
+                  f"{max(x['peak_mb'] for x in runs):.0f}", "all" if subset is None else str(len(subset)),
+                  f"{fig['rotation_deg_max']:.3f}", f"{change:.4f}", f"{fig['mpjpe_mm']:.1f}"]
+        lines.append("| " + " | ".join(cells) + " |")
+    mem_head = ["frames", "synth", "match"] + [g for g, _ in STEP_GROUPS[:-1]] + ["export (whole run)"]
+    lines += ["", "Peak memory (MB, the process's largest resident size up to the end of each stage):", "",
+              "| " + " | ".join(mem_head) + " |", "|" + "---|" * len(mem_head)]
+    steps_mem = [("reading",)] + [tuple(s.removesuffix("_s") + "_s" for s in steps) for _, steps in STEP_GROUPS[1:-1]]
+    for r in rows:
+        rep = r["runs"][0]["report"]["peak_memory_mb"]
+        cells = [str(r["frames"]), f"{r['synth']['peak_mb']:.0f}", "-" if r["match"] is None else f"{r['match']['peak_mb']:.0f}"]
+        cells += [f"{max(rep[s] for s in steps):.0f}" for steps in steps_mem]
+        cells.append(f"{max(x['peak_mb'] for x in r['runs']):.0f}")
+        lines.append("| " + " | ".join(cells) + " |")
+    return "\n".join(lines)
+
+
+def frames_main(args) -> int:
+    work = args.work or Path(tempfile.mkdtemp(prefix="pme-scale-"))
+    rows = []
+    for frames in map(int, args.frames.split(",")):
+        tic = time.perf_counter()
+        rows.append(bench_length(work, frames, args.identities, args.repeats))
+        print(f"<!-- {frames} frames done in {time.perf_counter() - tic:.0f} s ({work}) -->", flush=True)
+    print(frames_table(rows, args.reference))
+    (work / "frames.json").write_text(json.dumps(
+        [{k: v for k, v in r.items() if k != "poses"} for r in rows], indent=1, default=float))
+    return 0
+
+
+# ----------------------------------------------------------------------------- subset grid
 
 RECONSTRUCT = """
 import json, resource, sys, time
@@ -31,14 +168,7 @@ print(json.dumps({"s": time.perf_counter() - t0, "peak_mb": resource.getrusage(r
 """
 
 
-def main() -> int:
-    parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
-    parser.add_argument("--frames", default="200,1000", help="comma-separated recording lengths")
-    parser.add_argument("--max-mapping-frames", default="none,500,200",
-                        help="comma-separated values of max_mapping_frames (none = every frame)")
-    parser.add_argument("--repeats", type=int, default=1, help="runs per setting (the median is shown)")
-    parser.add_argument("--work", type=Path, default=None, help="keep the scenes and outputs here")
-    args = parser.parse_args()
+def subset_main(args) -> int:
     from pme_sfm.evaluation import evaluate
     from pme_sfm.matching import match_people
     from pme_sfm.synth.synthesize import main as synthesize
@@ -64,6 +194,28 @@ def main() -> int:
                   f"{report['timings_s']['mapping_s']:.1f} | {max(r['peak_mb'] for r in runs):.0f} | "
                   f"{report['num_points3D']} | {fig['rotation_deg_max']:.3f} | {fig['mpjpe_mm']:.1f} |", flush=True)
     return 0
+
+
+# ----------------------------------------------------------------------------- CLI
+
+def main() -> int:
+    parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    sub = parser.add_subparsers(dest="grid", required=True)
+    frames = sub.add_parser("frames", help="recording length: time and memory per stage")
+    frames.add_argument("--frames", default="300,3000,30000", help="comma-separated recording lengths")
+    frames.add_argument("--identities", choices=("match", "gt"), default="match",
+                        help="match: run `match` once per length; gt: the scene's ground-truth identities")
+    frames.add_argument("--repeats", type=int, default=1, help="reconstruct runs per length (medians)")
+    frames.add_argument("--reference", type=int, default=3000, help="length the cameras are compared with")
+    frames.add_argument("--work", type=Path, default=None, help="keep the scenes and outputs here")
+    subset = sub.add_parser("subset", help="the mapper on every frame or on an evenly spread subset")
+    subset.add_argument("--frames", default="200,1000", help="comma-separated recording lengths")
+    subset.add_argument("--max-mapping-frames", default="none,500,200",
+                        help="comma-separated values of max_mapping_frames (none = every frame)")
+    subset.add_argument("--repeats", type=int, default=1, help="runs per setting (the median is shown)")
+    subset.add_argument("--work", type=Path, default=None, help="keep the scenes and outputs here")
+    args = parser.parse_args()
+    return {"frames": frames_main, "subset": subset_main}[args.grid](args)
 
 
 if __name__ == "__main__":

@@ -90,13 +90,15 @@ def min_score_per_joint(min_score) -> np.ndarray:
     return arr
 
 
-def _matched_entries(poses: dict, identities: dict, cam: str):
-    """The pose entries of one camera that have an id list of the right length, stacked:
-    (frames [E], ids [E], keypoints [E x 17 x 3], number of (camera, frame) skipped for a wrong length)."""
+def _matched_entries(poses: dict, identities: dict, cam: str, frame_range=None):
+    """The pose entries of one camera (in ``frame_range`` [first, end) if given) that have an id list
+    of the right length, stacked: (frames [E], ids [E], keypoints [E x 17 x 3], number of (camera,
+    frame) skipped for a wrong length)."""
+    first, end = frame_range if frame_range is not None else (-1, float("inf"))
     frames, ids, kps, mismatched = [], [], [], 0
     for frame, pf in sorted(poses.items()):
         frame_ids = identities.get((cam, frame))
-        if frame_ids is None or len(pf) == 0:
+        if frame_ids is None or len(pf) == 0 or not first <= frame < end:
             continue
         if len(frame_ids) != len(pf):
             mismatched += 1
@@ -120,19 +122,21 @@ def _repeated_in_frame(frames: np.ndarray, ids: np.ndarray) -> np.ndarray:
 
 
 def build_observations(scene: Scene, identities: dict[tuple[str, int], np.ndarray],
-                       joints=tuple(range(skeleton.NUM_JOINTS)), min_score=0.3) -> Observations:
-    """Collect every matched joint with score >= its threshold, per camera.
+                       joints=tuple(range(skeleton.NUM_JOINTS)), min_score=0.3, frame_range=None,
+                       warn: bool = True) -> Observations:
+    """Collect every matched joint with score >= its threshold, per camera (of the frames in
+    ``frame_range`` = (first, end) when given).
 
     identities: {(camera, frame): [P] id per pose entry, -1 = unmatched}. A (camera, frame) whose
-    id list length differs from the number of people is skipped with a warning. When one id occurs
-    twice in one view, both entries are dropped (the match is ambiguous).
+    id list length differs from the number of people is skipped with a warning (``warn``). When one
+    id occurs twice in one view, both entries are dropped (the match is ambiguous).
     """
     thresholds = min_score_per_joint(min_score)
     joints = np.asarray(sorted(set(int(j) for j in joints)), dtype=int)
     obs = Observations()
     mismatched = 0
     for cam in scene.camera_names:
-        frames, ids, kps, skipped = _matched_entries(scene.poses.get(cam, {}), identities, cam)
+        frames, ids, kps, skipped = _matched_entries(scene.poses.get(cam, {}), identities, cam, frame_range)
         mismatched += skipped
         repeated = _repeated_in_frame(frames, ids)
         keep = (ids >= 0) & ~repeated
@@ -146,9 +150,10 @@ def build_observations(scene: Scene, identities: dict[tuple[str, int], np.ndarra
         obs.score[cam] = kp[entry, col, 2][order].astype(float)
         if repeated.any():
             obs.duplicate_ids[cam] = dup = int(repeated.sum())
-            logger.warning("camera %s: %d pose entries dropped because their id occurs twice in one frame",
-                           cam, dup)
-    if mismatched:
+            if warn:
+                logger.warning("camera %s: %d pose entries dropped because their id occurs twice in one frame",
+                               cam, dup)
+    if mismatched and warn:
         logger.warning("%d (camera, frame) entries skipped: the number of ids differs from the number of "
                        "people in the pose file", mismatched)
     return obs

@@ -111,6 +111,15 @@ def map_to_disk(database_path: Path, work_dir: Path, mapper: str, joint_noise_px
     return folders
 
 
+def map_to_disk_with_usage(*args) -> tuple[list[str], dict]:
+    """``map_to_disk(*args)`` and what the child process used: {"cpu_s", "peak_memory_mb"}
+    (a forkserver child is not the parent's child, so the parent's rusage does not see it)."""
+    from pme_sfm.usage import cpu_seconds, peak_memory_mb
+
+    folders = map_to_disk(*args)
+    return folders, {"cpu_s": round(cpu_seconds(), 3), "peak_memory_mb": peak_memory_mb()}
+
+
 # ----------------------------------------------------------------------------- model clean-up
 
 def point_keys(rec, image_keys: dict[int, np.ndarray]) -> dict[int, int]:

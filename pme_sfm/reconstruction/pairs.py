@@ -8,7 +8,6 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from pme_sfm import skeleton
 from pme_sfm.errors import ReconstructionError
 from pme_sfm.geometry import PairGeometry, estimate_essential
 from pme_sfm.reconstruction.correspondences import (Observations, all_matches, build_observations, mapping_frames,
@@ -22,7 +21,6 @@ logger = logging.getLogger(__name__)
 class Correspondences:
     """The joints the SfM uses and their matches between cameras."""
 
-    observations_all: Observations                   # every joint above min_score, every frame
     observations: Observations                       # the correspondence joints of the mapping frames
     mapping_frames: np.ndarray | None                # [F] the frames kept (None = every frame)
     raw_matches: dict[tuple[str, str], np.ndarray]   # {(a, b): [M x 2] rows} every pair with a match
@@ -56,8 +54,7 @@ def pair_thresholds(conf: dict, raw_matches: dict) -> dict:
 
 def find_correspondences(scene: Scene, identities: dict[tuple[str, int], np.ndarray], conf: dict) -> Correspondences:
     """Joints of the people with an id, their matches, and the pair thresholds resolved."""
-    obs_all = build_observations(scene, identities, joints=range(skeleton.NUM_JOINTS), min_score=conf["min_score"])
-    obs = obs_all.subset(conf["joints"])
+    obs = build_observations(scene, identities, joints=conf["joints"], min_score=conf["min_score"])
     subset = mapping_frames(obs, conf["max_mapping_frames"])
     if subset is not None:
         logger.info("mapping on %d of the recording's frames (max_mapping_frames), evenly spread; the skeletons "
@@ -67,7 +64,7 @@ def find_correspondences(scene: Scene, identities: dict[tuple[str, int], np.ndar
     shared = {c: max([len(m) for p, m in raw_counts.items() if c in p], default=0) for c in obs.cameras}
     thresholds = pair_thresholds(conf, raw_counts)
     matches = {p: m for p, m in raw_counts.items() if len(m) >= thresholds["min_num_matches"]}
-    return Correspondences(obs_all, obs, subset, raw_counts, matches, shared, thresholds)
+    return Correspondences(obs, subset, raw_counts, matches, shared, thresholds)
 
 
 def verify_pairs(scene: Scene, corr: Correspondences, conf: dict) -> VerifiedPairs:

@@ -54,6 +54,7 @@ from pme_sfm.reconstruction.restarts import map_cameras
 from pme_sfm.reconstruction.scale import metric_world_frame
 from pme_sfm.reconstruction.skeletons import clean_people, triangulate_people
 from pme_sfm.scene import Scene, check_identities, load_scene, read_identities
+from pme_sfm.usage import cpu_seconds, peak_memory_mb
 
 logger = logging.getLogger(__name__)
 
@@ -221,38 +222,24 @@ def check_camera_names(conf: dict, scene: Scene) -> None:
 # ----------------------------------------------------------------------------- the in-memory part
 
 class _Laps:
-    """Per step: seconds, CPU seconds (this process and its finished children, e.g. COLMAP's mapper:
-    on a shared machine the steadier figure) and the peak memory so far, for report.json's
-    "timings_s", "cpu_s" and "peak_memory_mb"."""
+    """Per step: seconds, CPU seconds (this process and the mapper's children: on a shared machine
+    the steadier figure) and the peak memory so far, for report.json's "timings_s", "cpu_s" and
+    "peak_memory_mb"."""
 
     def __init__(self):
         self.timings: dict[str, float] = {}
         self.cpu: dict[str, float] = {}
         self.peak_mb: dict[str, float] = {}
-        self._tic, self._cpu = time.perf_counter(), cpu_seconds()
+        self._tic, self._cpu, self._child_peak_mb = time.perf_counter(), cpu_seconds(), 0.0
 
-    def __call__(self, name: str) -> None:
+    def __call__(self, name: str, children: list[dict] = ()) -> None:
+        """``children``: the usage ({"cpu_s", "peak_memory_mb"}) of the step's child processes."""
         now, cpu = time.perf_counter(), cpu_seconds()
+        self._child_peak_mb = max([self._child_peak_mb] + [c["peak_memory_mb"] for c in children])
         self.timings[name] = round(now - self._tic, 3)
-        self.cpu[name] = round(cpu - self._cpu, 3)
-        self.peak_mb[name] = peak_memory_mb()
+        self.cpu[name] = round(cpu - self._cpu + sum(c["cpu_s"] for c in children), 3)
+        self.peak_mb[name] = max(peak_memory_mb(), self._child_peak_mb)
         self._tic, self._cpu = now, cpu
-
-
-def cpu_seconds() -> float:
-    """User + system CPU seconds of this process and of its children that have ended."""
-    import resource
-
-    return sum(u.ru_utime + u.ru_stime for u in map(resource.getrusage, (resource.RUSAGE_SELF,
-                                                                         resource.RUSAGE_CHILDREN)))
-
-
-def peak_memory_mb() -> float:
-    """The largest resident size of this process or of its largest finished child so far, MB (Linux)."""
-    import resource
-
-    return round(max(resource.getrusage(who).ru_maxrss for who in
-                     (resource.RUSAGE_SELF, resource.RUSAGE_CHILDREN)) / 1024, 1)
 
 
 def run_reconstruction(scene: Scene, identities: dict[tuple[str, int], np.ndarray], work_dir: Path,
@@ -274,7 +261,7 @@ def run_reconstruction(scene: Scene, identities: dict[tuple[str, int], np.ndarra
     db = build_database(scene, corr, pairs, work_dir / "database.db", conf)
     lap("database_s")
     mapped = map_cameras(scene, corr, pairs, db, work_dir / ".work", conf)
-    lap("mapping_s")
+    lap("mapping_s", children=mapped.runs)
     refined = mapping.refine_model(mapped.model, db.image_ids, db.image_keys, conf, constant_poses=mapped.fixed)
     lap("bundle_adjustment_s")
     people = triangulate_people(scene, identities, mapped.model, db, refined.cam_from_world, conf)

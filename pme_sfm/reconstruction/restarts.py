@@ -66,9 +66,10 @@ def _restarts(db: ColmapDatabase, work_dir: Path, conf: dict) -> tuple[list, lis
     models, restarts, best = [], [], None
     for run in range(max(int(conf["mapper_restarts"]), 1) if db.geometries else 0):
         seed = int(conf["seed"]) + run
-        run_models = _map(db.path, work_dir / f"run{run}", conf, noise, seed)
+        run_models, usage = _map(db.path, work_dir / f"run{run}", conf, noise, seed)
         restarts.append({"seed": seed, **_model_size(run_models[0] if run_models else None, db.image_ids,
-                                                     db.geometries, conf["max_two_view_disagreement_deg"])})
+                                                     db.geometries, conf["max_two_view_disagreement_deg"]),
+                         **usage})
         if run_models and (best is None or _size_key(restarts[-1]) > _size_key(best)):
             models, best = run_models, restarts[-1]
         if len(restarts) >= 2 and _runs_agree(restarts):
@@ -84,9 +85,10 @@ def _restarts(db: ColmapDatabase, work_dir: Path, conf: dict) -> tuple[list, lis
     return models, restarts, best
 
 
-def _map(db_path: Path, work_dir: Path, conf: dict, noise: float, seed: int) -> list:
-    """One mapper run with ``seed``; its models, largest first. The mapper runs in a child process
-    that Ctrl-C and ``mapper_timeout_s`` end (COLMAP's C++ loop does not return to Python)."""
+def _map(db_path: Path, work_dir: Path, conf: dict, noise: float, seed: int) -> tuple[list, dict]:
+    """One mapper run with ``seed``: its models, largest first, and the child's CPU seconds and peak
+    memory. The mapper runs in a child process that Ctrl-C and ``mapper_timeout_s`` end (COLMAP's
+    C++ loop does not return to Python)."""
     import pycolmap
 
     from pme_sfm import child_process
@@ -95,14 +97,14 @@ def _map(db_path: Path, work_dir: Path, conf: dict, noise: float, seed: int) -> 
     args = (db_path, work_dir, conf["mapper"], noise, conf["min_num_inliers"], seed, overrides,
             int(pycolmap.logging.minloglevel))
     try:
-        folders = child_process.call(mapping.map_to_disk, args, timeout_s=conf["mapper_timeout_s"],
-                                     what=f"COLMAP's {conf['mapper']} mapper (seed {seed})")
+        folders, usage = child_process.call(mapping.map_to_disk_with_usage, args, timeout_s=conf["mapper_timeout_s"],
+                                            what=f"COLMAP's {conf['mapper']} mapper (seed {seed})")
     except child_process.ChildTimeout as e:
         raise ReconstructionError(f"{e}; raise mapper_timeout_s, or check the joints for degenerate input "
                                   "(e.g. every joint at one pixel)") from None
     except StageError as e:
         raise StageError(f"{e}{disk_full_hint(work_dir.parent)}") from None
-    return [pycolmap.Reconstruction(folder) for folder in folders]
+    return [pycolmap.Reconstruction(folder) for folder in folders], usage
 
 
 def _model_size(model, image_ids: dict[str, int], geometries: dict, max_disagreement_deg: float) -> dict:

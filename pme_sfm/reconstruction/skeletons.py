@@ -27,8 +27,8 @@ import numpy as np
 from pme_sfm import skeleton
 from pme_sfm.errors import ReconstructionError
 from pme_sfm.reconstruction import mapping
-from pme_sfm.reconstruction.correspondences import (Observations, build_observations, min_score_per_joint, pack_keys,
-                                                    unpack_keys)
+from pme_sfm.reconstruction.correspondences import Observations, build_observations, min_score_per_joint, unpack_keys
+from pme_sfm.reconstruction.left_right import fix_left_right_swaps
 from pme_sfm.reconstruction.triangulation import retriangulate_changed, triangulate_keys
 from pme_sfm.scene import Camera, Scene
 
@@ -73,117 +73,6 @@ def triangulate_skeletons(obs: Observations, cameras: dict[str, Camera],
     return skeletons_from_points(allk[found], X[found]), {
         "joints_from_model_points": int((source == 1).sum()), "joints_from_dlt": int((source == 2).sum()),
         "joints_not_triangulated": int((source == 0).sum()), "left_right_relabelled": swaps}
-
-
-# ----------------------------------------------------------------------------- left/right swaps
-
-def mirror_joints() -> np.ndarray:
-    """[17] COCO-17 index of each joint's left/right counterpart (itself for the nose)."""
-    names = skeleton.COCO17_JOINTS
-    swap = {"l_": "r_", "r_": "l_"}
-    return np.array([skeleton.JOINT_INDEX.get(swap.get(n[:2], "") + n[2:], i) if n[:2] in swap else i
-                     for i, n in enumerate(names)])
-
-
-def _point_lookup(points):
-    """A function packed keys [N] -> points [N x 3] (NaN for keys not in ``points``, a dict {packed
-    key: xyz} or a tuple (packed keys [K] ascending, points [K x 3]))."""
-    if isinstance(points, tuple):
-        keys_sorted, pts = np.asarray(points[0], np.int64), np.asarray(points[1], float).reshape(-1, 3)
-    else:
-        keys_all = np.fromiter(points, np.int64, len(points))
-        order = np.argsort(keys_all)
-        keys_sorted = keys_all[order]
-        pts = np.stack([points[k] for k in keys_all[order]]) if len(keys_all) else np.zeros((0, 3))
-
-    def lookup(packed):
-        idx = np.clip(np.searchsorted(keys_sorted, packed), 0, max(len(keys_sorted) - 1, 0))
-        found = (len(keys_sorted) > 0) & (keys_sorted[idx] == packed) if len(keys_sorted) else \
-            np.zeros(len(packed), bool)
-        X = np.full((len(packed), 3), np.nan)
-        X[found] = pts[idx[found]]
-        return X
-
-    return lookup
-
-
-def _reprojection_errors_px(camera: Camera, R: np.ndarray, t: np.ndarray, X: np.ndarray,
-                            xy: np.ndarray) -> np.ndarray:
-    """[N] pixel distance of world points X [N x 3] projected by the camera to xy [N x 2]; inf for
-    missing points and points behind the camera."""
-    e = np.full(len(X), np.inf)
-    ok = np.isfinite(X).all(1)
-    Xc = X[ok] @ np.asarray(R).T + np.asarray(t).reshape(3)
-    front = Xc[:, 2] > 0
-    px = camera.project(Xc[front]) if front.any() else np.zeros((0, 2))
-    e_ok = np.full(ok.sum(), np.inf)
-    e_ok[front] = np.linalg.norm(px - xy[ok][front], axis=1)
-    e[ok] = e_ok
-    return e
-
-
-def _flipped_rows(keys: np.ndarray, mkeys: np.ndarray, e_same: np.ndarray, e_mirror: np.ndarray,
-                  max_error_px: float) -> np.ndarray:
-    """[N] bool: the detections (keys [N x 3], mirrored mkeys) to relabel as their mirror joint."""
-    cand = (mkeys[:, 2] != keys[:, 2]) & (e_same > max_error_px) & (e_mirror <= max_error_px)
-    # where the mirror joint is detected in this view too, the pair moves together
-    packed = pack_keys(keys)
-    pos = np.searchsorted(packed, pack_keys(mkeys))
-    pos_c = np.minimum(pos, len(packed) - 1)
-    has_mirror = (pos < len(packed)) & (packed[pos_c] == pack_keys(mkeys)) & (mkeys[:, 2] != keys[:, 2])
-    partner_ok = np.ones(len(keys), bool)
-    partner_ok[has_mirror] = (e_mirror[pos_c[has_mirror]] <= max_error_px) & \
-        (e_mirror[has_mirror] + e_mirror[pos_c[has_mirror]] < e_same[has_mirror] + e_same[pos_c[has_mirror]])
-    flip = cand & partner_ok
-    # a detected partner of a flipped joint flips with it (it may itself have fit, e.g. near the body axis)
-    flip[pos_c[flip & has_mirror]] = True
-    flip &= ~has_mirror | flip[pos_c]
-    return flip
-
-
-def _sorted_unique_rows(keys: np.ndarray) -> np.ndarray:
-    """Row order sorting keys [N x 3], without the rows whose key occurs twice (keep neither)."""
-    order = np.lexsort((keys[:, 2], keys[:, 1], keys[:, 0]))
-    pk = pack_keys(keys[order])
-    dup = np.zeros(len(pk), bool)
-    dup[1:] |= pk[1:] == pk[:-1]
-    dup[:-1] |= pk[1:] == pk[:-1]
-    return order[~dup]
-
-
-def fix_left_right_swaps(obs: Observations, cameras: dict[str, Camera],
-                         poses: dict[str, tuple[np.ndarray, np.ndarray]], points,
-                         max_error_px: float) -> tuple[Observations, dict[str, int]]:
-    """Relabel joints whose left/right label is swapped in one view (2D detectors do this often).
-
-    points: {packed key: 3D point}, or (packed keys ascending, points [K x 3]), triangulated without
-    trusting any single view (the robust DLT).
-    A detection labelled j is relabelled as its mirror joint j' when it reprojects beyond
-    ``max_error_px`` from the point of j but within it from the point of j' (and, when j' is
-    detected too, the exchanged pair fits better than the given one: both move together).
-    A relabelled joint that collides with an unflipped one of the same name is dropped with it.
-    Returns (new observations, rows relabelled per camera); the rows stay sorted by key.
-    """
-    mirror = mirror_joints()
-    lookup = _point_lookup(points)
-    out = Observations(duplicate_ids=dict(obs.duplicate_ids))
-    counts = {}
-    for cam in obs.cameras:
-        keys, xy, score = obs.keys[cam].copy(), obs.xy[cam], obs.score[cam]
-        if cam not in poses or len(keys) == 0:
-            out.keys[cam], out.xy[cam], out.score[cam] = keys, xy, score
-            continue
-        R, t = poses[cam]
-        mkeys = keys.copy()
-        mkeys[:, 2] = mirror[keys[:, 2]]
-        e_same = _reprojection_errors_px(cameras[cam], R, t, lookup(pack_keys(keys)), xy)
-        e_mirror = _reprojection_errors_px(cameras[cam], R, t, lookup(pack_keys(mkeys)), xy)
-        flip = _flipped_rows(keys, mkeys, e_same, e_mirror, max_error_px)
-        keys[flip, 2] = mirror[keys[flip, 2]]
-        order = _sorted_unique_rows(keys)
-        out.keys[cam], out.xy[cam], out.score[cam] = keys[order], xy[order], score[order]
-        counts[cam] = int(flip.sum())
-    return out, counts
 
 
 # ----------------------------------------------------------------------------- clean-up over the sequence
@@ -366,17 +255,30 @@ class People:
     stats: dict                                     # report.json "skeletons" (without num_frames)
 
 
-def triangulate_people(scene: Scene, identities, model, db, poses, conf: dict) -> People:
+def triangulate_people(scene: Scene, identities, model, db, poses, conf: dict, chunk_frames: int = 2000) -> People:
     """Every joint down to ``skeleton_min_score``, in every frame, triangulated from the adjusted poses
-    (``triangulate_skeletons``: DLT, left/right repair, the model's points where it has them)."""
-    obs_skel = build_observations(scene, identities, joints=range(skeleton.NUM_JOINTS),
-                                  min_score=np.minimum(min_score_per_joint(conf["min_score"]),
-                                                       conf["skeleton_min_score"]))
+    (``triangulate_skeletons``: DLT, left/right repair, the model's points where it has them).
+
+    ``chunk_frames`` frames at a time: every step works per frame (a key's point, a person's left/right
+    labels), so the result is the same, while the memory is that of a chunk, not of the recording."""
+    min_score = np.minimum(min_score_per_joint(conf["min_score"]), conf["skeleton_min_score"])
     model_points = (mapping.model_joint_points(model, db.image_keys, conf["min_track_length"])
                     if conf["skeleton_source"] == "model" else None)
-    skeletons, stats = triangulate_skeletons(obs_skel, scene.cameras, poses,
+    frames = scene.frames
+    bounds = frames[::chunk_frames] + [frames[-1] + 1] if frames else [0, 1]
+    skeletons, stats = {}, {}
+    for first, end in zip(bounds[:-1], bounds[1:]):
+        obs = build_observations(scene, identities, joints=range(skeleton.NUM_JOINTS), min_score=min_score,
+                                 frame_range=(first, end), warn=False)  # find_correspondences has warned
+        part, counts = triangulate_skeletons(obs, scene.cameras, poses,
                                              conf["triangulation_max_error"] * float(conf["joint_noise_px"]),
                                              conf["min_tri_angle_deg"], conf["fix_left_right"], model_points)
+        skeletons.update(part)
+        for key, value in counts.items():
+            if isinstance(value, dict):
+                stats[key] = {c: stats.get(key, {}).get(c, 0) + n for c, n in value.items()}
+            else:
+                stats[key] = stats.get(key, 0) + value
     return People(skeletons, stats)
 
 
