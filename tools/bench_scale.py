@@ -1,8 +1,8 @@
 #!/usr/bin/env python
 """Scale: where time and memory go as the problem grows. Prints markdown tables (docs/scale.md).
 
-    .venv/bin/python tools/bench_scale.py frames --frames 300,3000,30000 --repeats 3
-    .venv/bin/python tools/bench_scale.py frames --frames 30000 --identities gt
+    .venv/bin/python tools/bench_scale.py frames --frames 300,3000,30000 --repeats 3,3,1
+    .venv/bin/python tools/bench_scale.py frames --frames 300,3000,30000 --identities gt --work W --reuse
     .venv/bin/python tools/bench_scale.py subset --frames 200,1000 --max-mapping-frames none,500,200
 
 ``frames``: synthetic `default` scenes (5 cameras, 3 people) of each length. Every stage runs in a
@@ -67,12 +67,15 @@ def relative_rotation_change_deg(poses_a: dict, poses_b: dict) -> float:
                 for k, i in enumerate(names) for j in names[k + 1:]), default=float("nan"))
 
 
-def bench_length(work: Path, frames: int, identities: str, repeats: int) -> dict:
-    """Synthesis, matching and ``repeats`` reconstructions of one recording length."""
+def bench_length(work: Path, frames: int, identities: str, repeats: int, reuse: bool = False) -> dict:
+    """Synthesis (unless ``reuse`` and ``work`` has the scene), matching and ``repeats``
+    reconstructions of one recording length."""
     from pme_sfm.evaluation import evaluate, read_poses
 
     scene = work / f"scene{frames}"
-    row = {"frames": frames, "synth": run_child("synth", str(scene), json.dumps({"num_frames": frames, "seed": 0}))}
+    row = {"frames": frames, "synth": None}
+    if not (reuse and (scene / "gt" / "identities.jsonl").is_file()):
+        row["synth"] = run_child("synth", str(scene), json.dumps({"num_frames": frames, "seed": 0}))
     if identities == "gt":
         ids, row["match"] = scene / "gt" / "identities.jsonl", None
     else:
@@ -123,7 +126,8 @@ def frames_table(rows: list[dict], reference: int) -> str:
     lines = ["| " + " | ".join(head) + " |", "|" + "---|" * len(head)]
     for r in rows:
         runs, fig = r["runs"], r["figures"]
-        cells = [f"{r['frames']}", f"{r['synth']['s']:.1f}", "gt ids" if r["match"] is None else f"{r['match']['s']:.1f}"]
+        cells = [f"{r['frames']}", "reused" if r["synth"] is None else f"{r['synth']['s']:.1f}",
+                 "gt ids" if r["match"] is None else f"{r['match']['s']:.1f}"]
         cells += [f"{_median(_step_seconds(x['report'], 'timings_s', steps) for x in runs):.1f}" for _, steps in STEP_GROUPS]
         subset = runs[0]["report"]["mapping_frames"]["frames"]
         change = relative_rotation_change_deg(r["poses"], ref["poses"]) if ref else float("nan")
@@ -137,7 +141,8 @@ def frames_table(rows: list[dict], reference: int) -> str:
     steps_mem = [("reading",)] + [tuple(s.removesuffix("_s") + "_s" for s in steps) for _, steps in STEP_GROUPS[1:-1]]
     for r in rows:
         rep = r["runs"][0]["report"]["peak_memory_mb"]
-        cells = [str(r["frames"]), f"{r['synth']['peak_mb']:.0f}", "-" if r["match"] is None else f"{r['match']['peak_mb']:.0f}"]
+        cells = [str(r["frames"]), "-" if r["synth"] is None else f"{r['synth']['peak_mb']:.0f}",
+                 "-" if r["match"] is None else f"{r['match']['peak_mb']:.0f}"]
         cells += [f"{max(rep[s] for s in steps):.0f}" for steps in steps_mem]
         cells.append(f"{max(x['peak_mb'] for x in r['runs']):.0f}")
         lines.append("| " + " | ".join(cells) + " |")
@@ -147,9 +152,11 @@ def frames_table(rows: list[dict], reference: int) -> str:
 def frames_main(args) -> int:
     work = args.work or Path(tempfile.mkdtemp(prefix="pme-scale-"))
     rows = []
-    for frames in map(int, args.frames.split(",")):
+    lengths = [int(f) for f in args.frames.split(",")]
+    repeats = [int(r) for r in args.repeats.split(",")]
+    for frames, repeat in zip(lengths, repeats * len(lengths) if len(repeats) == 1 else repeats):
         tic = time.perf_counter()
-        rows.append(bench_length(work, frames, args.identities, args.repeats))
+        rows.append(bench_length(work, frames, args.identities, repeat, args.reuse))
         print(f"<!-- {frames} frames done in {time.perf_counter() - tic:.0f} s ({work}) -->", flush=True)
     print(frames_table(rows, args.reference))
     (work / "frames.json").write_text(json.dumps(
@@ -205,9 +212,12 @@ def main() -> int:
     frames.add_argument("--frames", default="300,3000,30000", help="comma-separated recording lengths")
     frames.add_argument("--identities", choices=("match", "gt"), default="match",
                         help="match: run `match` once per length; gt: the scene's ground-truth identities")
-    frames.add_argument("--repeats", type=int, default=1, help="reconstruct runs per length (medians)")
+    frames.add_argument("--repeats", default="1", help="reconstruct runs per length (medians): one number, "
+                        "or one per length")
     frames.add_argument("--reference", type=int, default=3000, help="length the cameras are compared with")
     frames.add_argument("--work", type=Path, default=None, help="keep the scenes and outputs here")
+    frames.add_argument("--reuse", action="store_true",
+                        help="use the scenes already in --work (scene<frames>/, as this tool writes them)")
     subset = sub.add_parser("subset", help="the mapper on every frame or on an evenly spread subset")
     subset.add_argument("--frames", default="200,1000", help="comma-separated recording lengths")
     subset.add_argument("--max-mapping-frames", default="none,500,200",
