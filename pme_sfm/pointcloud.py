@@ -151,6 +151,9 @@ def sample_skeletons(skeletons: dict[int, dict[int, np.ndarray]], num_frames: in
     return out
 
 
+PREVIEW_MAX_POINTS = 200_000  # points drawn in preview.png (its renderer needs ~1 kB per point)
+
+
 def write_reconstruction_views(out_dir: str | Path, model, skeletons: dict[int, dict[int, np.ndarray]],
                                cameras: dict[str, Camera], cam_from_world: dict[str, tuple[np.ndarray, np.ndarray]],
                                scene_rows=None, frustum_size_m: float | None = None,
@@ -177,6 +180,9 @@ def write_reconstruction_views(out_dir: str | Path, model, skeletons: dict[int, 
         pts = np.vstack([j for j in joints.values()]) if joints else np.zeros((0, 3))
         cols = np.vstack([np.tile(identity_rgb(p), (len(j), 1)) for p, j in joints.items()]) if joints \
             else np.zeros((0, 3), np.uint8)
+    if len(pts) > PREVIEW_MAX_POINTS:  # a long recording's millions of joints: a spread sample draws the same cloud
+        pick = np.linspace(0, len(pts) - 1, PREVIEW_MAX_POINTS).round().astype(int)
+        pts, cols = pts[pick], cols[pick]
     written.append(render_preview(out_dir / "preview.png", pts, cols, cams, sample_skeletons(skeletons),
                                   frustum_size_m=frustum_size_m))
     return written

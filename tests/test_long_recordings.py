@@ -341,3 +341,4 @@ def test_a_subset_mapping_still_writes_every_frame_to_skeletons_trc_and_ply(scen
         assert [int(r.split("\t")[0]) - 1 for r in rows] == list(range(min(seen), max(seen) + 1))
     joints = sum(int(np.isfinite(j).all(1).sum()) for people in skel.values() for j in people.values())
     assert len(trimesh.load(out / "joints.ply").vertices) == joints
+

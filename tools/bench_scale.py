@@ -11,7 +11,8 @@ the synthesis, matching (once per length, or the scene's ground-truth identities
 ``--identities gt``), and ``reconstruct`` ``--repeats`` times (medians; its report.json gives the
 seconds, CPU seconds and peak memory of each step, COLMAP's mapper child included). Camera errors against the ground truth next to
 the times, and the largest change of a relative camera rotation against the run on the reference
-length (``--reference``, 3000 frames), so that speed never hides a loss.
+length (``--reference``, 3000 frames; or its output left in ``--work`` by an earlier run), so that speed
+never hides a loss.
 
 ``subset``: the mapper on every frame or on an evenly spread subset (``max_mapping_frames``).
 """
@@ -116,10 +117,9 @@ def _step_seconds(report: dict, key: str, steps) -> float:
     return sum(table[s] for s in steps)
 
 
-def frames_table(rows: list[dict], reference: int) -> str:
+def frames_table(rows: list[dict], reference: int, reference_poses: dict | None) -> str:
     """Two tables: seconds per stage (medians; CPU seconds of the whole reconstruct next to its
     wall time) with accuracy, and the peak memory after each stage."""
-    ref = next((r for r in rows if r["frames"] == reference), None)
     head = ["frames", "synth s", "match s"] + [f"{g} s" for g, _ in STEP_GROUPS] + \
         ["reconstruct s", "reconstruct CPU s", "peak MB", "mapping frames", "rotation_deg_max",
          f"rotation change vs {reference} deg", "mpjpe_mm"]
@@ -130,7 +130,7 @@ def frames_table(rows: list[dict], reference: int) -> str:
                  "gt ids" if r["match"] is None else f"{r['match']['s']:.1f}"]
         cells += [f"{_median(_step_seconds(x['report'], 'timings_s', steps) for x in runs):.1f}" for _, steps in STEP_GROUPS]
         subset = runs[0]["report"]["mapping_frames"]["frames"]
-        change = relative_rotation_change_deg(r["poses"], ref["poses"]) if ref else float("nan")
+        change = relative_rotation_change_deg(r["poses"], reference_poses) if reference_poses else float("nan")
         cells += [f"{_median(x['s'] for x in runs):.1f}", f"{_median(x['cpu_s'] for x in runs):.1f}",
                   f"{max(x['peak_mb'] for x in runs):.0f}", "all" if subset is None else str(len(subset)),
                   f"{fig['rotation_deg_max']:.3f}", f"{change:.4f}", f"{fig['mpjpe_mm']:.1f}"]
@@ -158,7 +158,12 @@ def frames_main(args) -> int:
         tic = time.perf_counter()
         rows.append(bench_length(work, frames, args.identities, repeat, args.reuse))
         print(f"<!-- {frames} frames done in {time.perf_counter() - tic:.0f} s ({work}) -->", flush=True)
-    print(frames_table(rows, args.reference))
+    ref = next((r["poses"] for r in rows if r["frames"] == args.reference), None)
+    if ref is None and (work / f"out{args.reference}" / "sparse" / "0").is_dir():  # an earlier run in --work
+        from pme_sfm.evaluation import read_poses
+
+        ref = read_poses(work / f"out{args.reference}")
+    print(frames_table(rows, args.reference, ref))
     (work / "frames.json").write_text(json.dumps(
         [{k: v for k, v in r.items() if k != "poses"} for r in rows], indent=1, default=float))
     return 0
