@@ -6,13 +6,13 @@
     .venv/bin/python tools/bench_scale.py subset --frames 200,1000 --max-mapping-frames none,500,200
 
 ``frames``: synthetic `default` scenes (5 cameras, 3 people) of each length. Every stage runs in a
-child process of its own, so its peak memory (the largest resident size, ru_maxrss) is its own:
-the synthesis, matching (once per length, or the scene's ground-truth identities with
-``--identities gt``), and ``reconstruct`` ``--repeats`` times (medians; its report.json gives the
-seconds, CPU seconds and peak memory of each step, COLMAP's mapper child included). Camera errors against the ground truth next to
-the times, and the largest change of a relative camera rotation against the run on the reference
-length (``--reference``, 3000 frames; or its output left in ``--work`` by an earlier run), so that speed
-never hides a loss.
+child process of its own, so its peak memory (the largest resident size, VmHWM) is its own: the
+synthesis, matching (once per length, or the scene's ground-truth identities with ``--identities
+gt``), and ``reconstruct`` ``--repeats`` times (medians; its report.json gives the seconds, CPU
+seconds and peak memory of each step, COLMAP's mapper child included). Camera errors against the
+ground truth next to the times, and the largest change of a relative camera rotation against the
+run on the reference length (``--reference``, 3000 frames; or its output left in ``--work`` by an
+earlier run), so that speed never hides a loss.
 
 ``subset``: the mapper on every frame or on an evenly spread subset (``max_mapping_frames``).
 """
@@ -111,9 +111,8 @@ STEP_GROUPS = (  # table column: report.json steps (reading_s is the report's ow
 )
 
 
-def _step_seconds(report: dict, key: str, steps) -> float:
-    table = {"reading_s": report["reading_s"], **report["timings_s"]} if key == "timings_s" else \
-        {"reading_s": report["reading_s"], **report[key]}
+def _step_seconds(report: dict, steps) -> float:
+    table = {"reading_s": report["reading_s"], **report["timings_s"]}
     return sum(table[s] for s in steps)
 
 
@@ -128,7 +127,7 @@ def frames_table(rows: list[dict], reference: int, reference_poses: dict | None)
         runs, fig = r["runs"], r["figures"]
         cells = [f"{r['frames']}", "reused" if r["synth"] is None else f"{r['synth']['s']:.1f}",
                  "gt ids" if r["match"] is None else f"{r['match']['s']:.1f}"]
-        cells += [f"{_median(_step_seconds(x['report'], 'timings_s', steps) for x in runs):.1f}" for _, steps in STEP_GROUPS]
+        cells += [f"{_median(_step_seconds(x['report'], steps) for x in runs):.1f}" for _, steps in STEP_GROUPS]
         subset = runs[0]["report"]["mapping_frames"]["frames"]
         change = relative_rotation_change_deg(r["poses"], reference_poses) if reference_poses else float("nan")
         cells += [f"{_median(x['s'] for x in runs):.1f}", f"{_median(x['cpu_s'] for x in runs):.1f}",
