@@ -15,7 +15,7 @@ from pme_sfm.atomic import write_colmap_model
 from pme_sfm.errors import ReconstructionError
 from pme_sfm.evaluation.metrics import rotation_error_deg
 from pme_sfm.reconstruction.correspondences import Observations
-from pme_sfm.reconstruction.skeletons import triangulate_keys
+from pme_sfm.reconstruction.triangulation import triangulate_keys
 from pme_sfm.scene import Camera, opencv_to_colmap_px
 
 logger = logging.getLogger(__name__)
@@ -109,6 +109,15 @@ def map_to_disk(database_path: Path, work_dir: Path, mapper: str, joint_noise_px
     for i, model in enumerate(run_mapper(database_path, work_dir, mapper, options)):
         folders.append(str(write_colmap_model(model, Path(work_dir) / "models" / str(i))))
     return folders
+
+
+def map_to_disk_with_usage(*args) -> tuple[list[str], dict]:
+    """``map_to_disk(*args)`` and what the child process used: {"cpu_s", "peak_memory_mb"}
+    (a forkserver child is not the parent's child, so the parent's rusage does not see it)."""
+    from pme_sfm.usage import cpu_seconds, peak_memory_mb
+
+    folders = map_to_disk(*args)
+    return folders, {"cpu_s": round(cpu_seconds(), 3), "peak_memory_mb": peak_memory_mb()}
 
 
 # ----------------------------------------------------------------------------- model clean-up

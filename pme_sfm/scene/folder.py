@@ -53,8 +53,11 @@ def find_media(root: Path, camera: str) -> Path | None:
     return p if p.is_dir() else None
 
 
-def load_scene(root: str | Path, require_poses: bool = True) -> Scene:
-    """Read and validate a scene folder. Raises ``InputError`` naming the file at fault."""
+def load_scene(root: str | Path, require_poses: bool = True, features: bool = True) -> Scene:
+    """Read and validate a scene folder. Raises ``InputError`` naming the file at fault.
+
+    ``features=False``: the re-ID features are checked but not kept (``PoseFrame.features`` None),
+    for stages that do not use them: 256 floats per person are most of a long recording's memory."""
     root = Path(root)
     if not root.is_dir():
         raise InputError(f"{root}: scene folder not found")
@@ -78,7 +81,7 @@ def load_scene(root: str | Path, require_poses: bool = True) -> Scene:
         camera = cameras[cam_dir.name]
         per_cam: dict[int, PoseFrame] = {}
         origin: dict[int, Path] = {}
-        for path in sorted(cam_dir.glob("*.json")):
+        for path in sorted(cam_dir.glob("*.json"), key=lambda p: p.name):  # a Path's own order is slow
             f = frame_index_from_name(path)
             if f in per_cam:
                 raise InputError(f"{path}: frame {f} already read from {origin[f]}")
@@ -88,7 +91,7 @@ def load_scene(root: str | Path, require_poses: bool = True) -> Scene:
                 feature_dims.setdefault(pf.features.shape[1], path)
             elif len(pf):
                 without_features = without_features or path
-            per_cam[f], origin[f] = pf, path
+            per_cam[f], origin[f] = pf if features else PoseFrame(pf.keypoints), path
         scene.poses[cam_dir.name] = per_cam
     if len(feature_dims) > 1:
         raise InputError(f"features of different lengths in {sorted(map(str, feature_dims.values()))}")

@@ -4,6 +4,8 @@ from __future__ import annotations
 import json
 from pathlib import Path
 
+import numpy as np
+
 
 from pme_sfm.errors import InputError
 
@@ -12,11 +14,28 @@ MAX_FRAME_INDEX = 10**9            # frame numbers in file names and identities.
 
 
 def _unique_keys(pairs):
-    keys = [k for k, _ in pairs]
-    if len(set(keys)) != len(keys):
+    out = dict(pairs)
+    if len(out) != len(pairs):
+        keys = [k for k, _ in pairs]
         dup = sorted({k for k in keys if keys.count(k) > 1})
         raise InputError(f"duplicate key(s) {dup} in one object")
-    return dict(pairs)
+    return out
+
+
+_JSON_NUMBER_TYPES = {int, float}
+
+
+def _finite_floats(values: list) -> np.ndarray | None:
+    """A JSON list of numbers as float [N] (``real_number`` of each element, at C speed), or None
+    when an element is not a finite number: a bool, string, null, list, NaN or an integer beyond
+    float range."""
+    if not set(map(type, values)) <= _JSON_NUMBER_TYPES:
+        return None
+    try:
+        arr = np.array(values, dtype=float)
+    except OverflowError:
+        return None
+    return arr if np.isfinite(arr).all() else None
 
 
 def load_json(path: Path, what: str | None = None):

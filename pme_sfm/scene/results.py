@@ -66,8 +66,9 @@ def check_identities(path: Path, identities: dict[tuple[str, int], np.ndarray], 
 def write_skeletons(path: str | Path, skeletons: dict[int, dict[int, np.ndarray]]) -> Path:
     """skeletons.jsonl: {"frame": f, "people": [{"id": k, "joints": [[x, y, z] | null, ...]}]}."""
     def person(pid, joints):
-        return {"id": int(pid), "joints": [None if not np.isfinite(j).all() else
-                                           [round(float(v), 5) for v in j] for j in joints]}
+        seen = np.isfinite(joints).all(1).tolist()
+        return {"id": int(pid), "joints": [[round(v, 5) for v in j] if ok else None
+                                           for j, ok in zip(np.asarray(joints, float).tolist(), seen)]}
     rows = ({"frame": int(f), "people": [person(k, j) for k, j in sorted(people.items())]}
             for f, people in sorted(skeletons.items()))
     return write_jsonl(path, rows)
