@@ -25,7 +25,7 @@ def pytest_configure(config):
     real_call = child_process.call
 
     def counting_call(fn, *args, **kwargs):
-        if fn is mapping.map_to_disk and _current_test[0] is not None:
+        if fn in (mapping.map_to_disk, mapping.map_to_disk_with_usage) and _current_test[0] is not None:
             _mapper_runs[_current_test[0]] = _mapper_runs.get(_current_test[0], 0) + 1
         return real_call(fn, *args, **kwargs)
 

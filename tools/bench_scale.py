@@ -72,7 +72,7 @@ def run_child(stage: str, *args: str) -> dict:
 
 def relative_rotation_change_deg(poses_a: dict, poses_b: dict) -> float:
     """Largest angle between the relative rotations R_j R_i^T of two runs (gauge-free), degrees."""
-    from pme_sfm.metrics import rotation_error_deg
+    from pme_sfm.evaluation.metrics import rotation_error_deg
 
     names = sorted(set(poses_a) & set(poses_b))
     return max((rotation_error_deg(poses_a[j][0] @ poses_a[i][0].T, poses_b[j][0] @ poses_b[i][0].T)
