@@ -8,7 +8,7 @@ from conftest import shared_path
 from pme_sfm import skeleton
 from pme_sfm.reconstruction.joints2d import (FLIP_GROUPS, clean_tracklet_joints, fix_tracklet_flips,
                                              smooth_tracklet, tracklets)
-from pme_sfm.reconstruction.skeletons import mirror_joints
+from pme_sfm.reconstruction.left_right import mirror_joints
 from pme_sfm.scene import Camera, PoseFrame, Scene
 
 J = skeleton.JOINT_INDEX

@@ -9,7 +9,9 @@ import json
 import numpy as np
 import pytest
 
-from pme_sfm import geometry, scene as scene_mod, skeleton
+from pme_sfm import geometry, skeleton
+from pme_sfm.errors import InputError
+from pme_sfm.scene import detections
 from pme_sfm.reconstruction import correspondences, reconstruct, scale, skeletons, triangulation
 from pme_sfm.reconstruction.correspondences import Observations
 from pme_sfm.scene import load_scene, read_gt, read_identities, read_skeletons
@@ -49,7 +51,7 @@ def _assert_same_observations(a: Observations, b: Observations) -> None:
 
 def test_pose_files_read_at_once_equal_person_by_person(scene_dir, scene, monkeypatch):
     """The stacked reading of a usual pose file gives the arrays of the person-by-person reading."""
-    monkeypatch.setattr(scene_mod, "_regular_people", lambda people: None)  # the person-by-person path
+    monkeypatch.setattr(detections, "_regular_people", lambda people: None)  # the person-by-person path
     slow = load_scene(scene_dir)
     assert scene.poses.keys() == slow.poses.keys()
     for cam, frames in scene.poses.items():
@@ -67,8 +69,8 @@ def test_a_value_that_is_not_a_finite_number_is_refused_by_both_readings(tmp_pat
         p[field][4] = bad
         path = tmp_path / f"{field}_000001.json"
         path.write_text(json.dumps({"people": [person, p]}))  # NaN is written as Python's json does
-        with pytest.raises(scene_mod.InputError, match="finite numbers"):
-            scene_mod.read_openpose_json(path)
+        with pytest.raises(InputError, match="finite numbers"):
+            detections.read_openpose_json(path)
 
 
 def test_features_can_be_left_out_but_are_still_checked(scene_dir, scene):

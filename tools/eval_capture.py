@@ -406,17 +406,9 @@ def principal_point_check(model_dir: Path, scene: Path) -> str:
     gt = read_gt(scene).cam_from_world
 
     def adjust(rec, free: bool):
-        opts = pycolmap.BundleAdjustmentOptions()
-        opts.refine_focal_length = opts.refine_principal_point = opts.refine_extra_params = free
-        opts.print_summary = False
-        opts.ceres.solver_options.num_threads = 1
-        opts.ceres.solver_options.max_num_iterations = 200
-        cfg = pycolmap.BundleAdjustmentConfig()
-        for i, im in rec.images.items():
-            if im.has_pose:
-                cfg.add_image(i)
-        cfg.fix_gauge(pycolmap.BundleAdjustmentGauge.TWO_CAMS_FROM_WORLD)
-        pycolmap.create_default_bundle_adjuster(opts, cfg, rec).solve()
+        from pme_sfm.reconstruction.mapping import bundle_adjust
+
+        bundle_adjust(rec, max_num_iterations=200, refine_intrinsics=(free, free, free), constant_cameras=[])
 
     def measure(rec, name):
         poses = {im.name: (im.cam_from_world().rotation.matrix(), im.cam_from_world().translation)

@@ -41,6 +41,7 @@ import numpy as np
 from pme_sfm.atomic import atomic_dir, write_json
 from pme_sfm.errors import InputError
 from pme_sfm.options import BOOL, Items, Number, OneOf, merge_options
+from pme_sfm.reconstruction import mapping
 from pme_sfm.scene import CAMERA_MODELS, Camera, load_json, parse_camera, write_cameras
 
 logger = logging.getLogger(__name__)
@@ -181,19 +182,8 @@ def focal_sensitivity(model_dir: Path, probe_rel: float) -> dict[str, dict]:
             for i in cam.focal_length_idxs():
                 params[i] *= k
             cam.params = params
-            opts = pycolmap.BundleAdjustmentOptions()
-            opts.refine_focal_length = True
-            opts.refine_principal_point = opts.refine_extra_params = False
-            opts.print_summary = False
-            opts.ceres.solver_options.num_threads = 1
-            opts.ceres.solver_options.max_num_iterations = 50
-            cfg = pycolmap.BundleAdjustmentConfig()
-            for image_id, image in rec.images.items():
-                if image.has_pose:
-                    cfg.add_image(image_id)
-            cfg.set_constant_cam_intrinsics(camera_id)
-            cfg.fix_gauge(pycolmap.BundleAdjustmentGauge.TWO_CAMS_FROM_WORLD)
-            pycolmap.create_default_bundle_adjuster(opts, cfg, rec).solve()
+            mapping.bundle_adjust(rec, max_num_iterations=50, refine_intrinsics=(True, False, False),
+                                  constant_cameras=[camera_id])
             c, n = _squared_error(rec)
             costs.append(c)
             errs.append(float(rec.compute_mean_reprojection_error()))
@@ -212,19 +202,7 @@ def _adjusted_at_scale(model_dir: Path, scale: float):
         params = np.array(cam.params)
         params[list(cam.focal_length_idxs())] *= scale
         cam.params = params
-    opts = pycolmap.BundleAdjustmentOptions()
-    opts.refine_focal_length = opts.refine_principal_point = opts.refine_extra_params = False
-    opts.print_summary = False
-    opts.ceres.solver_options.num_threads = 1
-    opts.ceres.solver_options.max_num_iterations = 200
-    cfg = pycolmap.BundleAdjustmentConfig()
-    for image_id, image in rec.images.items():
-        if image.has_pose:
-            cfg.add_image(image_id)
-    for camera_id in rec.cameras:
-        cfg.set_constant_cam_intrinsics(camera_id)
-    cfg.fix_gauge(pycolmap.BundleAdjustmentGauge.TWO_CAMS_FROM_WORLD)
-    pycolmap.create_default_bundle_adjuster(opts, cfg, rec).solve()
+    mapping.bundle_adjust(rec, max_num_iterations=200)
     return rec
 
 

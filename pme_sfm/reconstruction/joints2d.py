@@ -23,7 +23,8 @@ import warnings
 import numpy as np
 
 from pme_sfm import skeleton
-from pme_sfm.reconstruction.skeletons import _running_median, mirror_joints
+from pme_sfm.reconstruction.left_right import mirror_joints
+from pme_sfm.reconstruction.skeletons import running_median
 from pme_sfm.scene import PoseFrame, Scene
 
 logger = logging.getLogger(__name__)
@@ -96,7 +97,7 @@ def smooth_tracklet(frames: np.ndarray, K: np.ndarray, window_frames: int, min_s
     for j in range(K.shape[1]):
         ok = ok_all[:, j]
         if ok.sum() >= 3:
-            out[ok, j, :2] = _running_median(frames[ok], K[ok, j, :2], half)
+            out[ok, j, :2] = running_median(frames[ok], K[ok, j, :2], half)
     return out, int((np.abs(out[..., :2] - K[..., :2]) > 0).any(-1).sum())
 
 

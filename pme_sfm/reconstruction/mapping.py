@@ -159,12 +159,18 @@ def merge_split_tracks(rec, image_keys: dict[int, np.ndarray]) -> int:
     return merged
 
 
-def bundle_adjust(rec, constant_poses: bool = False, max_num_iterations: int = 100) -> None:
-    """Global BA with the known intrinsics constant (and the poses too when they are given)."""
+def bundle_adjust(rec, constant_poses: bool = False, max_num_iterations: int = 100,
+                  refine_intrinsics: tuple[bool, bool, bool] = (False, False, False),
+                  constant_cameras=None) -> None:
+    """Global BA of every posed image (one thread, reproducible as the mapper).
+
+    ``refine_intrinsics``: (focal length, principal point, extra params) refined; ``constant_cameras``: the
+    camera ids whose intrinsics are held (None = all of them); ``constant_poses``: poses held too.
+    """
     import pycolmap
 
     opts = pycolmap.BundleAdjustmentOptions()
-    opts.refine_focal_length = opts.refine_principal_point = opts.refine_extra_params = False
+    opts.refine_focal_length, opts.refine_principal_point, opts.refine_extra_params = refine_intrinsics
     opts.refine_rig_from_world = not constant_poses
     opts.ceres.solver_options.max_num_iterations = int(max_num_iterations)
     opts.print_summary = False
@@ -177,7 +183,7 @@ def bundle_adjust(rec, constant_poses: bool = False, max_num_iterations: int = 1
     for image_id, image in rec.images.items():
         if image.has_pose:
             cfg.add_image(image_id)
-    for camera_id in rec.cameras:
+    for camera_id in (rec.cameras if constant_cameras is None else constant_cameras):
         cfg.set_constant_cam_intrinsics(camera_id)
     if not constant_poses:
         cfg.fix_gauge(pycolmap.BundleAdjustmentGauge.TWO_CAMS_FROM_WORLD)

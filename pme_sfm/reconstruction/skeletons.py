@@ -183,7 +183,7 @@ def bone_length_cv(skeletons: dict[int, dict[int, np.ndarray]], bones=BODY_BONES
     return float(np.median(cvs)) if cvs else None
 
 
-def _running_median(frames: np.ndarray, X: np.ndarray, half: int) -> np.ndarray:
+def running_median(frames: np.ndarray, X: np.ndarray, half: int) -> np.ndarray:
     """Centred running median of the rows of X [F x D] at ``frames`` (ascending, all rows finite)."""
     i = np.arange(len(frames))
     before = i - np.searchsorted(frames, frames - half)
@@ -214,7 +214,7 @@ def median_filter(skeletons: dict[int, dict[int, np.ndarray]], window_frames: in
         for j in range(J.shape[1]):
             ok = np.isfinite(J[:, j]).all(1)
             if ok.sum() >= 3:
-                out[ok, j] = _running_median(frames[ok], J[ok, j], half)
+                out[ok, j] = running_median(frames[ok], J[ok, j], half)
         changed += int((np.abs(out - J) > 0).any(-1).sum())
         _write_back(skeletons, pid, frames, out)
     return changed
