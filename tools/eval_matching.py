@@ -12,7 +12,7 @@ Per synthetic preset (and Shelf when given): Purity, RI, ARI and F-score pooled 
   k-means++, COP-k-means (Wagstaff et al. 2001, same-camera cannot-links), spectral,
   agglomerative (Ward), DBSCAN, Gaussian mixture.
 K is the scene's GT number of people (as in the paper); per frame it is made feasible with
-``match_people.frame_cluster_bounds``. Prints Markdown tables; a tool, not a test.
+``matching_frames.frame_cluster_bounds``. Prints Markdown tables; a tool, not a test.
 """
 from __future__ import annotations
 
@@ -27,6 +27,7 @@ from pathlib import Path
 
 import numpy as np
 
+from pme_sfm.matching import frames as matching_frames
 from pme_sfm.matching import match_people as mp
 from pme_sfm.matching.clustering import MultiStepClustering
 from pme_sfm.matching.track_features import detection_track_features
@@ -105,7 +106,7 @@ def evaluate_per_frame(samples, truths, k, fn):
     """fn(samples, K_f, min_size, max_size) -> labels; returns (scores, median ms)."""
     results, ms = [], []
     for s, t in zip(samples, truths):
-        kf, lo, hi = mp.frame_cluster_bounds(len(s), s.groups, k)
+        kf, lo, hi = matching_frames.frame_cluster_bounds(len(s), s.groups, k)
         t0 = time.perf_counter()
         labels = fn(s, kf, lo, hi)
         ms.append(1e3 * (time.perf_counter() - t0))
@@ -121,7 +122,7 @@ def ours(**params):
         labels = est.fit_predict(s.X, groups=s.groups)
         if params.get("_step1"):
             return est.step1_labels_
-        return mp.unmatch_single_camera_clusters(labels, s.groups)
+        return matching_frames.unmatch_single_camera_clusters(labels, s.groups)
     return run
 
 
@@ -154,13 +155,13 @@ def evaluate_scene(scene_dir, seed):
     k = len({int(i) for v in gt.values() for i in v if i >= 0})
     rows = []
     if scene.has_features:
-        link = mp.build_tracks(scene, None)
-        short = mp.build_tracks(scene, 10)
+        link = matching_frames.build_tracks(scene, None)
+        short = matching_frames.build_tracks(scene, 10)
         all_short = [t for ts in short.values() for t in ts]
 
         def samples_for(method):
             feats = detection_track_features(scene.poses, all_short, method)
-            ss = [s for s in mp.build_frame_samples(scene, feats, link, mp.default_conf["min_confident_joints"],
+            ss = [s for s in matching_frames.build_frame_samples(scene, feats, link, mp.default_conf["min_confident_joints"],
                                                     mp.default_conf["min_joint_score"]) if len(s)]
             return ss, [frame_truth(s, gt) for s in ss]
 
