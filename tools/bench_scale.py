@@ -82,7 +82,7 @@ def relative_rotation_change_deg(poses_a: dict, poses_b: dict) -> float:
 def bench_length(work: Path, frames: int, identities: str, repeats: int, reuse: bool = False) -> dict:
     """Synthesis (unless ``reuse`` and ``work`` has the scene), matching and ``repeats``
     reconstructions of one recording length."""
-    from pme_sfm.evaluation import evaluate, read_poses
+    from pme_sfm.evaluation.ground_truth import evaluate, read_cam_from_world
 
     scene = work / f"scene{frames}"
     row = {"frames": frames, "synth": None}
@@ -102,7 +102,7 @@ def bench_length(work: Path, frames: int, identities: str, repeats: int, reuse: 
         run["cpu_s"] += sum(m["cpu_s"] for m in mappers)
         run["peak_mb"] = max([run["peak_mb"]] + [m["peak_memory_mb"] for m in mappers])
         runs.append(run)
-    row["runs"], row["figures"], row["poses"] = runs, evaluate(scene, out), read_poses(out)
+    row["runs"], row["figures"], row["poses"] = runs, evaluate(scene, out), read_cam_from_world(out)
     return row
 
 
@@ -170,9 +170,9 @@ def frames_main(args) -> int:
         print(f"<!-- {frames} frames done in {time.perf_counter() - tic:.0f} s ({work}) -->", flush=True)
     ref = next((r["poses"] for r in rows if r["frames"] == args.reference), None)
     if ref is None and (work / f"out{args.reference}" / "sparse" / "0").is_dir():  # an earlier run in --work
-        from pme_sfm.evaluation import read_poses
+        from pme_sfm.evaluation.ground_truth import read_cam_from_world
 
-        ref = read_poses(work / f"out{args.reference}")
+        ref = read_cam_from_world(work / f"out{args.reference}")
     print(frames_table(rows, args.reference, ref))
     (work / "frames.json").write_text(json.dumps(
         [{k: v for k, v in r.items() if k != "poses"} for r in rows], indent=1, default=float))
@@ -191,7 +191,7 @@ print(json.dumps({"s": time.perf_counter() - t0, "peak_mb": resource.getrusage(r
 
 
 def subset_main(args) -> int:
-    from pme_sfm.evaluation import evaluate
+    from pme_sfm.evaluation.ground_truth import evaluate
     from pme_sfm.matching import match_people
     from pme_sfm.synth.synthesize import main as synthesize
 
