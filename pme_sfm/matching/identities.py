@@ -14,6 +14,7 @@ Ids are renumbered 0, 1, ... in order of first appearance.
 """
 from __future__ import annotations
 
+import itertools
 import logging
 from collections import defaultdict
 
@@ -35,6 +36,25 @@ def link_identities(labels: dict[int, np.ndarray], tracklets: dict[int, np.ndarr
         so only same-frame co-occurrence is checked).
     Returns {frame: [N_f] global id per sample, -1 where the label is -1}.
     """
+    votes, matched_both, frames_of, camera_of = _tracklet_votes(labels, tracklets, groups)
+    edges = sorted(((v, key) for key, v in votes.items()
+                    if v >= min_votes and v >= min_agreement * matched_both[key]),
+                   key=lambda e: (-e[0], e[1]))
+    root = _join_tracklets(edges, frames_of, camera_of)
+    fresh = itertools.count(-2, -1)  # temporary ids of clusters left without a person, renumbered below
+    out = {f: _frame_ids(labels[f], tracklets[f], root, fresh) for f in sorted(labels)}
+    renumber: dict[int, int] = {}
+    for f in sorted(out):
+        out[f] = np.array([renumber.setdefault(int(g), len(renumber)) if g != -1 else -1
+                           for g in out[f]], dtype=int)
+    logger.debug("linked %d frames into %d identities (%d tracklet links)", len(out),
+                 len(renumber), len(edges))
+    return out
+
+
+def _tracklet_votes(labels, tracklets, groups):
+    """For each pair of tracklets of different cameras: the frames both were matched in, and the frames
+    they were in one cluster; each tracklet's frames and camera."""
     votes: dict[tuple[int, int], int] = defaultdict(int)
     matched_both: dict[tuple[int, int], int] = defaultdict(int)
     frames_of: dict[int, set[int]] = defaultdict(set)  # tracklet -> frames (for conflicts)
@@ -57,11 +77,14 @@ def link_identities(labels: dict[int, np.ndarray], tracklets: dict[int, np.ndarr
                 key = (min(trk[a], trk[b]), max(trk[a], trk[b]))
                 matched_both[key] += 1
                 votes[key] += int(lab[a] == lab[b])
+    return votes, matched_both, frames_of, camera_of
 
-    # 1. join tracklets, strongest links first, never two overlapping tracklets of one camera
+
+def _join_tracklets(edges, frames_of, camera_of):
+    """Union of tracklets along ``edges`` (strongest first), never two overlapping tracklets of one camera;
+    returns ``root(tracklet) -> person``."""
     parent: dict[int, int] = {t: t for t in frames_of}
-    occupied: dict[int, dict[int, set[int]]] = {t: {camera_of[t]: set(frames_of[t])}
-                                                for t in frames_of}
+    occupied: dict[int, dict[int, set[int]]] = {t: {camera_of[t]: set(frames_of[t])} for t in frames_of}
 
     def root(t: int) -> int:
         while parent[t] != t:
@@ -69,9 +92,6 @@ def link_identities(labels: dict[int, np.ndarray], tracklets: dict[int, np.ndarr
             t = parent[t]
         return t
 
-    edges = sorted(((v, key) for key, v in votes.items()
-                    if v >= min_votes and v >= min_agreement * matched_both[key]),
-                   key=lambda e: (-e[0], e[1]))
     for _, (a, b) in edges:
         ra, rb = root(a), root(b)
         if ra == rb:
@@ -83,35 +103,27 @@ def link_identities(labels: dict[int, np.ndarray], tracklets: dict[int, np.ndarr
         for cam, frames in occ_b.items():
             occ_a.setdefault(cam, set()).update(frames)
         del occupied[rb]
+    return root
 
-    # 2. per frame, clusters take their tracklets' person
-    out: dict[int, np.ndarray] = {}
-    fresh = -2  # temporary ids of clusters left without a person, renumbered below
-    for f in sorted(labels):
-        lab = np.asarray(labels[f], dtype=int)
-        trk = np.asarray(tracklets[f], dtype=int)
-        gids = np.full(len(lab), -1, dtype=int)
-        clusters = np.unique(lab[lab >= 0])
-        person = np.array([root(int(t)) if t >= 0 else -1 for t in trk])
-        cands = np.unique(person[(lab >= 0) & (person >= 0)])
-        assigned = np.full(len(clusters), -1, dtype=int)
-        if len(clusters) and len(cands):
-            v = np.array([[np.sum((lab == c) & (person == p)) for p in cands] for c in clusters])
-            rows, cols = linear_sum_assignment(-v)
-            for r, c in zip(rows, cols):
-                if v[r, c] > 0:
-                    assigned[r] = cands[c]
-        for ci, c in enumerate(clusters):
-            if assigned[ci] < 0:
-                assigned[ci] = fresh
-                fresh -= 1
-            gids[lab == c] = assigned[ci]
-        out[f] = gids
 
-    renumber: dict[int, int] = {}
-    for f in sorted(out):
-        out[f] = np.array([renumber.setdefault(int(g), len(renumber)) if g != -1 else -1
-                           for g in out[f]], dtype=int)
-    logger.debug("linked %d frames into %d identities (%d tracklet links)", len(out),
-                 len(renumber), len(edges))
-    return out
+def _frame_ids(labels_f, tracklets_f, root, fresh) -> np.ndarray:
+    """One frame's clusters take their tracklets' person (Hungarian on shared samples); clusters left
+    without one get temporary negative ids < -1 (renumbered by the caller)."""
+    lab = np.asarray(labels_f, dtype=int)
+    trk = np.asarray(tracklets_f, dtype=int)
+    gids = np.full(len(lab), -1, dtype=int)
+    clusters = np.unique(lab[lab >= 0])
+    person = np.array([root(int(t)) if t >= 0 else -1 for t in trk])
+    cands = np.unique(person[(lab >= 0) & (person >= 0)])
+    assigned = np.full(len(clusters), -1, dtype=int)
+    if len(clusters) and len(cands):
+        v = np.array([[np.sum((lab == c) & (person == p)) for p in cands] for c in clusters])
+        rows, cols = linear_sum_assignment(-v)
+        for r, c in zip(rows, cols):
+            if v[r, c] > 0:
+                assigned[r] = cands[c]
+    for ci, c in enumerate(clusters):
+        if assigned[ci] < 0:
+            assigned[ci] = next(fresh)
+        gids[lab == c] = assigned[ci]
+    return gids

@@ -114,55 +114,30 @@ def track_camera(frames: dict[int, PoseFrame], camera: str, image_diag_px: float
     Returns tracks sorted by (first frame, first detection). Every detection is in exactly
     one track (possibly of length 1).
     """
-    if max_length is not None and max_length < 1:
-        raise ValueError(f"{max_length=} but expected None or an integer >= 1.")
-    if max_gap_frames < 0:
-        raise ValueError(f"{max_gap_frames=} but expected >= 0.")
-    if not image_diag_px > 0:
-        raise ValueError(f"{image_diag_px=} but expected a positive image diagonal in pixels.")
-    if appearance_weight < 0 or geometry_weight < 0 or appearance_weight + geometry_weight <= 0:
-        raise ValueError(f"{appearance_weight=}, {geometry_weight=}: expected non-negative weights "
-                         "with a positive sum.")
+    _check_tracking_args(max_length, max_gap_frames, image_diag_px, appearance_weight, geometry_weight)
     min_size_px = min_size_frac * image_diag_px
-
+    weights = (appearance_weight, geometry_weight)
     done: list[Tracklet] = []
     # Open tracks with the keypoints / feature of their last detection.
     open_tracks: list[Tracklet] = []
     last_kps: list[np.ndarray] = []
     last_feat: list[np.ndarray | None] = []
-
     for f in sorted(frames):
         pf = frames[f]
         kps = np.asarray(pf.keypoints, float).reshape(-1, pf.keypoints.shape[-2], 3) \
             if len(pf) else np.zeros((0, 17, 3))
         # Retire tracks that are full or whose gap became too long.
-        keep = []
-        for i, tr in enumerate(open_tracks):
-            full = max_length is not None and len(tr) >= max_length
-            stale = f - tr.frames[-1] - 1 > max_gap_frames
-            (done.append(tr) if full or stale else keep.append(i))
+        keep = [i for i, tr in enumerate(open_tracks)
+                if not ((max_length is not None and len(tr) >= max_length) or f - tr.frames[-1] - 1 > max_gap_frames)]
+        kept = set(keep)
+        done.extend(tr for i, tr in enumerate(open_tracks) if i not in kept)
         open_tracks = [open_tracks[i] for i in keep]
         last_kps = [last_kps[i] for i in keep]
         last_feat = [last_feat[i] for i in keep]
-
         assigned = np.full(len(kps), -1)
         if open_tracks and len(kps):
-            prev = np.stack(last_kps)
-            geo = geometric_distance(prev, kps, min_score, min_size_px)
-            cost = geo.copy()
-            if pf.features is not None and appearance_weight > 0:
-                feat = np.asarray(pf.features, float)
-                for i, fv in enumerate(last_feat):
-                    if fv is not None:
-                        app = cosine_distance(fv[None], feat)[0]
-                        cost[i] = ((appearance_weight * app + geometry_weight * geo[i])
-                                   / (appearance_weight + geometry_weight))
-            allowed = np.isfinite(cost) & (cost <= max_cost) & (geo <= max_geometric_distance)
-            rows, cols = linear_sum_assignment(np.where(allowed, cost, _FORBIDDEN))
-            for r, c in zip(rows, cols):
-                if allowed[r, c]:
-                    assigned[c] = r
-
+            assigned = _assign(np.stack(last_kps), last_feat, kps, pf.features, weights, max_cost,
+                               max_geometric_distance, min_score, min_size_px)
         for d in range(len(kps)):
             feat_d = None if pf.features is None else np.asarray(pf.features[d], float)
             r = assigned[d]
@@ -174,8 +149,40 @@ def track_camera(frames: dict[int, PoseFrame], camera: str, image_diag_px: float
                 open_tracks.append(Tracklet(camera=camera, frames=[int(f)], detections=[d]))
                 last_kps.append(kps[d])
                 last_feat.append(feat_d)
-
     done.extend(open_tracks)
     done.sort(key=lambda t: (t.frames[0], t.detections[0]))
     logger.debug("camera %s: %d tracks from %d frames", camera, len(done), len(frames))
     return done
+
+
+def _check_tracking_args(max_length, max_gap_frames, image_diag_px, appearance_weight, geometry_weight) -> None:
+    if max_length is not None and max_length < 1:
+        raise ValueError(f"{max_length=} but expected None or an integer >= 1.")
+    if max_gap_frames < 0:
+        raise ValueError(f"{max_gap_frames=} but expected >= 0.")
+    if not image_diag_px > 0:
+        raise ValueError(f"{image_diag_px=} but expected a positive image diagonal in pixels.")
+    if appearance_weight < 0 or geometry_weight < 0 or appearance_weight + geometry_weight <= 0:
+        raise ValueError(f"{appearance_weight=}, {geometry_weight=}: expected non-negative weights "
+                         "with a positive sum.")
+
+
+def _assign(prev: np.ndarray, prev_feat: list, kps: np.ndarray, features, weights: tuple[float, float],
+            max_cost: float, max_geometric_distance: float, min_score: float, min_size_px: float) -> np.ndarray:
+    """The open track (row of ``prev``) each detection of the frame continues, -1 = a new track."""
+    appearance_weight, geometry_weight = weights
+    geo = geometric_distance(prev, kps, min_score, min_size_px)
+    cost = geo.copy()
+    if features is not None and appearance_weight > 0:
+        feat = np.asarray(features, float)
+        for i, fv in enumerate(prev_feat):
+            if fv is not None:
+                app = cosine_distance(fv[None], feat)[0]
+                cost[i] = (appearance_weight * app + geometry_weight * geo[i]) / (appearance_weight + geometry_weight)
+    allowed = np.isfinite(cost) & (cost <= max_cost) & (geo <= max_geometric_distance)
+    rows, cols = linear_sum_assignment(np.where(allowed, cost, _FORBIDDEN))
+    assigned = np.full(len(kps), -1)
+    for r, c in zip(rows, cols):
+        if allowed[r, c]:
+            assigned[c] = r
+    return assigned
