@@ -90,13 +90,13 @@ def min_score_per_joint(min_score) -> np.ndarray:
     return arr
 
 
-def _matched_entries(poses: dict, identities: dict, cam: str, frame_range=None):
+def _matched_entries(detections: dict, identities: dict, cam: str, frame_range=None):
     """The pose entries of one camera (in ``frame_range`` [first, end) if given) that have an id list
     of the right length, stacked: (frames [E], ids [E], keypoints [E x 17 x 3], number of (camera,
     frame) skipped for a wrong length)."""
     first, end = frame_range if frame_range is not None else (-1, float("inf"))
     frames, ids, kps, mismatched = [], [], [], 0
-    for frame, pf in sorted(poses.items()):
+    for frame, pf in sorted(detections.items()):
         frame_ids = identities.get((cam, frame))
         if frame_ids is None or len(pf) == 0 or not first <= frame < end:
             continue

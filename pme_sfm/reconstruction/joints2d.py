@@ -127,7 +127,7 @@ def clean_tracklet_joints(scene: Scene, identities: dict[tuple[str, int], np.nda
     stats = {"left_right_flips_2d": 0, "joints_smoothed_2d": 0}
     if not fix_flips and int(smooth_frames) <= 1:
         return scene, stats
-    poses = {cam: {f: PoseFrame(pf.keypoints.copy(), pf.features) for f, pf in per_cam.items()}
+    detections = {cam: {f: PoseFrame(pf.keypoints.copy(), pf.features) for f, pf in per_cam.items()}
              for cam, per_cam in scene.poses.items()}
     found = tracklets(scene, identities)
     for (cam, _), rows in found.items():
@@ -140,6 +140,6 @@ def clean_tracklet_joints(scene: Scene, identities: dict[tuple[str, int], np.nda
             K, n = smooth_tracklet(frames, K, smooth_frames, min_score)
             stats["joints_smoothed_2d"] += n
         for (f, r), k in zip(rows, K):
-            poses[cam][f].keypoints[r] = k
+            detections[cam][f].keypoints[r] = k
     logger.info("2D joints of %d tracklets: %s", len(found), stats)
-    return Scene(scene.root, scene.cameras, poses), stats
+    return Scene(scene.root, scene.cameras, detections), stats

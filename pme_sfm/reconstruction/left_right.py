@@ -32,7 +32,7 @@ def _point_lookup(points):
 
     def lookup(packed):
         idx = np.clip(np.searchsorted(keys_sorted, packed), 0, max(len(keys_sorted) - 1, 0))
-        found = (len(keys_sorted) > 0) & (keys_sorted[idx] == packed) if len(keys_sorted) else \
+        found = (len(keys_sorted) > 0) & (keys_sorted[idx] == packed) if len(keys_sorted) else\
             np.zeros(len(packed), bool)
         X = np.full((len(packed), 3), np.nan)
         X[found] = pts[idx[found]]
@@ -66,7 +66,7 @@ def _flipped_rows(keys: np.ndarray, mkeys: np.ndarray, e_same: np.ndarray, e_mir
     pos_c = np.minimum(pos, len(packed) - 1)
     has_mirror = (pos < len(packed)) & (packed[pos_c] == pack_keys(mkeys)) & (mkeys[:, 2] != keys[:, 2])
     partner_ok = np.ones(len(keys), bool)
-    partner_ok[has_mirror] = (e_mirror[pos_c[has_mirror]] <= max_error_px) & \
+    partner_ok[has_mirror] = (e_mirror[pos_c[has_mirror]] <= max_error_px) &\
         (e_mirror[has_mirror] + e_mirror[pos_c[has_mirror]] < e_same[has_mirror] + e_same[pos_c[has_mirror]])
     flip = cand & partner_ok
     # a detected partner of a flipped joint flips with it (it may itself have fit, e.g. near the body axis)
@@ -86,7 +86,7 @@ def _sorted_unique_rows(keys: np.ndarray) -> np.ndarray:
 
 
 def fix_left_right_swaps(obs: Observations, cameras: dict[str, Camera],
-                         poses: dict[str, tuple[np.ndarray, np.ndarray]], points,
+                         cam_from_world: dict[str, tuple[np.ndarray, np.ndarray]], points,
                          max_error_px: float) -> tuple[Observations, dict[str, int]]:
     """Relabel joints whose left/right label is swapped in one view (2D detectors do this often).
 
@@ -104,10 +104,10 @@ def fix_left_right_swaps(obs: Observations, cameras: dict[str, Camera],
     counts = {}
     for cam in obs.cameras:
         keys, xy, score = obs.keys[cam].copy(), obs.xy[cam], obs.score[cam]
-        if cam not in poses or len(keys) == 0:
+        if cam not in cam_from_world or len(keys) == 0:
             out.keys[cam], out.xy[cam], out.score[cam] = keys, xy, score
             continue
-        R, t = poses[cam]
+        R, t = cam_from_world[cam]
         mkeys = keys.copy()
         mkeys[:, 2] = mirror[keys[:, 2]]
         e_same = _reprojection_errors_px(cameras[cam], R, t, lookup(pack_keys(keys)), xy)

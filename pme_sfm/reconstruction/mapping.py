@@ -240,15 +240,15 @@ def refine_model(rec, image_ids: dict[str, int], image_keys: dict[int, np.ndarra
     """``clean_model`` with the stage's thresholds; fewer than two cameras left is a ReconstructionError."""
     stats = clean_model(rec, image_keys, conf["max_reproj_error"] * float(conf["joint_noise_px"]),
                         conf["min_track_length"], constant_poses=constant_poses)
-    poses = registered_poses(rec, image_ids)
-    if len(poses) < 2:
-        raise ReconstructionError(f"only {sorted(poses)} registered; nothing to reconstruct")
-    return Refinement(poses, stats)
+    cam_from_world = registered_cam_from_world(rec, image_ids)
+    if len(cam_from_world) < 2:
+        raise ReconstructionError(f"only {sorted(cam_from_world)} registered; nothing to reconstruct")
+    return Refinement(cam_from_world, stats)
 
 
 # ----------------------------------------------------------------------------- poses
 
-def registered_poses(rec, image_ids: dict[str, int]) -> dict[str, tuple[np.ndarray, np.ndarray]]:
+def registered_cam_from_world(rec, image_ids: dict[str, int]) -> dict[str, tuple[np.ndarray, np.ndarray]]:
     """{camera: (R, t)} cam_from_world of the registered images."""
     out = {}
     for name, iid in image_ids.items():
@@ -258,7 +258,7 @@ def registered_poses(rec, image_ids: dict[str, int]) -> dict[str, tuple[np.ndarr
     return out
 
 
-def two_view_disagreement_deg(poses: dict[str, tuple[np.ndarray, np.ndarray]], geometries: dict) -> float | None:
+def two_view_disagreement_deg(cam_from_world: dict[str, tuple[np.ndarray, np.ndarray]], geometries: dict) -> float | None:
     """Median angle (deg) between a model's relative rotations and the pairs' two-view rotations.
 
     poses: {camera: (R, t)} cam_from_world; geometries: {(cam_a, cam_b): object with ``R`` =
@@ -266,15 +266,15 @@ def two_view_disagreement_deg(poses: dict[str, tuple[np.ndarray, np.ndarray]], g
     A depth-reversed model (the near-affine ambiguity of distant people: self-consistent, all
     points in front, 180 deg from the truth) disagrees by about 90 deg, a right one by a few.
     """
-    angles = [rotation_error_deg(poses[b][0] @ poses[a][0].T, geo.R)
-              for (a, b), geo in geometries.items() if a in poses and b in poses]
+    angles = [rotation_error_deg(cam_from_world[b][0] @ cam_from_world[a][0].T, geo.R)
+              for (a, b), geo in geometries.items() if a in cam_from_world and b in cam_from_world]
     return float(np.median(angles)) if angles else None
 
 
 # ----------------------------------------------------------------------------- fixed poses
 
-def model_from_fixed_poses(cameras: dict[str, Camera], obs: Observations, image_ids: dict[str, int],
-                           poses: dict[str, tuple[np.ndarray, np.ndarray]], max_error_px: float,
+def model_from_fixed_cameras(cameras: dict[str, Camera], obs: Observations, image_ids: dict[str, int],
+                           cam_from_world: dict[str, tuple[np.ndarray, np.ndarray]], max_error_px: float,
                            min_angle_deg: float, min_track_length: int):
     """A COLMAP model with the given cam_from_world poses and DLT-triangulated joints.
 
@@ -284,17 +284,17 @@ def model_from_fixed_poses(cameras: dict[str, Camera], obs: Observations, image_
 
     rec = pycolmap.Reconstruction()
     for name, cam in cameras.items():
-        if name not in poses:
+        if name not in cam_from_world:
             continue
         iid = image_ids[name]
         rec.add_camera_with_trivial_rig(cam.to_pycolmap(camera_id=iid))
         im = pycolmap.Image(name=name, camera_id=iid, image_id=iid)
         xy = opencv_to_colmap_px(obs.xy[name])
         im.points2D = pycolmap.Point2DList([pycolmap.Point2D(p) for p in xy])
-        R, t = poses[name]
+        R, t = cam_from_world[name]
         rec.add_image_with_trivial_frame(im, pycolmap.Rigid3d(pycolmap.Rotation3d(np.asarray(R, float)),
                                                              np.asarray(t, float).reshape(3)))
-    allk, X, used, names = triangulate_keys(obs, cameras, poses, max_error_px, min_angle_deg)
+    allk, X, used, names = triangulate_keys(obs, cameras, cam_from_world, max_error_px, min_angle_deg)
     rows = {c: np.searchsorted(obs.packed(c), allk) for c in names}
     color = np.zeros(3, np.uint8)
     for i in np.flatnonzero(used.sum(1) >= min_track_length):

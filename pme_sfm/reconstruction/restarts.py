@@ -42,7 +42,7 @@ def map_cameras(scene: Scene, corr: Correspondences, pairs: VerifiedPairs, db: C
     if fixed:
         fixed_poses = {c: (np.asarray(R, float).reshape(3, 3), np.asarray(t, float).reshape(3))
                        for c, (R, t) in fixed.items()}
-        model = mapping.model_from_fixed_poses(scene.cameras, corr.observations, db.image_ids, fixed_poses,
+        model = mapping.model_from_fixed_cameras(scene.cameras, corr.observations, db.image_ids, fixed_poses,
                                                conf["triangulation_max_error"] * noise, conf["min_tri_angle_deg"],
                                                conf["min_track_length"])
         return MapperRuns(model=model, fixed=True)
@@ -112,7 +112,7 @@ def _model_size(model, image_ids: dict[str, int], geometries: dict, max_disagree
     geometries, registered cameras, observations (None: the run made no model)."""
     if model is None:
         return {"registered": 0, "observations": 0, "two_view_rotation_deg": None, "agrees_with_pairs": False}
-    disagreement = mapping.two_view_disagreement_deg(mapping.registered_poses(model, image_ids), geometries)
+    disagreement = mapping.two_view_disagreement_deg(mapping.registered_cam_from_world(model, image_ids), geometries)
     return {"registered": int(model.num_reg_images()),
             "observations": int(sum(p.track.length() for p in model.points3D.values())),
             "two_view_rotation_deg": None if disagreement is None else round(disagreement, 2),

@@ -102,13 +102,13 @@ def scale_from_statures(skeletons, stature_m: float = 1.75, min_measures: int = 
                              "person_statures_model_units": {str(p): round(v, 5) for p, v in statures.items()}}
 
 
-def scale_from_camera_distance(poses, cam_a: str, cam_b: str, metres: float) -> tuple[float, dict]:
+def scale_from_camera_distance(cam_from_world, cam_a: str, cam_b: str, metres: float) -> tuple[float, dict]:
     """Factor that puts cameras ``cam_a`` and ``cam_b`` ``metres`` apart."""
     for c in (cam_a, cam_b):
-        if c not in poses:
+        if c not in cam_from_world:
             raise ValueError(f"camera {c!r} of the camera distance is not registered "
-                             f"(registered: {sorted(poses)})")
-    d = float(np.linalg.norm(camera_center(*poses[cam_a]) - camera_center(*poses[cam_b])))
+                             f"(registered: {sorted(cam_from_world)})")
+    d = float(np.linalg.norm(camera_center(*cam_from_world[cam_a]) - camera_center(*cam_from_world[cam_b])))
     if d <= 0:
         raise ValueError(f"cameras {cam_a} and {cam_b} have the same centre")
     return metres / d, {"method": "camera_distance", "cameras": [cam_a, cam_b], "metres": metres,
@@ -183,12 +183,12 @@ class WorldFrame:
     skeletons: dict[int, dict[int, np.ndarray]]       # {frame: {id: [17 x 3]}} in the world frame
 
 
-def metric_scale(skeletons, poses, conf: dict) -> tuple[float, dict]:
+def metric_scale(skeletons, cam_from_world, conf: dict) -> tuple[float, dict]:
     """Metres per model unit from ``camera_distance``, else ``lower_leg_m``, else ``stature_m``."""
     try:
         if conf["camera_distance"] is not None:
             a, b, metres = conf["camera_distance"]
-            return scale_from_camera_distance(poses, a, b, float(metres))
+            return scale_from_camera_distance(cam_from_world, a, b, float(metres))
         if conf["lower_leg_m"] is not None:
             return scale_from_lower_legs(skeletons, float(conf["lower_leg_m"]))
         return scale_from_statures(skeletons, float(conf["stature_m"]))
@@ -196,27 +196,27 @@ def metric_scale(skeletons, poses, conf: dict) -> tuple[float, dict]:
         raise ReconstructionError(f"metric scale: {e}") from None
 
 
-def metric_world_frame(model, image_ids: dict[str, int], poses, skeletons, camera_names: list[str],
+def metric_world_frame(model, image_ids: dict[str, int], cam_from_world, skeletons, camera_names: list[str],
                        conf: dict) -> WorldFrame:
     """Scale and move the model (in place), the poses and skeletons into the chosen world frame.
     Fixed poses are already metric, in their own world: nothing moves."""
-    origin = conf["origin_camera"] or next(c for c in camera_names if c in poses)
-    if origin not in poses:
-        raise ReconstructionError(f"origin camera {origin} did not register (registered: {sorted(poses)})")
+    origin = conf["origin_camera"] or next(c for c in camera_names if c in cam_from_world)
+    if origin not in cam_from_world:
+        raise ReconstructionError(f"origin camera {origin} did not register (registered: {sorted(cam_from_world)})")
     if conf["fixed_cam_from_world"]:
         return WorldFrame(Similarity(), 1.0, {"method": "fixed_cam_from_world"}, "fixed_cam_from_world", None,
-                          {"world_frame": "fixed_cam_from_world"}, poses, skeletons)
-    factor, scale_info = metric_scale(skeletons, poses, conf)
+                          {"world_frame": "fixed_cam_from_world"}, cam_from_world, skeletons)
+    factor, scale_info = metric_scale(skeletons, cam_from_world, conf)
     frame_info = {"world_frame": conf["world_frame"], "origin_camera": origin}
     if conf["world_frame"] == "floor":
         try:
-            sim, info = floor_frame(skeletons, poses[origin], factor, conf["ankle_height_m"])
+            sim, info = floor_frame(skeletons, cam_from_world[origin], factor, conf["ankle_height_m"])
             frame_info.update(info)
         except ValueError as e:
             raise ReconstructionError(f"floor frame: {e}") from None
     else:
-        sim = camera_origin_frame(*poses[origin], factor)
+        sim = camera_origin_frame(*cam_from_world[origin], factor)
     model.transform(sim.to_pycolmap())
     skeletons = {f: {p: sim.apply(j) for p, j in people.items()} for f, people in skeletons.items()}
     return WorldFrame(sim, factor, scale_info, conf["world_frame"], origin, frame_info,
-                      mapping.registered_poses(model, image_ids), skeletons)
+                      mapping.registered_cam_from_world(model, image_ids), skeletons)

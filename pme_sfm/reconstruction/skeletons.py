@@ -48,19 +48,19 @@ def skeletons_from_points(allk: np.ndarray, X: np.ndarray) -> dict[int, dict[int
 
 
 def triangulate_skeletons(obs: Observations, cameras: dict[str, Camera],
-                          poses: dict[str, tuple[np.ndarray, np.ndarray]], max_error_px: float,
+                          cam_from_world: dict[str, tuple[np.ndarray, np.ndarray]], max_error_px: float,
                           min_angle_deg: float, fix_left_right: bool = True,
                           model_points: dict[int, np.ndarray] | None = None) -> tuple[dict, dict]:
     """{frame: {id: [17 x 3]}} in the poses' frame: robust DLT of every joint from the adjusted poses
     (after relabelling left/right swaps with ``fix_left_right``); ``model_points`` ({packed key:
     xyz}, e.g. COLMAP's points) replace the DLT where given. Returns (skeletons, counts)."""
-    allk, X, _, _ = triangulate_keys(obs, cameras, poses, max_error_px, min_angle_deg)
+    allk, X, _, _ = triangulate_keys(obs, cameras, cam_from_world, max_error_px, min_angle_deg)
     swaps: dict[str, int] = {}
     if fix_left_right:
         ok = np.isfinite(X).all(1)
-        fixed, swaps = fix_left_right_swaps(obs, cameras, poses, (allk[ok], X[ok]), max_error_px)
+        fixed, swaps = fix_left_right_swaps(obs, cameras, cam_from_world, (allk[ok], X[ok]), max_error_px)
         if sum(swaps.values()):
-            allk, X = retriangulate_changed(obs, fixed, allk, X, cameras, poses, max_error_px, min_angle_deg)
+            allk, X = retriangulate_changed(obs, fixed, allk, X, cameras, cam_from_world, max_error_px, min_angle_deg)
     source = np.where(np.isfinite(X).all(1), 2, 0)  # 2 = DLT
     if model_points:
         mk = np.fromiter(model_points, np.int64)
@@ -255,7 +255,7 @@ class People:
     stats: dict                                     # report.json "skeletons" (without num_frames)
 
 
-def triangulate_people(scene: Scene, identities, model, db, poses, conf: dict, chunk_frames: int = 2000) -> People:
+def triangulate_people(scene: Scene, identities, model, db, cam_from_world, conf: dict, chunk_frames: int = 2000) -> People:
     """Every joint down to ``skeleton_min_score``, in every frame, triangulated from the adjusted poses
     (``triangulate_skeletons``: DLT, left/right repair, the model's points where it has them).
 
@@ -270,7 +270,7 @@ def triangulate_people(scene: Scene, identities, model, db, poses, conf: dict, c
     for first, end in zip(bounds[:-1], bounds[1:]):
         obs = build_observations(scene, identities, joints=range(skeleton.NUM_JOINTS), min_score=min_score,
                                  frame_range=(first, end), warn=False)  # find_correspondences has warned
-        part, counts = triangulate_skeletons(obs, scene.cameras, poses,
+        part, counts = triangulate_skeletons(obs, scene.cameras, cam_from_world,
                                              conf["triangulation_max_error"] * float(conf["joint_noise_px"]),
                                              conf["min_tri_angle_deg"], conf["fix_left_right"], model_points)
         skeletons.update(part)
@@ -282,7 +282,7 @@ def triangulate_people(scene: Scene, identities, model, db, poses, conf: dict, c
     return People(skeletons, stats)
 
 
-def clean_people(people: People, poses, conf: dict) -> People:
+def clean_people(people: People, cam_from_world, conf: dict) -> People:
     """The people cleaned over the sequence (in place: bone outliers, gaps, running median); people
     whose bones are not rigid refuse the model."""
     skeletons, stats = people.skeletons, people.stats
@@ -295,5 +295,5 @@ def clean_people(people: People, poses, conf: dict) -> People:
         raise ReconstructionError(
             f"the reconstructed people are not rigid: their bones change length by {100 * cv:.0f}% over time "
             f"(median; real people {100 * 0.05:.0f}% or less, max_bone_length_cv {limit}): the "
-            f"cameras {sorted(poses)} probably do not see the same people, or the matching failed")
+            f"cameras {sorted(cam_from_world)} probably do not see the same people, or the matching failed")
     return people

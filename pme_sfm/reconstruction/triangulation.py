@@ -31,17 +31,17 @@ def gather_views(obs: Observations, cameras: dict[str, Camera], names: list[str]
 
 
 def triangulate_keys(obs: Observations, cameras: dict[str, Camera],
-                     poses: dict[str, tuple[np.ndarray, np.ndarray]], max_error_px: float,
+                     cam_from_world: dict[str, tuple[np.ndarray, np.ndarray]], max_error_px: float,
                      min_angle_deg: float):
     """DLT-triangulate every key seen by >= 2 posed cameras.
 
     Returns (packed keys [N], points [N x 3] NaN when rejected, views [N x C] bool, camera names).
     """
-    names = [c for c in obs.cameras if c in poses]
+    names = [c for c in obs.cameras if c in cam_from_world]
     allk, uv, valid, score = gather_views(obs, cameras, names, with_scores=True)
     if len(names) < 2 or len(allk) == 0:
         return allk, np.full((len(allk), 3), np.nan), valid, names
-    P = np.stack([np.c_[poses[c][0], poses[c][1]] for c in names])
+    P = np.stack([np.c_[cam_from_world[c][0], cam_from_world[c][1]] for c in names])
     focal = np.array([0.5 * (cameras[c].K[0, 0] + cameras[c].K[1, 1]) for c in names])
     X = np.full((len(allk), 3), np.nan)
     used = np.zeros_like(valid)
@@ -75,13 +75,13 @@ def changed_keys(old: Observations, new: Observations) -> np.ndarray:
 
 
 def retriangulate_changed(old: Observations, new: Observations, allk: np.ndarray, X: np.ndarray,
-                          cameras, poses, max_error_px: float, min_angle_deg: float):
+                          cameras, cam_from_world, max_error_px: float, min_angle_deg: float):
     """``triangulate_keys(new, ...)`` -> (packed keys, points) from the result (allk, X) on ``old``:
     only the keys whose observations changed are triangulated again (each key's point depends on
     its own observations alone), the others keep theirs."""
     changed = changed_keys(old, new)
-    k2, X2, _, _ = triangulate_keys(_rows_of_keys(new, changed), cameras, poses, max_error_px, min_angle_deg)
-    names = [c for c in new.cameras if c in poses]
+    k2, X2, _, _ = triangulate_keys(_rows_of_keys(new, changed), cameras, cam_from_world, max_error_px, min_angle_deg)
+    names = [c for c in new.cameras if c in cam_from_world]
     new_k = np.unique(np.concatenate([new.packed(c) for c in names])) if names else np.zeros(0, np.int64)
     new_X = np.full((len(new_k), 3), np.nan)
     redo = np.isin(new_k, changed)
