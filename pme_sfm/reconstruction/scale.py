@@ -6,6 +6,7 @@ convention of ``pycolmap.Sim3d`` and ``Reconstruction.transform``.
 from __future__ import annotations
 
 import logging
+import warnings
 from dataclasses import dataclass
 
 import numpy as np
@@ -130,8 +131,10 @@ def floor_frame(skeletons, origin_pose, scale: float, ankle_height_m: float = 0.
     people = stack_people(skeletons)
     if len(people) == 0:
         raise ValueError("no triangulated people for the floor")
-    hips = np.nanmean(people[:, [skeleton.JOINT_INDEX["l_hip"], skeleton.JOINT_INDEX["r_hip"]]], axis=1)
-    ankles_mid = np.nanmean(people[:, list(skeleton.ANKLES)], axis=1)
+    with warnings.catch_warnings():  # a person without both hips (or ankles) is NaN here, dropped below
+        warnings.simplefilter("ignore", RuntimeWarning)
+        hips = np.nanmean(people[:, [skeleton.JOINT_INDEX["l_hip"], skeleton.JOINT_INDEX["r_hip"]]], axis=1)
+        ankles_mid = np.nanmean(people[:, list(skeleton.ANKLES)], axis=1)
     down = ankles_mid - hips
     down = down[np.isfinite(down).all(1)]
     if len(down) < 5:
