@@ -16,6 +16,7 @@ from pathlib import Path
 
 from pme_sfm import __version__
 from pme_sfm.errors import InputError, StageError
+from pme_sfm.options import jsonable
 
 logger = logging.getLogger("pme_sfm")
 
@@ -90,19 +91,11 @@ def add_option_arguments(parser: argparse.ArgumentParser, name: str, default_con
                                  "or a plain string (repeatable; wins over --config, the flags above win over it)")
         if default_conf:
             shown = ", ".join(f"{key}={json.dumps(value)}" for key, value in default_conf.items()
-                              if _jsonable(value))
+                              if jsonable(value))
             parser.epilog = f"options (--set KEY=VALUE, --config FILE.json) and their defaults: {shown}"
     parser.set_defaults(_flag_defaults={action.dest: action.default for action in parser._actions
                                         if action.option_strings and action.default is not argparse.SUPPRESS
                                         and action.dest not in ("help", "config", "set")})
-
-
-def _jsonable(value) -> bool:
-    try:
-        json.dumps(value)
-        return True
-    except (TypeError, ValueError):
-        return False
 
 
 def setup_logging(verbose: int, quiet: bool) -> None:

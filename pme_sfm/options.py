@@ -168,11 +168,12 @@ def check_values(conf: dict, constraints: dict, what: str) -> None:
     """InputError for the first value of ``conf`` that its constraint refuses."""
     for key, value in conf.items():
         if key in constraints and not accepts(constraints[key], value):
-            shown = json.dumps(value) if _jsonable(value) else repr(value)
+            shown = json.dumps(value) if jsonable(value) else repr(value)
             raise InputError(f"{what}: {key} must be {describe(constraints[key])}, got {shown[:80]}")
 
 
-def _jsonable(value) -> bool:
+def jsonable(value) -> bool:
+    """Whether ``value`` can be written as JSON (finite numbers only)."""
     try:
         json.dumps(value, allow_nan=False)
         return True

@@ -411,8 +411,9 @@ def principal_point_check(model_dir: Path, scene: Path) -> str:
         bundle_adjust(rec, max_num_iterations=200, refine_intrinsics=(free, free, free), constant_cameras=[])
 
     def measure(rec, name):
-        poses = {im.name: (im.cam_from_world().rotation.matrix(), im.cam_from_world().translation)
-                 for im in rec.images.values() if im.has_pose}
+        from pme_sfm.geometry import image_cam_from_world
+
+        poses = {im.name: image_cam_from_world(im) for im in rec.images.values() if im.has_pose}
         pp = max(float(np.hypot(rec.cameras[im.camera_id].params[2] - 0.5 - truth[im.name]["params"][2],
                                 rec.cameras[im.camera_id].params[3] - 0.5 - truth[im.name]["params"][3]))
                  for im in rec.images.values())

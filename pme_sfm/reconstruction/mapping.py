@@ -13,6 +13,7 @@ import numpy as np
 
 from pme_sfm.atomic import write_colmap_model
 from pme_sfm.errors import ReconstructionError
+from pme_sfm.geometry import image_cam_from_world
 from pme_sfm.evaluation.metrics import rotation_error_deg
 from pme_sfm.reconstruction.correspondences import Observations
 from pme_sfm.reconstruction.triangulation import triangulate_keys
@@ -250,12 +251,8 @@ def refine_model(rec, image_ids: dict[str, int], image_keys: dict[int, np.ndarra
 
 def registered_cam_from_world(rec, image_ids: dict[str, int]) -> dict[str, tuple[np.ndarray, np.ndarray]]:
     """{camera: (R, t)} cam_from_world of the registered images."""
-    out = {}
-    for name, iid in image_ids.items():
-        if rec.exists_image(iid) and rec.image(iid).has_pose:
-            m = rec.image(iid).cam_from_world().matrix()
-            out[name] = (m[:, :3].copy(), m[:, 3].copy())
-    return out
+    return {name: image_cam_from_world(rec.image(iid)) for name, iid in image_ids.items()
+            if rec.exists_image(iid) and rec.image(iid).has_pose}
 
 
 def two_view_disagreement_deg(cam_from_world: dict[str, tuple[np.ndarray, np.ndarray]], geometries: dict) -> float | None:

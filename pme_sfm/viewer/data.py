@@ -8,6 +8,7 @@ from pathlib import Path
 import numpy as np
 
 from pme_sfm.errors import InputError
+from pme_sfm.geometry import image_cam_from_world
 from pme_sfm.skeleton import NUM_JOINTS
 from pme_sfm.viewer.conf import merge_conf
 
@@ -156,9 +157,8 @@ def _model_cameras(out_dir: Path) -> tuple[dict[str, tuple[object, tuple[np.ndar
         names = CAMERA_MODELS[model]
         params[names.index("cx")] -= 0.5   # COLMAP -> OpenCV pixel convention
         params[names.index("cy")] -= 0.5
-        m = image.cam_from_world().matrix()
         out[image.name] = (Camera(image.name, model, int(pc.width), int(pc.height), params),
-                           (m[:, :3].copy(), m[:, 3].copy()))
+                           image_cam_from_world(image))
     if not out:
         raise InputError(f"{sparse}: the model has no registered camera")
     return out, rec
