@@ -68,6 +68,7 @@ def main(scene_dir: str | Path, out_dir: str | Path, config: dict | None = None)
     from pme_sfm.sync import synchronize
     from pme_sfm.atomic import check_output_dir
     from pme_sfm.detect import detect_people
+    from pme_sfm.scene import load_scene
 
     conf = merge_conf(config)  # every stage's options and the output folder before the long stages
     scene_dir, out_dir = Path(scene_dir), Path(out_dir)
@@ -87,9 +88,11 @@ def main(scene_dir: str | Path, out_dir: str | Path, config: dict | None = None)
     scene_dir, sync_s = synchronize.run_step(scene_dir, out_dir, conf["sync"], conf["overwrite"])
     if sync_s is not None:
         timings["sync_s"] = sync_s
-    identities = _match(scene_dir, out_dir, conf, timings)
+    scene = load_scene(scene_dir)  # once: reading thousands of pose files costs seconds per stage
+    identities = _match(scene_dir, out_dir, conf, timings, scene)
+    scene = scene.without_features()  # the re-ID features are matching's; the rest need not hold them
     _reconstruct(scene_dir, identities, out_dir, conf, intrinsics_conf, initial_cameras, sync_s is not None,
-                 timings)
+                 timings, scene)
     if conf["overlays"] and (conf["overwrite"] or not (out_dir / "overlays").is_dir()):
         _draw_overlays(scene_dir, identities, out_dir / "overlays")
     if conf["view"]:
@@ -120,7 +123,7 @@ def _initial_intrinsics(scene_dir: Path, out_dir: Path, intrinsics_conf: dict):
     return intrinsics.write_view(scene_dir, initial_cameras, out_dir / "intrinsics" / "initial"), initial_cameras
 
 
-def _match(scene_dir: Path, out_dir: Path, conf: dict, timings: dict) -> Path:
+def _match(scene_dir: Path, out_dir: Path, conf: dict, timings: dict, scene) -> Path:
     from pme_sfm.matching import match_people
 
     identities = out_dir / "identities.jsonl"
@@ -128,11 +131,11 @@ def _match(scene_dir: Path, out_dir: Path, conf: dict, timings: dict) -> Path:
         logger.info("matching: %s exists, skipped (use --overwrite to redo)", identities)
         return identities
     with _timed(timings, "match_s"):
-        return match_people.main(scene_dir, out_dir, {**conf["match"], "overwrite": True})
+        return match_people.main(scene_dir, out_dir, {**conf["match"], "overwrite": True}, scene=scene)
 
 
 def _reconstruct(scene_dir: Path, identities: Path, out_dir: Path, conf: dict, intrinsics_conf: dict,
-                 initial_cameras, synced: bool, timings: dict) -> None:
+                 initial_cameras, synced: bool, timings: dict, scene) -> None:
     from pme_sfm.reconstruction import intrinsics
     from pme_sfm.sync import synchronize
     from pme_sfm.reconstruction import reconstruct
@@ -146,7 +149,8 @@ def _reconstruct(scene_dir: Path, identities: Path, out_dir: Path, conf: dict, i
             recon_scene, intrinsics_report = intrinsics.estimate(scene_dir, identities, out_dir, conf["reconstruct"],
                                                                  intrinsics_conf, initial_cameras)
     with _timed(timings, "reconstruct_s"):
-        reconstruct.main(recon_scene, identities, out_dir, {**conf["reconstruct"], "overwrite": True})
+        reconstruct.main(recon_scene, identities, out_dir, {**conf["reconstruct"], "overwrite": True},
+                         scene=scene if recon_scene == scene_dir else None)  # else other intrinsics
     if intrinsics_report is not None:
         intrinsics.add_to_report(out_dir, intrinsics_report)
     if synced:

@@ -52,8 +52,9 @@ def test_all_cameras_registered_and_accurate(out, gt):
     report = json.loads((out / "report.json").read_text())
     assert report["cameras_registered"] == sorted(gt.cam_from_world)
     assert report["cameras_not_registered"] == {}
-    runs = report["mapper_runs"]  # at least two mapper seeds, the largest model kept
-    assert 2 <= len(runs) and max(r["registered"] for r in runs) == len(gt.cam_from_world)
+    runs = report["mapper_runs"]  # one run when it is complete and large, else two that agree; the largest kept
+    assert max(r["registered"] for r in runs) == len(gt.cam_from_world)
+    assert len(runs) >= 2 or runs[0]["observations"] >= reconstruct.default_conf["single_run_min_observations"]
     assert all(r["agrees_with_pairs"] and r["two_view_rotation_deg"] < 10 for r in runs)
     kept = max(runs, key=lambda r: (r["agrees_with_pairs"], r["registered"], r["observations"]))
     assert report["mapper_run_kept"] == kept["seed"]

@@ -298,6 +298,20 @@ def test_mapper_runs_stop_when_two_agree_and_the_largest_model_wins():
     assert max(reversed_pair + [run(3, 900)], key=_size_key) == run(3, 900)
 
 
+def test_one_mapper_run_is_enough_only_when_complete_agreeing_and_large():
+    from pme_sfm.reconstruction.restarts import _complete_and_large
+
+    def run(registered, observations, agrees=True):
+        return {"registered": registered, "observations": observations, "agrees_with_pairs": agrees}
+
+    assert _complete_and_large(run(5, 33911), 5, 2000)
+    assert not _complete_and_large(run(4, 33911), 5, 2000)   # a camera of a verified pair is missing
+    assert not _complete_and_large(run(5, 33911, agrees=False), 5, 2000)  # depth-reversed
+    assert not _complete_and_large(run(5, 124), 5, 2000)     # a single instant's few joints: two runs
+    assert not _complete_and_large(run(5, 33911), 5, None)   # None: always two runs that agree
+    assert not _complete_and_large(None, 5, 2000)            # the run made no model
+
+
 def test_two_view_disagreement_measures_relative_rotations():
     from types import SimpleNamespace
 

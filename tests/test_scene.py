@@ -9,7 +9,7 @@ import pytest
 from pme_sfm import skeleton
 from pme_sfm.errors import InputError
 from pme_sfm.scene import (Camera, GroundTruth, PoseFrame, frame_index_from_name, load_scene,
-                           read_gt, read_identities, read_skeletons, write_identities,
+                           pose_frame_indices, read_gt, read_identities, read_skeletons, write_identities,
                            write_scene, write_skeletons)
 
 CAMERAS = {"cameras": {"left": {"model": "PINHOLE", "width": 640, "height": 480,
@@ -116,6 +116,25 @@ def test_write_scene_round_trip_and_gt(tmp_path):
     np.testing.assert_array_equal(back.identities[("a", 0)], [3, -1])
     assert set(back.joints3d[0]) == {3}
     assert not list(tmp_path.glob(".tmp-*")), "no temporary folder is left behind"
+
+
+def test_one_frame_is_read_alone_and_the_features_can_be_dropped(tmp_path):
+    """A picture of one frame reads that frame's files only; the stages after matching drop the
+    re-ID features of the scene the pipeline read once."""
+    cams = {"a": Camera("a", "PINHOLE", 100, 80, [90, 90, 49.5, 39.5]),
+            "b": Camera("b", "PINHOLE", 100, 80, [90, 90, 49.5, 39.5])}
+    kps = np.random.default_rng(0).uniform(0, 80, (1, 17, 3)).round(3)
+    feats = np.array([[1.0, 0.0]])
+    root = write_scene(tmp_path / "s", cams, {"a": {f: PoseFrame(kps + f, feats) for f in (7, 3, 12)},
+                                              "b": {f: PoseFrame(kps, feats) for f in (3, 20)}})
+    assert pose_frame_indices(root) == [3, 7, 12, 20]
+    one = load_scene(root, frames={7})
+    assert one.frames == [7] and list(one.poses["b"]) == []
+    np.testing.assert_allclose(one.poses["a"][7].keypoints, kps + 7, atol=1e-3)
+    lean = load_scene(root).without_features()
+    assert lean.frames == [3, 7, 12, 20] and not lean.has_features
+    np.testing.assert_allclose(lean.poses["a"][12].keypoints, kps + 12, atol=1e-3)
+    assert pose_frame_indices(tmp_path / "no_scene") == []
 
 
 def test_failed_write_leaves_nothing(tmp_path):

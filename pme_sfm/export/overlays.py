@@ -8,7 +8,7 @@ import numpy as np
 
 from pme_sfm.errors import InputError
 from pme_sfm.export.palette import identity_bgr
-from pme_sfm.scene import load_scene
+from pme_sfm.scene import load_scene, pose_frame_indices
 from pme_sfm.skeleton import COCO17_BONES
 
 logger = logging.getLogger(__name__)
@@ -102,12 +102,13 @@ def render_views(scene_dir: str | Path, identities: dict[tuple[str, int], np.nda
     """
     if background not in BACKGROUNDS:
         raise ValueError(f"background must be one of {BACKGROUNDS}, got {background!r}")
-    scene = load_scene(scene_dir)
-    identities = identities or {}
     if frame is None:
-        if not scene.frames:
-            raise InputError(f"{scene.root}: no pose frames to draw")
-        frame = scene.frames[0]
+        frames = pose_frame_indices(scene_dir)
+        if not frames:
+            raise InputError(f"{scene_dir}: no pose frames to draw")
+        frame = frames[0]
+    scene = load_scene(scene_dir, frames={frame})  # one frame is drawn: reading the others costs seconds
+    identities = identities or {}
     views = {}
     for cam, camera in scene.cameras.items():
         pf = scene.poses.get(cam, {}).get(frame)

@@ -260,12 +260,13 @@ def _geometry_rounds(scene, conf, k, samples, labels, ids, link_tracks, report, 
     return ids
 
 
-def main(scene_dir: str | Path, out_dir: str | Path, config: dict | None = None) -> Path:
-    """Match the people of SCENE; writes OUT/identities.jsonl and OUT/matching.json."""
+def main(scene_dir: str | Path, out_dir: str | Path, config: dict | None = None, scene: Scene | None = None) -> Path:
+    """Match the people of SCENE; writes OUT/identities.jsonl and OUT/matching.json.
+    ``scene``: SCENE already read by ``load_scene`` (the pipeline reads it once for every stage)."""
     conf = merge_conf(config)
     out_dir = Path(out_dir)
     out = out_dir / "identities.jsonl"
-    scene = load_scene(scene_dir)
+    scene = scene if scene is not None else load_scene(scene_dir)
     with staged_outputs(out_dir, overwrite=conf["overwrite"], last=("identities.jsonl",),
                         inputs=[scene_dir], expected=["identities.jsonl", "matching.json"]) as tmp:
         ids, report = match_scene(scene, conf)

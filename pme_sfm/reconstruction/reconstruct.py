@@ -117,6 +117,9 @@ default_conf = {
                                       # them, registering the most cameras with the most observations, is
                                       # kept (on pose2sim 6 seeds in 10 end in a self-consistent model
                                       # 180 deg off, with 15% fewer observations)
+    "single_run_min_observations": 2000,  # one mapper run is enough when it registers every camera of a
+                                      # verified pair, agrees with their geometries and explains this many
+                                      # joint observations (None = always two that agree; docs/scale.md)
     "max_two_view_disagreement_deg": 30.0,  # a model agrees with the two-view geometries when its relative
                                       # rotations are this close to theirs (median over pairs; right models
                                       # 3-8 deg on the scenes here, depth-reversed ones about 95)
@@ -166,6 +169,7 @@ option_constraints = {
     "fixed_cam_from_world": (OBJECT, None),
     "seed": Number(0, 2**31 - 1, integer=True),
     "mapper_restarts": Number(1, 100, integer=True),
+    "single_run_min_observations": (Number(1, 10**12, integer=True), None),
     "max_two_view_disagreement_deg": Number(0, 180, low_open=True),
     "mapper_timeout_s": (POSITIVE, None),
     "text": BOOL,
@@ -294,12 +298,14 @@ def run_reconstruction(scene: Scene, identities: dict[tuple[str, int], np.ndarra
 
 # ----------------------------------------------------------------------------- the stage
 
-def main(scene_dir, identities_path, out_dir, config: dict | None = None) -> Path:
+def main(scene_dir, identities_path, out_dir, config: dict | None = None, scene: Scene | None = None) -> Path:
     """Reconstruct cameras and people into ``out_dir`` (each output appears complete, report.json
-    last; other files there, e.g. the matching stage's, stay). Returns ``out_dir``."""
+    last; other files there, e.g. the matching stage's, stay). Returns ``out_dir``.
+    ``scene``: SCENE already read by ``load_scene`` (the pipeline reads it once for every stage)."""
     conf = merge_conf(config)
     t0 = time.perf_counter()
-    scene = load_scene(scene_dir, features=False)  # the features are the matching stage's
+    # the features are the matching stage's
+    scene = scene.without_features() if scene is not None else load_scene(scene_dir, features=False)
     identities = read_identities(identities_path)
     check_camera_names(conf, scene)
     check_identities(Path(identities_path), identities, scene)

@@ -1,5 +1,5 @@
 """Step 4 of ``reconstruct``: the cameras' poses by COLMAP's mapper, restarted with further seeds
-until two runs agree (or from fixed poses, without a mapper).
+until two runs agree, or once when one run is complete and large (or from fixed poses, without a mapper).
 
 The mapper runs in a child process (``pme_sfm.child_process``) that Ctrl-C and ``mapper_timeout_s``
 end; its models come back through ``work_dir/run<i>/models``.
@@ -60,9 +60,10 @@ def map_cameras(scene: Scene, corr: Correspondences, pairs: VerifiedPairs, db: C
 
 
 def _restarts(db: ColmapDatabase, work_dir: Path, conf: dict) -> tuple[list, list[dict], dict | None]:
-    """Mapper runs with seeds seed, seed + 1, ... until two agree: (models of the best run, largest
-    first; a record per run; the best run's record)."""
+    """Mapper runs with seeds seed, seed + 1, ... until two agree or one is complete and large:
+    (models of the best run, largest first; a record per run; the best run's record)."""
     noise = float(conf["joint_noise_px"])
+    paired_cameras = {c for pair in db.geometries for c in pair}
     models, restarts, best = [], [], None
     for run in range(max(int(conf["mapper_restarts"]), 1) if db.geometries else 0):
         seed = int(conf["seed"]) + run
@@ -72,6 +73,9 @@ def _restarts(db: ColmapDatabase, work_dir: Path, conf: dict) -> tuple[list, lis
                          **usage})
         if run_models and (best is None or _size_key(restarts[-1]) > _size_key(best)):
             models, best = run_models, restarts[-1]
+        if len(restarts) == 1 and _complete_and_large(best, len(paired_cameras),
+                                                      conf["single_run_min_observations"]):
+            break  # further seeds change such a model by a fraction of a percent (docs/scale.md)
         if len(restarts) >= 2 and _runs_agree(restarts):
             break  # two runs found the same model: a third would not change the choice
     if restarts:
@@ -122,6 +126,15 @@ def _model_size(model, image_ids: dict[str, int], geometries: dict, max_disagree
 def _size_key(size: dict) -> tuple[bool, int, int]:
     # A depth-reversed model is wrong everywhere; one registering fewer cameras is right where it is.
     return size["agrees_with_pairs"], size["registered"], size["observations"]
+
+
+def _complete_and_large(run: dict | None, num_paired_cameras: int, min_observations: int | None) -> bool:
+    """The run registers every camera of a verified pair, agrees with their two-view geometries and
+    explains at least ``min_observations`` joints (None: never enough). On recordings two seeds then
+    differ by < 0.1% in observations (Shelf 33911 / 33892); a single instant's few joints (pizza: 124)
+    still need two runs that agree."""
+    return (run is not None and min_observations is not None and run["agrees_with_pairs"]
+            and run["registered"] == num_paired_cameras and run["observations"] >= min_observations)
 
 
 def _runs_agree(runs: list[dict], rel: float = 0.01) -> bool:

@@ -26,7 +26,7 @@ from pme_sfm.scene.cameras import (CAMERA_MODELS, MAX_DISTORTION_COEFF, MAX_FOCA
 from pme_sfm.scene.detections import (MAX_PEOPLE_PER_FILE, PoseFrame, frame_index_from_name,  # noqa: F401
                                       openpose_json, read_openpose_json, write_pose_frames)
 from pme_sfm.scene.folder import (IMAGE_EXTENSIONS, VIDEO_EXTENSIONS, Scene, check_inside_image,  # noqa: F401
-                                  find_media, load_scene, write_scene)
+                                  find_media, load_scene, pose_frame_indices, write_scene)
 from pme_sfm.scene.results import (MAX_PERSON_ID, check_identities, read_identities, read_skeletons,  # noqa: F401
                                    write_identities, write_skeletons)
 from pme_sfm.scene.ground_truth import GroundTruth, read_gt, write_gt  # noqa: F401

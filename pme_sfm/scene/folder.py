@@ -43,6 +43,11 @@ class Scene:
         """The camera's video file or image folder, if the scene has one."""
         return find_media(self.root, camera)
 
+    def without_features(self) -> "Scene":
+        """The same scene without the re-ID features (most of a long recording's memory)."""
+        return Scene(self.root, self.cameras, {cam: {f: PoseFrame(pf.keypoints) for f, pf in frames.items()}
+                                               for cam, frames in self.poses.items()})
+
 
 def find_media(root: Path, camera: str) -> Path | None:
     for ext in VIDEO_EXTENSIONS:
@@ -53,11 +58,13 @@ def find_media(root: Path, camera: str) -> Path | None:
     return p if p.is_dir() else None
 
 
-def load_scene(root: str | Path, require_poses: bool = True, features: bool = True) -> Scene:
+def load_scene(root: str | Path, require_poses: bool = True, features: bool = True,
+               frames: set[int] | None = None) -> Scene:
     """Read and validate a scene folder. Raises ``InputError`` naming the file at fault.
 
     ``features=False``: the re-ID features are checked but not kept (``PoseFrame.features`` None),
-    for stages that do not use them: 256 floats per person are most of a long recording's memory."""
+    for stages that do not use them: 256 floats per person are most of a long recording's memory.
+    ``frames``: read only the pose files of these frames (e.g. the one frame a picture shows)."""
     root = Path(root)
     if not root.is_dir():
         raise InputError(f"{root}: scene folder not found")
@@ -83,6 +90,8 @@ def load_scene(root: str | Path, require_poses: bool = True, features: bool = Tr
         origin: dict[int, Path] = {}
         for path in sorted(cam_dir.glob("*.json"), key=lambda p: p.name):  # a Path's own order is slow
             f = frame_index_from_name(path)
+            if frames is not None and f not in frames:
+                continue
             if f in per_cam:
                 raise InputError(f"{path}: frame {f} already read from {origin[f]}")
             pf = read_openpose_json(path)
@@ -101,6 +110,15 @@ def load_scene(root: str | Path, require_poses: bool = True, features: bool = Tr
     if require_poses and not any(scene.poses.values()):
         raise InputError(f"{poses_dir}: no pose files (expected poses/<camera>/*.json)")
     return scene
+
+
+def pose_frame_indices(root: str | Path) -> list[int]:
+    """The frame indices of the scene's pose files, sorted, from their names alone (no file is read)."""
+    poses_dir = Path(root) / "poses"
+    if not poses_dir.is_dir():
+        return []
+    return sorted({frame_index_from_name(path) for cam_dir in poses_dir.iterdir()
+                   if cam_dir.is_dir() and not cam_dir.name.startswith(".") for path in cam_dir.glob("*.json")})
 
 
 def check_inside_image(path: Path, frame: PoseFrame, camera: Camera) -> None:
