@@ -245,3 +245,16 @@ def test_uint8_input_cast_keeps_the_model_output():
     assert runs[1].get_inputs()[0].name == "input_uint8" and runs[1].get_inputs()[0].type == "tensor(uint8)"
     before = runs[0].run(None, {"data": pixels.astype(np.float32)})[0]
     assert np.array_equal(runs[1].run(None, {"input_uint8": pixels})[0], before)
+
+
+@pytest.mark.slow
+def test_bench_run_times_the_whole_run_and_checks_the_cameras(tmp_path):
+    scene = tmp_path / "scene"
+    subprocess.run([str(Path(sys.executable).parent / "pme-sfm"), "-q", "synth", str(scene), "--set",
+                    "num_frames=20"], check=True, capture_output=True)
+    out = run_tool(tool("bench_run.py"), str(scene), "-o", str(tmp_path / "runs"), "--runs", "1")
+    header, first, median = [line.split("|")[1:-1] for line in out.splitlines() if line.startswith("| ")][:3]
+    row = dict(zip((h.strip() for h in header), (c.strip() for c in first)))
+    assert row["registered"] == "5/5" and float(row["rotation_deg_max"]) < 0.5
+    assert float(row["wall_s"]) >= float(row["match_s"]) > 0 and int(row["mapper_runs"]) >= 1
+    assert median[0].strip() == "this median"
