@@ -39,8 +39,9 @@ def test_focal_recovered(synth_scene, tmp_path, mode, tolerance):
     report = json.loads((out / "report.json").read_text())
     assert len(report["cameras_registered"]) == len(truth)
     for name, entry in report["intrinsics"]["cameras"].items():
-        f_true, f_est = truth[name]["params"][0], entry["estimated_params"][0]
-        assert abs(f_est / f_true - 1) < tolerance, (name, f_est, f_true)
+        for i in (0, 1):  # fx and fy (unknown: one focal length, square pixels)
+            f_true, f_est = truth[name]["params"][i], entry["estimated_params"][i]
+            assert abs(f_est / f_true - 1) < tolerance, (name, i, f_est, f_true)
         assert entry["sensitivity"]["focal_std_rel"] > 0
     # the exports and the model carry the estimate
     from pme_sfm.scene.init_scene import read_intrinsics
@@ -144,3 +145,56 @@ def test_rigid_bones_find_a_focal_error_shared_by_all_cameras(synth_scene, tmp_p
     assert f"{100 * (rigid['scale'] - 1):+.1f}%" in warnings[0]
     # and no warning when the cues agree and the focals are pinned
     assert intrinsics.focal_warnings({"a": {"focal_std_rel": 0.001}}, 0.001, {**rigid, "scale": 1.005}, conf) == []
+
+
+def test_in_model_keeps_focal_centre_and_distortion():
+    from pme_sfm.reconstruction.intrinsics import in_model
+    from pme_sfm.scene import Camera
+
+    simple = Camera("a", "SIMPLE_RADIAL", 1000, 500, np.array([900.0, 499.5, 249.5, 0.01]))
+    np.testing.assert_allclose(in_model(simple, "OPENCV").params, [900, 900, 499.5, 249.5, 0.01, 0, 0, 0])
+    opencv = Camera("a", "OPENCV", 1000, 500, np.array([900.0, 910.0, 490, 250, 0.02, 0.001, 0, 0]))
+    np.testing.assert_allclose(in_model(opencv, "SIMPLE_RADIAL").params, [905, 490, 250, 0.02])
+    assert in_model(opencv, "OPENCV") is opencv
+
+
+def test_a_focal_length_out_of_bounds_is_a_reconstruction_error():
+    from pme_sfm.errors import ReconstructionError
+    from pme_sfm.reconstruction.intrinsics import check_focals
+    from pme_sfm.scene import Camera
+
+    good = Camera("good", "SIMPLE_PINHOLE", 1000, 500, np.array([1200.0, 499.5, 249.5]))
+    check_focals({"good": good})
+    drifted = Camera("cam02", "SIMPLE_PINHOLE", 1000, 500, np.array([8.6e5, 499.5, 249.5]))
+    with pytest.raises(ReconstructionError, match="cam02 \\(f = 860000 px\\).*--intrinsics refine"):
+        check_focals({"good": good, "cam02": drifted})
+
+
+@pytest.mark.slow
+def test_square_pixels_undo_a_common_aspect_error(tmp_path):
+    """Every fy 3% short (what pass 1 gave on the synthetic default scene, fx right): one focal
+    length per camera and pycolmap's BA bring them back towards the truth (real BA, synthetic scene)."""
+    from pme_sfm import pipeline
+    from pme_sfm.reconstruction import intrinsics
+    import pycolmap
+
+    from pme_sfm.synth.synthesize import main as synthesize
+
+    scene = synthesize(tmp_path / "scene", preset="easy", overrides={"num_frames": 60, "camera_models": ["PINHOLE"]})
+    truth = json.loads((scene / "cameras.json").read_text())["cameras"]
+    out = pipeline.main(scene, tmp_path / "out", {"overwrite": True, "overlays": False})
+    rec = pycolmap.Reconstruction(str(out / "sparse" / "0"))
+    for cam in rec.cameras.values():
+        params = np.array(cam.params)
+        params[list(cam.focal_length_idxs())[1:]] *= 0.97
+        cam.params = params
+    (tmp_path / "aspect_off").mkdir()
+    rec.write(str(tmp_path / "aspect_off"))
+    square = pycolmap.Reconstruction(str(intrinsics.square_pixel_model(tmp_path / "aspect_off", tmp_path / "square")))
+    errors = []
+    for image in square.images.values():
+        cam = square.cameras[image.camera_id]
+        assert cam.model.name == "SIMPLE_PINHOLE"
+        errors.append(cam.params[0] / truth[image.name]["params"][0] - 1)
+    # from sqrt(fx fy) = 1.5% short: seen +0.19, -0.09, +0.15, -1.13%
+    assert max(abs(e) for e in errors) < 0.014 and abs(np.median(errors)) < 0.005, errors

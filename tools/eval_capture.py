@@ -19,10 +19,12 @@ Parts (each prints markdown tables):
   offset from the Qualisys calibration alone (epipolar distances against offset).
 - intrinsics: cameras.json without params (``--intrinsics unknown``) on the synthetic ``default``
   scene and on pose2sim (against the known-intrinsics runs and the calibrations); on the synthetic
-  scene also ``refine`` from focal lengths 20% long with the true principal point, and how much the
-  pass-1 model's reprojection cost pins the principal point.
+  scene also ``unknown`` with fx and fy estimated apart (``square_pixels`` off, the earlier method),
+  ``refine`` from focal lengths 20% long with the true principal point, and how much the pass-1
+  model's reprojection cost pins the principal point.
 - both: the synthetic offsets scene with intrinsics withheld too (``--sync auto --intrinsics
-  unknown``), and with the true offsets (``--sync FILE --intrinsics unknown``).
+  unknown``), with the true offsets (``--sync FILE --intrinsics unknown``), and ``auto`` with
+  ``square_pixels`` off.
 - synchronised: every real scene in ../shared that has time (Shelf: 301 frames; pose2sim above;
   pizza and Panoptic are single instants / 2 frames and must fall back to none): ``auto`` against
   ``none``.
@@ -45,6 +47,7 @@ logger = logging.getLogger("eval_capture")
 REPO = Path(__file__).resolve().parents[1]
 SYNTH_OFFSETS_S = [0.0, 1.37, -2.05, 2.9, -0.6]
 CUTS = {"cam02": 7, "cam03": 13, "cam04": 21}
+FXFY = "unknown, fx and fy apart (square_pixels off)"
 REUSE = False  # --reuse: tables from the outputs of an earlier run of this tool (same -o), no new runs
 
 
@@ -52,8 +55,9 @@ def shared_dir() -> Path:
     return Path(os.environ.get("PME_SFM_SHARED") or REPO.parent / "shared")
 
 
-def run(scene: Path, out: Path, sync: str, intrinsics: str = "known") -> dict:
-    """pme-sfm run with --sync ``sync`` --intrinsics ``intrinsics``; returns timings and the reports."""
+def run(scene: Path, out: Path, sync: str, intrinsics: str = "known", intrinsics_options: dict | None = None) -> dict:
+    """pme-sfm run with --sync ``sync`` --intrinsics ``intrinsics`` (and ``intrinsics_options``);
+    returns timings and the reports."""
     from pme_sfm import pipeline
 
     t0 = time.perf_counter()
@@ -62,7 +66,7 @@ def run(scene: Path, out: Path, sync: str, intrinsics: str = "known") -> dict:
 
         try:
             pipeline.main(scene, out, {"overwrite": True, "sync": {"sync": sync}, "overlays": False,
-                                       "intrinsics": {"mode": intrinsics}})
+                                       "intrinsics": {"mode": intrinsics, **(intrinsics_options or {})}})
         except ReconstructionError as e:  # a run that refuses its model: say so in the table
             return {"error": str(e)}
     total = time.perf_counter() - t0
@@ -374,16 +378,23 @@ def withheld(scene: Path, out: Path, focal_factor: float | None = None) -> Path:
 
 def focal_table(scene: Path, runs: dict[str, dict]) -> str:
     cams = json.loads((Path(scene) / "cameras.json").read_text())["cameras"]
-    lines = ["| run | camera | true focal | initial | estimated | error | standard error (probe) |",
-             "|---|---|---|---|---|---|---|"]
+    from pme_sfm.scene import Camera
+
+    lines = ["| run | camera | true focal | initial | estimated | error | error (fy) | standard error (probe) |",
+             "|---|---|---|---|---|---|---|---|"]
     for name, r in runs.items():
-        for cam, e in r["intrinsics"]["cameras"].items():
-            f_true = cams[cam]["params"][0]
-            f0, f1 = e["initial_params"][0], e["estimated_params"][0]
+        for cam, e in (r.get("intrinsics") or {"cameras": {}})["cameras"].items():
+            true_K = Camera(cam, cams[cam]["model"], 1, 1, cams[cam]["params"]).K
+            est_K = Camera(cam, e["model"], 1, 1, e["estimated_params"]).K
+            f_true, f0, f1 = true_K[0, 0], e["initial_params"][0], est_K[0, 0]
+            fy_error = est_K[1, 1] / true_K[1, 1] - 1
             std = e.get("sensitivity", {}).get("focal_std_rel", float("nan"))
             lines.append(f"| {name} | {cam} | {f_true:.1f} | {f0:.1f} | {f1:.1f} | {100 * (f1 / f_true - 1):+.2f}% | "
-                         f"{100 * std:.2f}% |")
+                         f"{100 * fy_error:+.2f}% | {100 * std:.2f}% |")
     for name, r in runs.items():
+        if "error" in r:
+            lines.append(f"\n- {name}: refused: {r['error']}")
+            continue
         rigid = r["intrinsics"].get("rigidity") or {}
         lines.append(f"\n- {name}: all focals scaled together: standard error "
                      f"{100 * r['intrinsics'].get('focal_std_rel_common', float('nan')):.2f}%; rigidity scale "
@@ -446,9 +457,11 @@ def part_intrinsics(work: Path, pose2sim_scene: Path | None) -> str:
     off = withheld(scene, work / "synthetic" / "focal_off", focal_factor=1.2)
     runs = {"known": run(scene, work / "synthetic" / "known", "none"),
             "unknown": run(wh, work / "synthetic" / "unknown", "none", "unknown"),
+            FXFY: run(wh, work / "synthetic" / "unknown_fxfy", "none", "unknown", {"square_pixels": False}),
             "refine from focal x1.2 (true principal point)": run(off, work / "synthetic" / "focal_off_refine",
                                                                  "none", "refine")}
-    outs = {"known": "known", "unknown": "unknown", "refine from focal x1.2 (true principal point)": "focal_off_refine"}
+    outs = {"known": "known", "unknown": "unknown", FXFY: "unknown_fxfy",
+            "refine from focal x1.2 (true principal point)": "focal_off_refine"}
     rows = {k: row(scene, work / "synthetic" / outs[k], runs[k], work / "synthetic" / "known", 5) for k in runs}
     text.append("**Synthetic `default` (200 frames), intrinsics withheld**\n\n" + runs_table(rows) + "\n\n"
                 + focal_table(scene, {k: runs[k] for k in runs if k != "known"}) + "\n\n"
@@ -474,9 +487,11 @@ def part_both(work: Path) -> str:
     wh = withheld(both, work / "withheld")
     truth = json.loads((both / "gt" / "info.json").read_text())["time"]["offset_frames"]
     true_file = offsets_file(work / "true_offsets.json", truth)
-    outs = {"auto + unknown": work / "auto_unknown", "true offsets (FILE) + unknown": work / "file_unknown"}
+    outs = {"auto + unknown": work / "auto_unknown", "true offsets (FILE) + unknown": work / "file_unknown",
+            f"auto + {FXFY}": work / "auto_unknown_fxfy"}
     runs = {"auto + unknown": run(wh, outs["auto + unknown"], "auto", "unknown"),
-            "true offsets (FILE) + unknown": run(wh, outs["true offsets (FILE) + unknown"], true_file, "unknown")}
+            "true offsets (FILE) + unknown": run(wh, outs["true offsets (FILE) + unknown"], true_file, "unknown"),
+            f"auto + {FXFY}": run(wh, outs[f"auto + {FXFY}"], "auto", "unknown", {"square_pixels": False})}
     rows = {k: row(both, outs[k], runs[k], None, 5) for k in runs}
     return ("**Synthetic `default`, offsets up to +-3 s and intrinsics withheld, both at once**\n\n"
             + runs_table(rows) + "\n\n" + offsets_table(truth, {"auto": runs["auto + unknown"]}) + "\n\n"

@@ -38,8 +38,8 @@ from pathlib import Path
 
 import numpy as np
 
-from pme_sfm.atomic import atomic_dir, write_json
-from pme_sfm.errors import InputError
+from pme_sfm.atomic import atomic_dir, write_colmap_model, write_json
+from pme_sfm.errors import InputError, ReconstructionError
 from pme_sfm.options import BOOL, Items, Number, OneOf, merge_options
 from pme_sfm.reconstruction import mapping
 from pme_sfm.reconstruction.rigidity import rigidity_scale
@@ -49,6 +49,11 @@ from pme_sfm.scene import CAMERA_MODELS, Camera, load_json, parse_camera, write_
 logger = logging.getLogger(__name__)
 
 MODES = ("known", "refine", "unknown")
+# COLMAP's single-focal model for each two-focal one (square pixels), distortion 0
+SQUARE_MODELS = {"PINHOLE": "SIMPLE_PINHOLE", "OPENCV": "SIMPLE_PINHOLE", "FULL_OPENCV": "SIMPLE_PINHOLE"}
+# a focal length beyond this x the image side (a 2.9 deg field of view) is a pass 1 that drifted towards an
+# affine camera (seen: 10^7 px on the Pose2Sim videos with one focal length per camera in pass 1)
+MAX_FOCAL_SIDES = 20.0
 
 default_conf = {
     "mode": "known",                  # known | refine | unknown
@@ -60,11 +65,13 @@ default_conf = {
     "max_focal_std_rel": 0.02,        # warn when a focal's standard error (probed) exceeds this fraction
     "rigidity_scale": True,           # rescale all pass-1 focals together to make the people's bones rigid
     "rigidity_scale_range": [0.7, 1.4],  # the common focal scales searched (relative to pass 1)
+    "square_pixels": True,            # unknown: one focal length for x and y (fx = fy) after pass 1, whose
+                                      # fy came out 1.4-2.8% short on the synthetic scene (fx within 1%)
 }
 option_constraints = {
     "mode": OneOf(MODES), "focal_prior": Number(0.1, 10), "refine_principal_point": BOOL,
     "refine_extra_params": BOOL, "abs_pose_refine_focal_length": BOOL, "probe_rel": Number(0, 0.5, low_open=True),
-    "max_focal_std_rel": Number(0, 1, low_open=True), "rigidity_scale": BOOL,
+    "max_focal_std_rel": Number(0, 1, low_open=True), "rigidity_scale": BOOL, "square_pixels": BOOL,
     "rigidity_scale_range": Items((Number(0.1, 1.0, high_open=True), Number(1.0, 10.0, low_open=True)))}
 
 
@@ -136,7 +143,8 @@ def mapper_refine_options(conf: dict) -> dict:
 
 
 def model_cameras(model_dir: Path, cameras: dict[str, Camera]) -> dict[str, Camera]:
-    """The intrinsics of a COLMAP model's cameras (named by their images), back in OpenCV pixels."""
+    """The intrinsics of a COLMAP model's cameras (named by their images), back in OpenCV pixels and
+    in the model of ``cameras`` (``in_model``)."""
     import pycolmap
 
     rec = pycolmap.Reconstruction(str(model_dir))
@@ -146,12 +154,57 @@ def model_cameras(model_dir: Path, cameras: dict[str, Camera]) -> dict[str, Came
             continue
         cam = rec.cameras[img.camera_id]
         params = np.array(cam.params, float)
-        names = CAMERA_MODELS[cameras[img.name].model]
+        names = CAMERA_MODELS[cam.model.name]
         params[names.index("cx")] -= 0.5
         params[names.index("cy")] -= 0.5
         c = cameras[img.name]
-        out[img.name] = Camera(c.name, c.model, c.width, c.height, params)
+        out[img.name] = in_model(Camera(c.name, cam.model.name, c.width, c.height, params), c.model)
     return out
+
+
+def in_model(cam: Camera, model: str) -> Camera:
+    """``cam`` in ``model``'s parameters: f = fx = fy between single- and two-focal models, the
+    distortion terms by name (SIMPLE_RADIAL's k is k1), those ``cam`` lacks 0."""
+    if model == cam.model:
+        return cam
+    named = dict(zip(CAMERA_MODELS[cam.model], (float(p) for p in cam.params)))
+    K = cam.K
+    named.update(fx=K[0, 0], fy=K[1, 1], f=0.5 * (K[0, 0] + K[1, 1]), cx=K[0, 2], cy=K[1, 2])
+    named.setdefault("k1", named.get("k", 0.0))
+    named.setdefault("k", named["k1"])
+    params = [named.get(key, 0.0) for key in CAMERA_MODELS[model]]
+    return Camera(cam.name, model, cam.width, cam.height, np.array(params, float))
+
+
+def square_pixel_model(model_dir: Path, out: Path) -> Path:
+    """The pass-1 model with one focal length per camera (square pixels: f = sqrt(fx fy)) and its
+    poses, points and focal lengths bundle-adjusted again (pycolmap's BA), written to ``out``.
+    Reprojection barely sees a common error of all the fy (the cameras look about level: it
+    stretches the people vertically), so pass 1's aspect ratios are not the cameras'. Cameras with
+    distortion keep their model."""
+    import pycolmap
+
+    rec = pycolmap.Reconstruction(str(model_dir))
+    for camera_id, cam in list(rec.cameras.items()):
+        params = np.array(cam.params, float)
+        if cam.model.name not in SQUARE_MODELS or np.any(params[list(cam.extra_params_idxs())]):
+            continue
+        fx, fy = params[list(cam.focal_length_idxs())]
+        cx, cy = params[list(cam.principal_point_idxs())]
+        rec.cameras[camera_id] = pycolmap.Camera(model=SQUARE_MODELS[cam.model.name], width=cam.width,
+                                                 height=cam.height, params=[np.sqrt(fx * fy), cx, cy],
+                                                 camera_id=camera_id)
+    mapping.bundle_adjust(rec, max_num_iterations=200, refine_intrinsics=(True, False, False), constant_cameras=[])
+    return write_colmap_model(rec, out)
+
+
+def check_focals(cameras: dict[str, Camera]) -> None:
+    """A ReconstructionError naming the cameras whose estimated focal length is out of bounds."""
+    bad = [f"{n} (f = {c.K[0, 0]:.0f} px)" for n, c in cameras.items()
+           if not 0 < c.K[0, 0] <= MAX_FOCAL_SIDES * max(c.width, c.height)]
+    if bad:
+        raise ReconstructionError(f"intrinsics: the people do not pin the focal length of {', '.join(bad)}: "
+                                  "give approximate intrinsics and use --intrinsics refine")
 
 
 def focal_sensitivity(model_dir: Path, probe_rel: float) -> dict[str, dict]:
@@ -244,7 +297,10 @@ def estimate(scene_dir: Path, identities: Path, out_dir: Path, reconstruct_conf:
     rc = {**reconstruct_conf, **mapper_refine_options(conf), "overwrite": True}
     reconstruct.main(scene_dir, identities, pass1, rc)
     model = pass1 / "sparse" / "0"
+    if conf["square_pixels"] and conf["mode"] == "unknown":
+        model = square_pixel_model(model, work / "square")
     estimated = model_cameras(model, initial)
+    check_focals(estimated)
     sens = focal_sensitivity(model, conf["probe_rel"])
     rigid, common_std = None, float("nan")
     if conf["rigidity_scale"]:
@@ -259,7 +315,8 @@ def estimate(scene_dir: Path, identities: Path, out_dir: Path, reconstruct_conf:
             estimated.update(rescale_focals({k: estimated[k] for k in sens}, rigid["scale"]))
         else:
             rigid = None
-    report = {"mode": conf["mode"], "method": "pycolmap bundle adjustment (refine_focal_length) in pass 1, all "
+    report = {"mode": conf["mode"], "method": "pycolmap bundle adjustment (refine_focal_length) in pass 1 (then "
+              f"one focal length per camera: {bool(conf['square_pixels'] and conf['mode'] == 'unknown')}), all "
               "focals rescaled together to make the people's bones most rigid (rigidity_scale), then a "
               "reconstruction with the estimate fixed", "focal_std_rel_common": round(common_std, 5),
               "rigidity": rigid,
