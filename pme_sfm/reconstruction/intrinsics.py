@@ -10,7 +10,11 @@
 
 How (two passes, nothing hand-optimised): pass 1 reconstructs with the mapper's BA refining the
 focal length (``ba_refine_focal_length``, ``abs_pose_refine_focal_length``: pycolmap's options) into
-OUT/intrinsics/pass1. Reprojection pins the focal lengths' ratios well but, on real detections, not
+OUT/intrinsics/pass1. Unknown mode then gives each camera one focal length for x and y
+(``square_pixels``, ``square_pixel_model``: pycolmap's BA re-adjusts it; pass 1's fy came out
+1.4-4.4% short on synthetic scenes, fx within 2%: level cameras let all fy drift together as a
+vertical stretch of the people, which reprojection hardly sees; real pixels are square to 0.3%).
+Reprojection pins the focal lengths' ratios well but, on real detections, not
 their common scale (2D joints carry view-dependent biases; on the Pose2Sim videos pass 1 ends 9-18%
 long): so all pass-1 focals are then rescaled together by the factor that makes
 the people's bones most rigid (``rigidity_scale``: a wrong focal length distorts the reconstruction
@@ -18,8 +22,9 @@ in depth, so bones change length as people move; pycolmap's BA re-adjusts poses 
 trial factor). The final reconstruction runs with that estimate as known intrinsics
 (OUT/intrinsics/calibrated: the scene with the estimated cameras.json), so the exported cameras.toml,
 rig.json, the COLMAP model and the skeletons all carry it. The principal point stays at the image
-centre: people do not pin it (on the synthetic scene the reprojection cost changes by 0.3% between
-the centre and the truth 17 px away, and freeing it in pycolmap's BA moves it up to 364 px away).
+centre: people do not pin it (synthetic scene: each camera's alone is known to 1.3-6.8 px, but the
+weakest combinations of all of them to 50-250 px, worse than the centre; freeing it in pycolmap's
+BA moves it 16-503 px away; tools/eval_principal_point.py).
 Sensitivity: on the pass-1 model the focal length of each camera in turn, and all of them together,
 are held at +-``probe_rel`` and everything else re-adjusted; the rise of the squared reprojection
 errors gives the focal's standard error. Warnings name the cameras where it exceeds
