@@ -22,8 +22,8 @@ in depth, so bones change length as people move; pycolmap's BA re-adjusts poses 
 trial factor). The final reconstruction runs with that estimate as known intrinsics
 (OUT/intrinsics/calibrated: the scene with the estimated cameras.json), so the exported cameras.toml,
 rig.json, the COLMAP model and the skeletons all carry it. The principal point stays at the image
-centre: people do not pin it (synthetic scene: each camera's alone is known to 1.3-6.8 px, but the
-weakest combinations of all of them to 50-250 px, worse than the centre; freeing it in pycolmap's
+centre: people do not pin it (synthetic scene: each camera's alone is known to 1.4-7.0 px, but the
+weakest combinations of all of them to 56-180 px, worse than the centre; freeing it in pycolmap's
 BA moves it 16-503 px away; tools/eval_principal_point.py).
 Sensitivity: on the pass-1 model the focal length of each camera in turn, and all of them together,
 are held at +-``probe_rel`` and everything else re-adjusted; the rise of the squared reprojection
