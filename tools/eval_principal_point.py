@@ -178,15 +178,15 @@ def maximum_a_posteriori(s: Study, prior_rel: float, steps: int, order) -> list[
     """Principal points (and the first distortion term) with a Gaussian prior at the image centre."""
     rec = s.load()
     bundle_adjust(rec, focal=True)
-    params, mean, std, step = [], [], [], []
+    rows = []  # (camera id, parameter index, prior mean, prior standard deviation, finite-difference step)
     for image in rec.images.values():
         cam = rec.cameras[image.camera_id]
-        for i, c in zip((2, 3), (cam.width / 2, cam.height / 2)):
-            params.append((cam.camera_id, i)), mean.append(c), std.append(prior_rel * max(cam.width, cam.height))
-            step.append(3.0)
-        if len(cam.params) > 4:
-            params.append((cam.camera_id, 4)), mean.append(0.0), std.append(0.1), step.append(0.005)
-    mean, std, step = np.array(mean), np.array(std), np.array(step)
+        for i, centre in zip((2, 3), (cam.width / 2, cam.height / 2)):
+            rows.append((cam.camera_id, i, centre, prior_rel * max(cam.width, cam.height), 3.0))
+        if len(cam.params) > 4:  # the first distortion term, weakly held at 0
+            rows.append((cam.camera_id, 4, 0.0, 0.1, 0.005))
+    params = [(c, i) for c, i, *_ in rows]
+    mean, std, step = (np.array([r[k] for r in rows]) for k in (2, 3, 4))
     lines = []
     for it in range(steps):
         theta = np.array([rec.cameras[c].params[i] for c, i in params])
