@@ -10,7 +10,11 @@
 
 How (two passes, nothing hand-optimised): pass 1 reconstructs with the mapper's BA refining the
 focal length (``ba_refine_focal_length``, ``abs_pose_refine_focal_length``: pycolmap's options) into
-OUT/intrinsics/pass1. Reprojection pins the focal lengths' ratios well but, on real detections, not
+OUT/intrinsics/pass1. Unknown mode then gives each camera one focal length for x and y
+(``square_pixels``, ``square_pixel_model``: pycolmap's BA re-adjusts it; pass 1's fy came out
+1.4-4.4% short on synthetic scenes, fx within 2%: level cameras let all fy drift together as a
+vertical stretch of the people, which reprojection hardly sees; real pixels are square to 0.3%).
+Reprojection pins the focal lengths' ratios well but, on real detections, not
 their common scale (2D joints carry view-dependent biases; on the Pose2Sim videos pass 1 ends 9-18%
 long): so all pass-1 focals are then rescaled together by the factor that makes
 the people's bones most rigid (``rigidity_scale``: a wrong focal length distorts the reconstruction
@@ -18,8 +22,9 @@ in depth, so bones change length as people move; pycolmap's BA re-adjusts poses 
 trial factor). The final reconstruction runs with that estimate as known intrinsics
 (OUT/intrinsics/calibrated: the scene with the estimated cameras.json), so the exported cameras.toml,
 rig.json, the COLMAP model and the skeletons all carry it. The principal point stays at the image
-centre: people do not pin it (on the synthetic scene the reprojection cost changes by 0.3% between
-the centre and the truth 17 px away, and freeing it in pycolmap's BA moves it up to 364 px away).
+centre: people do not pin it (synthetic scene: each camera's alone is known to 1.4-7.0 px, but the
+weakest combinations of all of them to 56-180 px, worse than the centre; freeing it in pycolmap's
+BA moves it 16-503 px away; tools/eval_principal_point.py).
 Sensitivity: on the pass-1 model the focal length of each camera in turn, and all of them together,
 are held at +-``probe_rel`` and everything else re-adjusted; the rise of the squared reprojection
 errors gives the focal's standard error. Warnings name the cameras where it exceeds
@@ -38,15 +43,22 @@ from pathlib import Path
 
 import numpy as np
 
-from pme_sfm.atomic import atomic_dir, write_json
-from pme_sfm.errors import InputError
+from pme_sfm.atomic import atomic_dir, write_colmap_model, write_json
+from pme_sfm.errors import InputError, ReconstructionError
 from pme_sfm.options import BOOL, Items, Number, OneOf, merge_options
 from pme_sfm.reconstruction import mapping
+from pme_sfm.reconstruction.rigidity import rigidity_scale
+from pme_sfm.reconstruction.rigidity import squared_error as _squared_error
 from pme_sfm.scene import CAMERA_MODELS, Camera, load_json, parse_camera, write_cameras
 
 logger = logging.getLogger(__name__)
 
 MODES = ("known", "refine", "unknown")
+# COLMAP's single-focal model for each two-focal one (square pixels), distortion 0
+SQUARE_MODELS = {"PINHOLE": "SIMPLE_PINHOLE", "OPENCV": "SIMPLE_PINHOLE", "FULL_OPENCV": "SIMPLE_PINHOLE"}
+# a focal length beyond this x the image side (a 2.9 deg field of view) is a pass 1 that drifted towards an
+# affine camera (seen: 10^7 px on the Pose2Sim videos with one focal length per camera in pass 1)
+MAX_FOCAL_SIDES = 20.0
 
 default_conf = {
     "mode": "known",                  # known | refine | unknown
@@ -58,11 +70,13 @@ default_conf = {
     "max_focal_std_rel": 0.02,        # warn when a focal's standard error (probed) exceeds this fraction
     "rigidity_scale": True,           # rescale all pass-1 focals together to make the people's bones rigid
     "rigidity_scale_range": [0.7, 1.4],  # the common focal scales searched (relative to pass 1)
+    "square_pixels": True,            # unknown: one focal length for x and y (fx = fy) after pass 1, whose
+                                      # fy came out 1.4-2.8% short on the synthetic scene (fx within 1%)
 }
 option_constraints = {
     "mode": OneOf(MODES), "focal_prior": Number(0.1, 10), "refine_principal_point": BOOL,
     "refine_extra_params": BOOL, "abs_pose_refine_focal_length": BOOL, "probe_rel": Number(0, 0.5, low_open=True),
-    "max_focal_std_rel": Number(0, 1, low_open=True), "rigidity_scale": BOOL,
+    "max_focal_std_rel": Number(0, 1, low_open=True), "rigidity_scale": BOOL, "square_pixels": BOOL,
     "rigidity_scale_range": Items((Number(0.1, 1.0, high_open=True), Number(1.0, 10.0, low_open=True)))}
 
 
@@ -134,7 +148,8 @@ def mapper_refine_options(conf: dict) -> dict:
 
 
 def model_cameras(model_dir: Path, cameras: dict[str, Camera]) -> dict[str, Camera]:
-    """The intrinsics of a COLMAP model's cameras (named by their images), back in OpenCV pixels."""
+    """The intrinsics of a COLMAP model's cameras (named by their images), back in OpenCV pixels and
+    in the model of ``cameras`` (``in_model``)."""
     import pycolmap
 
     rec = pycolmap.Reconstruction(str(model_dir))
@@ -144,23 +159,57 @@ def model_cameras(model_dir: Path, cameras: dict[str, Camera]) -> dict[str, Came
             continue
         cam = rec.cameras[img.camera_id]
         params = np.array(cam.params, float)
-        names = CAMERA_MODELS[cameras[img.name].model]
+        names = CAMERA_MODELS[cam.model.name]
         params[names.index("cx")] -= 0.5
         params[names.index("cy")] -= 0.5
         c = cameras[img.name]
-        out[img.name] = Camera(c.name, c.model, c.width, c.height, params)
+        out[img.name] = in_model(Camera(c.name, cam.model.name, c.width, c.height, params), c.model)
     return out
 
 
-def _squared_error(rec) -> tuple[float, int]:
-    """(sum of squared reprojection errors (px^2, each track's mean error per observation), residuals)."""
-    rec.update_point_3d_errors()
-    cost, n = 0.0, 0
-    for p in rec.points3D.values():
-        k = p.track.length()
-        cost += float(p.error) ** 2 * k
-        n += 2 * k
-    return cost, n
+def in_model(cam: Camera, model: str) -> Camera:
+    """``cam`` in ``model``'s parameters: f = fx = fy between single- and two-focal models, the
+    distortion terms by name (SIMPLE_RADIAL's k is k1), those ``cam`` lacks 0."""
+    if model == cam.model:
+        return cam
+    named = dict(zip(CAMERA_MODELS[cam.model], (float(p) for p in cam.params)))
+    K = cam.K
+    named.update(fx=K[0, 0], fy=K[1, 1], f=0.5 * (K[0, 0] + K[1, 1]), cx=K[0, 2], cy=K[1, 2])
+    named.setdefault("k1", named.get("k", 0.0))
+    named.setdefault("k", named["k1"])
+    params = [named.get(key, 0.0) for key in CAMERA_MODELS[model]]
+    return Camera(cam.name, model, cam.width, cam.height, np.array(params, float))
+
+
+def square_pixel_model(model_dir: Path, out: Path) -> Path:
+    """The pass-1 model with one focal length per camera (square pixels: f = sqrt(fx fy)) and its
+    poses, points and focal lengths bundle-adjusted again (pycolmap's BA), written to ``out``.
+    Reprojection barely sees a common error of all the fy (the cameras look about level: it
+    stretches the people vertically), so pass 1's aspect ratios are not the cameras'. Cameras with
+    distortion keep their model."""
+    import pycolmap
+
+    rec = pycolmap.Reconstruction(str(model_dir))
+    for camera_id, cam in list(rec.cameras.items()):
+        params = np.array(cam.params, float)
+        if cam.model.name not in SQUARE_MODELS or np.any(params[list(cam.extra_params_idxs())]):
+            continue
+        fx, fy = params[list(cam.focal_length_idxs())]
+        cx, cy = params[list(cam.principal_point_idxs())]
+        rec.cameras[camera_id] = pycolmap.Camera(model=SQUARE_MODELS[cam.model.name], width=cam.width,
+                                                 height=cam.height, params=[np.sqrt(fx * fy), cx, cy],
+                                                 camera_id=camera_id)
+    mapping.bundle_adjust(rec, max_num_iterations=200, refine_intrinsics=(True, False, False), constant_cameras=[])
+    return write_colmap_model(rec, out)
+
+
+def check_focals(cameras: dict[str, Camera]) -> None:
+    """A ReconstructionError naming the cameras whose estimated focal length is out of bounds."""
+    bad = [f"{n} (f = {c.K[0, 0]:.0f} px)" for n, c in cameras.items()
+           if not 0 < c.K[0, 0] <= MAX_FOCAL_SIDES * max(c.width, c.height)]
+    if bad:
+        raise ReconstructionError(f"intrinsics: the people do not pin the focal length of {', '.join(bad)}: "
+                                  "give approximate intrinsics and use --intrinsics refine")
 
 
 def focal_sensitivity(model_dir: Path, probe_rel: float) -> dict[str, dict]:
@@ -190,85 +239,6 @@ def focal_sensitivity(model_dir: Path, probe_rel: float) -> dict[str, dict]:
         out[name] = {"focal_std_rel": round(_std_from_probe(costs, n, probe_rel), 5),
                      "mean_reprojection_px": [round(e, 4) for e in errs]}
     return out
-
-
-def _adjusted_at_scale(model_dir: Path, scale: float):
-    """The pass-1 model with every focal length times ``scale`` and held there, poses and points
-    bundle-adjusted (pycolmap's BA, intrinsics constant)."""
-    import pycolmap
-
-    rec = pycolmap.Reconstruction(str(model_dir))
-    for cam in rec.cameras.values():
-        params = np.array(cam.params)
-        params[list(cam.focal_length_idxs())] *= scale
-        cam.params = params
-    mapping.bundle_adjust(rec, max_num_iterations=200)
-    return rec
-
-
-def bone_rigidity(rec, keys: dict[str, np.ndarray], min_samples: int = 5) -> float | None:
-    """Median over people and body bones of the coefficient of variation of the bone's length over
-    frames, from the model's joint points (``keys``: per image name the int [N x 3] (frame, person,
-    joint) of each point2D row, as keypoints_index.npz). None when no bone has ``min_samples``."""
-    from pme_sfm.reconstruction.skeletons import BODY_BONES
-
-    joints: dict[tuple[int, int], dict[int, np.ndarray]] = {}
-    for p in rec.points3D.values():
-        el = p.track.elements[0]
-        frame, person, joint = (int(v) for v in keys[rec.images[el.image_id].name][el.point2D_idx])
-        if person >= 0:
-            joints.setdefault((person, frame), {})[joint] = p.xyz
-    cvs = []
-    for pid in {k[0] for k in joints}:
-        frames = [j for (q, _), j in joints.items() if q == pid]
-        for a, b in BODY_BONES:
-            lengths = [np.linalg.norm(j[a] - j[b]) for j in frames if a in j and b in j]
-            if len(lengths) >= min_samples:
-                cvs.append(np.std(lengths) / np.mean(lengths))
-    return float(np.median(cvs)) if cvs else None
-
-
-def rigidity_scale(model_dir: Path, keys: dict[str, np.ndarray], scale_range: tuple[float, float],
-                   probe_rel: float) -> dict:
-    """The common focal scale s (all focals of the pass-1 model times s) whose bundle-adjusted model
-    has the most rigid people (``bone_rigidity`` least): a wrong focal length distorts the
-    reconstruction in depth, so bones change length as people move; reprojection alone can prefer
-    a wrong focal when 2D joints carry view-dependent biases (real detectors do).
-
-    A grid of steps of 0.1 over ``scale_range``, then 0.025 around its best, then the vertex of a
-    parabola fitted to rigidity^2 within 0.05 of the best. Also returns the reprojection cost at 1 -+ ``probe_rel`` (the
-    common-mode probe: all focals together). Returns {scale, curve: [[s, rigidity, cost]], ...}."""
-    curve: dict[float, tuple[float | None, float]] = {}
-
-    def measure(s: float) -> None:
-        s = round(float(s), 4)
-        if s not in curve:
-            rec = _adjusted_at_scale(model_dir, s)
-            curve[s] = (bone_rigidity(rec, keys), _squared_error(rec)[0])
-
-    low, high = scale_range
-    for s in [1.0, 1 - probe_rel, 1 + probe_rel, *np.arange(low, high + 1e-9, 0.1)]:
-        measure(s)
-    out = {"probe_costs": [curve[round(1 - probe_rel, 4)][1], curve[1.0][1], curve[round(1 + probe_rel, 4)][1]]}
-    valid = {s: r for s, (r, _) in curve.items() if r is not None}
-    if len(valid) < 3:
-        return {**out, "scale": 1.0, "curve": [], "reason": "too few bones measured in several frames"}
-    best = min(valid, key=valid.get)
-    for s in (best - 0.05, best - 0.025, best + 0.025, best + 0.05):
-        if low <= s <= high:
-            measure(s)
-    valid = {s: r for s, (r, _) in curve.items() if r is not None}
-    best = min(valid, key=valid.get)
-    # near its minimum the variation adds to the noise's in quadrature: rigidity^2 is a parabola in s,
-    # fitted (least squares) over +-0.05 of the best scale
-    near = np.array([s for s in valid if abs(s - best) <= 0.05 + 1e-9])
-    scale = best
-    if len(near) >= 3:
-        a, b, _ = np.polyfit(near, [valid[s] ** 2 for s in near], 2)
-        if a > 0:
-            scale = float(np.clip(-b / (2 * a), near.min(), near.max()))
-    return {**out, "scale": round(float(scale), 4),
-            "curve": [[s, None if r is None else round(r, 5), round(c, 1)] for s, (r, c) in sorted(curve.items())]}
 
 
 def rescale_focals(cameras: dict[str, Camera], scale: float) -> dict[str, Camera]:
@@ -332,7 +302,10 @@ def estimate(scene_dir: Path, identities: Path, out_dir: Path, reconstruct_conf:
     rc = {**reconstruct_conf, **mapper_refine_options(conf), "overwrite": True}
     reconstruct.main(scene_dir, identities, pass1, rc)
     model = pass1 / "sparse" / "0"
+    if conf["square_pixels"] and conf["mode"] == "unknown":
+        model = square_pixel_model(model, work / "square")
     estimated = model_cameras(model, initial)
+    check_focals(estimated)
     sens = focal_sensitivity(model, conf["probe_rel"])
     rigid, common_std = None, float("nan")
     if conf["rigidity_scale"]:
@@ -347,7 +320,8 @@ def estimate(scene_dir: Path, identities: Path, out_dir: Path, reconstruct_conf:
             estimated.update(rescale_focals({k: estimated[k] for k in sens}, rigid["scale"]))
         else:
             rigid = None
-    report = {"mode": conf["mode"], "method": "pycolmap bundle adjustment (refine_focal_length) in pass 1, all "
+    report = {"mode": conf["mode"], "method": "pycolmap bundle adjustment (refine_focal_length) in pass 1 (then "
+              f"one focal length per camera: {bool(conf['square_pixels'] and conf['mode'] == 'unknown')}), all "
               "focals rescaled together to make the people's bones most rigid (rigidity_scale), then a "
               "reconstruction with the estimate fixed", "focal_std_rel_common": round(common_std, 5),
               "rigidity": rigid,
