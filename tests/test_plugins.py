@@ -10,19 +10,12 @@ import pytest
 
 from conftest import shared_path
 from pme_sfm import plugins
+from pme_sfm.datasets.pizza import PERSON_BOXES
 from pme_sfm.errors import InputError
 from pme_sfm.plugins.rtmpose import decode_simcc
 from pme_sfm.plugins.yolox import decode_grid, nms
 
-# Hand-labelled person boxes (x1, y1, x2, y2) of the 4 people in the 5 pizza views, 960x512:
-# A = maroon shirt, B = blue plaid shirt, C = pink checked shirt, D = grey T-shirt.
-PIZZA = {
-    0: {"D": (520, 170, 640, 511), "A": (345, 150, 445, 385), "B": (110, 115, 300, 511), "C": (85, 115, 215, 410)},
-    1: {"D": (240, 185, 375, 410), "A": (305, 435, 430, 511), "C": (590, 255, 810, 511), "B": (620, 200, 750, 430)},
-    2: {"D": (630, 155, 770, 511), "A": (605, 75, 705, 360), "B": (290, 100, 420, 460), "C": (340, 80, 440, 370)},
-    3: {"A": (635, 180, 785, 490), "B": (360, 0, 470, 227), "C": (475, 0, 595, 278), "D": (275, 255, 465, 511)},
-    4: {"A": (112, 82, 247, 511), "C": (232, 10, 440, 511), "B": (432, 56, 682, 511), "D": (395, 116, 456, 343)},
-}
+PIZZA = PERSON_BOXES  # the 4 labelled people of the 5 views (pme_sfm/datasets/pizza.py)
 # Fully visible, upright people (for the anatomy check).
 UPRIGHT = {0: ("D", "A"), 2: ("D", "A", "B"), 4: ("A",)}  # views 1, 3 look down
 
@@ -217,6 +210,30 @@ def test_movenet_joints_inside_boxes_in_anatomical_order(backend, models_dir, pi
                 assert max(y[J["l_hip"]], y[J["r_hip"]]) < min(y[J["l_ankle"]], y[J["r_ankle"]])
                 assert y[J["nose"]] < min(y[J["l_shoulder"]], y[J["r_shoulder"]])
                 assert kp[list(range(5, 13)), 2].mean() > 0.25
+
+
+def test_movenet_thunder_default_crop_puts_joints_closer_to_the_calibration(models_dir, pizza, tmp_path):
+    """Thunder's own crop scale (tuned for its 256 px input, docs/results.md) against the 1.25 it shared
+    with Lightning: on the labelled pizza people, each joint triangulated with the Panoptic calibration
+    from its other views reprojects closer to this view's joint (median 10.2 against 12.1 px)."""
+    from pme_sfm.datasets.convert import main as convert
+    from pme_sfm.evaluation.camera_metrics import leave_one_out_reprojection_px
+    from pme_sfm.scene import read_gt
+    from pme_sfm.scene.cameras import read_cameras
+    from pme_sfm.skeleton import BODY_JOINTS
+
+    scene = convert("pizza", shared_path("data", "panoptic_pizza"), tmp_path / "scene", {})
+    cameras, gt = read_cameras(scene / "cameras.json"), read_gt(scene)
+    thunder = plugins.get("pose", "movenet_thunder")
+    assert thunder.default_conf["crop_scale"] < plugins.get("pose", "movenet").default_conf["crop_scale"]
+    medians = {}
+    for scale in (thunder.default_conf["crop_scale"], 1.25):
+        estimator = plugins.create("pose", "movenet_thunder", {"crop_scale": scale}, models_dir=models_dir)
+        views = {f"view_{v}": dict(zip(PIZZA[v], estimator(pizza[v], labelled_boxes(v)))) for v in PIZZA}
+        err = leave_one_out_reprojection_px(views, cameras, gt.cam_from_world, 0.3, BODY_JOINTS)
+        assert len(err) > 100
+        medians[scale] = float(np.median(err))
+    assert medians[thunder.default_conf["crop_scale"]] < medians[1.25] - 0.5, medians
 
 
 def test_movenet_no_boxes(movenet):

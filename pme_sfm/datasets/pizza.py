@@ -30,6 +30,17 @@ logger = logging.getLogger(__name__)
 MM_PER_M = 1000.0
 ORIGINAL_SIZE = (1920, 1080)
 IMAGE_SIZE = (960, 512)
+# Hand-labelled person boxes (x1, y1, x2, y2) of the 4 people in the 5 views (960x512 pixels), by view
+# index: A = maroon shirt, B = blue plaid shirt, C = pink checked shirt, D = grey T-shirt. They name
+# the same person in every view, so the 2D backends can be checked against the calibration without
+# the detector or the matching (tests/test_plugins.py, tools/eval_pose_crops.py).
+PERSON_BOXES = {
+    0: {"D": (520, 170, 640, 511), "A": (345, 150, 445, 385), "B": (110, 115, 300, 511), "C": (85, 115, 215, 410)},
+    1: {"D": (240, 185, 375, 410), "A": (305, 435, 430, 511), "C": (590, 255, 810, 511), "B": (620, 200, 750, 430)},
+    2: {"D": (630, 155, 770, 511), "A": (605, 75, 705, 360), "B": (290, 100, 420, 460), "C": (340, 80, 440, 370)},
+    3: {"A": (635, 180, 785, 490), "B": (360, 0, 470, 227), "C": (475, 0, 595, 278), "D": (275, 255, 465, 511)},
+    4: {"A": (112, 82, 247, 511), "C": (232, 10, 440, 511), "B": (432, 56, 682, 511), "D": (395, 116, 456, 343)},
+}
 
 default_conf = {
     # FULL_OPENCV keeps VoxelPose's k3; OPENCV drops it, which moves the image corners by

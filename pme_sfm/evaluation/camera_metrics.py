@@ -1,4 +1,5 @@
-"""Camera pose errors of an estimate against ground truth, after a similarity alignment (no I/O)."""
+"""Camera pose errors of an estimate against ground truth, after a similarity alignment, and 2D joints
+against a known calibration (no I/O)."""
 from __future__ import annotations
 
 import logging
@@ -6,7 +7,7 @@ import logging
 import numpy as np
 
 from pme_sfm.alignment import fit_similarity, line_spread
-from pme_sfm.geometry import Similarity, camera_centers
+from pme_sfm.geometry import Similarity, camera_centers, linear_triangulation
 
 logger = logging.getLogger(__name__)
 
@@ -104,3 +105,30 @@ def _alignment(align: str, registered: list[str], centers_est: dict, centers_gt:
     except ValueError as e:
         raise ValueError(f"cannot align on the camera centres of {registered}: {e} "
                          "Pass corresponding points (points_est, points_gt) instead.") from None
+
+
+def leave_one_out_reprojection_px(views: dict, cameras: dict, cam_from_world: dict, min_score: float = 0.3,
+                                  joints=None) -> np.ndarray:
+    """2D joints of known people checked against a calibration, one number per joint view.
+
+    views: {camera: {person: [17 x 3] (x, y, score)}} with the same person names in every camera; cameras:
+    ``scene.Camera`` per camera; cam_from_world: {camera: (R, t)}. Each joint scoring >= ``min_score`` in at
+    least 3 views is triangulated (DLT) from its other views and reprojected into this one: the error (px)
+    measures that view's 2D joint, not the other views' (each is left out in turn). joints: COCO-17 indices.
+    """
+    people = sorted({p for per_cam in views.values() for p in per_cam})
+    errors = []
+    for person in people:
+        for j in range(17) if joints is None else joints:
+            seen = [c for c in views if person in views[c] and views[c][person][j, 2] >= min_score]
+            if len(seen) < 3:
+                continue
+            P = np.stack([np.hstack([cam_from_world[c][0], np.reshape(cam_from_world[c][1], (3, 1))]) for c in seen])
+            xy = np.stack([cameras[c].undistort_to_normalized(views[c][person][j, None, :2])[0] for c in seen])
+            for i, cam in enumerate(seen):
+                others = [k for k in range(len(seen)) if k != i]
+                X = linear_triangulation(P[others], xy[others][None], np.ones((1, len(others))))[0]
+                R, t = cam_from_world[cam]
+                x_cam = np.asarray(R) @ X + np.ravel(t)
+                errors.append(float(np.linalg.norm(cameras[cam].project(x_cam[None])[0] - views[cam][person][j, :2])))
+    return np.asarray(errors)
