@@ -12,6 +12,14 @@ prints the medians, frames/s and the speed-up over the first N:
 
     .venv/bin/python tools/bench_detect.py --models-dir ../shared/models \
         --videos ../shared/data/pose2sim_single/videos --ray-workers 1 2 --runs 3
+
+With ``--compare-poses A B ...`` it runs detect + pose + re-ID with each pose backend in turn on every
+decoded frame (one onnxruntime thread) and prints frames per CPU-second of this process (1 / median
+CPU seconds per frame): on a machine shared with other jobs the wall time says more about them than
+about the models, the CPU time much less, and the backends alternate frame by frame:
+
+    .venv/bin/python tools/bench_detect.py --models-dir ../shared/models \
+        --videos ../shared/data/pose2sim_single/videos --frames 20 --compare-poses movenet movenet_thunder
 """
 from __future__ import annotations
 
@@ -154,6 +162,28 @@ def bench_engines(args, videos: list[Path]) -> int:
     return 0
 
 
+def bench_poses(args, videos: list[Path]) -> int:
+    """Frames per CPU-second of detect + pose + re-ID per pose backend, the backends alternating per frame."""
+    models = {pose: Models({**default_conf, "models_dir": args.models_dir, "reid": args.reid, "pose": pose},
+                           num_threads=1) for pose in args.compare_poses}
+    print(f"\nframes per CPU-second (1 / median CPU seconds per frame of detect + pose + re-ID; decoding "
+          f"not counted), 1 onnxruntime thread, re-ID {args.reid}, {args.frames} frames per camera\n")
+    print("| camera | people/frame | " + " | ".join(args.compare_poses) + " | ratio |")
+    print("|---|---|" + "---|" * (len(models) + 1))
+    for video in videos:
+        cpu_s = {pose: [] for pose in models}
+        people = []
+        for frame, image in open_media(video).frames(max_frames=args.frames):
+            for pose, m in models.items():
+                t0 = time.process_time()
+                people.append(len(m.people(video.stem, frame, image)))
+                cpu_s[pose].append(time.process_time() - t0)
+        fps = [1 / float(np.median(cpu_s[pose])) for pose in models]
+        print(f"| {video.stem} | {np.mean(people):.1f} | " + " | ".join(f"{v:.1f}" for v in fps)
+              + f" | {fps[-1] / fps[0]:.2f} |")
+    return 0
+
+
 def main(argv=None) -> int:
     p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     p.add_argument("--models-dir", type=Path, required=True)
@@ -168,6 +198,8 @@ def main(argv=None) -> int:
     p.add_argument("--threads", type=int, default=2, help="onnxruntime threads (the machine has 2 cores)")
     p.add_argument("--reid", default="reid_onnx")
     p.add_argument("--pose", default="movenet")
+    p.add_argument("--compare-poses", nargs="+", default=None, metavar="POSE",
+                   help="frames per CPU-second of these pose backends in turn (ratio: the last to the first)")
     args = p.parse_args(argv)
     logging.basicConfig(level=logging.INFO, format="%(message)s")
     import cv2
@@ -176,6 +208,8 @@ def main(argv=None) -> int:
     if args.ray_workers:
         return bench_engines(args, videos)
     args.frames = args.frames or 30
+    if args.compare_poses:
+        return bench_poses(args, videos)
     cv2.setNumThreads(args.threads)
     conf = {**default_conf, "models_dir": args.models_dir, "reid": args.reid, "pose": args.pose}
     models = Models(conf, num_threads=args.threads)
