@@ -118,6 +118,26 @@ def test_bench_detect_times_each_step_on_the_real_videos():
 
 
 @pytest.mark.slow
+def test_bench_detect_compares_pose_backends_per_cpu_second():
+    from conftest import shared_path
+
+    videos = shared_path("data", "pose2sim_single", "videos")
+    out = run_tool(tool("bench_detect.py"), "--models-dir", str(shared_path("models")), "--videos", str(videos),
+                   "--frames", "2", "--compare-poses", "movenet", "movenet_thunder")
+    rows = _rows(out, "cam0")
+    assert {row[0] for row in rows} == {"cam01", "cam02", "cam03", "cam04"}, out[-2000:]
+    assert all(float(row[2]) > 0 and float(row[3]) > 0 for row in rows), out[-2000:]
+
+
+@pytest.mark.slow
+def test_eval_pose_crops_prints_a_row_per_backend_and_crop_scale():
+    out = run_tool(tool("eval_pose_crops.py"), "--pose", "movenet", "--crop-scales", "1.0", "1.25")
+    rows = _rows(out, "movenet")
+    assert [row[1] for row in rows] == ["1", "1.25"], out[-2000:]
+    assert all(int(row[2]) > 100 and 0 < float(row[3]) < 50 for row in rows), out[-2000:]
+
+
+@pytest.mark.slow
 def test_eval_joints2d_prints_a_row_per_signal_and_scene(synth_scene, tmp_path):
     scene = synth_scene("easy", num_frames=20)
     out = run_tool(tool("eval_joints2d.py"), "-o", str(tmp_path), "--variants", "default,smooth_2d_frames 5",
