@@ -25,7 +25,8 @@ default_conf = {
     "models_dir": None,     # folder with the model files (else $PME_SFM_MODELS); nothing is downloaded
     "detector": "yolox",    # person detector backend (plugins registry name)
     "detector_conf": {},    # options of the detector backend (its default_conf keys)
-    "pose": "movenet",      # pose backend: movenet, rtmpose, precomputed (joints from disk)
+    "pose": "movenet",      # pose backend: movenet (Lightning), movenet_thunder, rtmpose, precomputed (joints
+                            # from disk); Lightning for speed: docs/results.md, "MoveNet Thunder against Lightning"
     "pose_conf": {},        # options of the pose backend
     "reid": None,           # re-ID backend; None = reid_onnx if its model file is found, else color_histogram
     "reid_conf": {},        # options of the re-ID backend
