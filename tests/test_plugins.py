@@ -10,19 +10,12 @@ import pytest
 
 from conftest import shared_path
 from pme_sfm import plugins
+from pme_sfm.datasets.pizza import PERSON_BOXES
 from pme_sfm.errors import InputError
 from pme_sfm.plugins.rtmpose import decode_simcc
 from pme_sfm.plugins.yolox import decode_grid, nms
 
-# Hand-labelled person boxes (x1, y1, x2, y2) of the 4 people in the 5 pizza views, 960x512:
-# A = maroon shirt, B = blue plaid shirt, C = pink checked shirt, D = grey T-shirt.
-PIZZA = {
-    0: {"D": (520, 170, 640, 511), "A": (345, 150, 445, 385), "B": (110, 115, 300, 511), "C": (85, 115, 215, 410)},
-    1: {"D": (240, 185, 375, 410), "A": (305, 435, 430, 511), "C": (590, 255, 810, 511), "B": (620, 200, 750, 430)},
-    2: {"D": (630, 155, 770, 511), "A": (605, 75, 705, 360), "B": (290, 100, 420, 460), "C": (340, 80, 440, 370)},
-    3: {"A": (635, 180, 785, 490), "B": (360, 0, 470, 227), "C": (475, 0, 595, 278), "D": (275, 255, 465, 511)},
-    4: {"A": (112, 82, 247, 511), "C": (232, 10, 440, 511), "B": (432, 56, 682, 511), "D": (395, 116, 456, 343)},
-}
+PIZZA = PERSON_BOXES  # the 4 labelled people of the 5 views (pme_sfm/datasets/pizza.py)
 # Fully visible, upright people (for the anatomy check).
 UPRIGHT = {0: ("D", "A"), 2: ("D", "A", "B"), 4: ("A",)}  # views 1, 3 look down
 
@@ -207,8 +200,8 @@ def test_movenet_joints_inside_boxes_in_anatomical_order(backend, models_dir, pi
             inside = ((kp[good, 0] > box[0] - margin) & (kp[good, 0] < box[2] + margin)
                       & (kp[good, 1] > box[1] - margin) & (kp[good, 1] < box[3] + margin))
             # Occluded people lend a few joints to whoever stands in front of them (Thunder more so:
-            # 8 of 11 confident joints of the half-hidden person C in view 3 stay in the box).
-            min_inside = {"movenet": 0.75, "movenet_thunder": 0.7}[backend]
+            # 8 of 12 confident joints of the half-hidden person C in view 3 stay in the box).
+            min_inside = {"movenet": 0.75, "movenet_thunder": 0.65}[backend]
             assert inside.mean() > min_inside, f"view {view} person {name}: joints outside the box"
             if name in UPRIGHT.get(view, ()):
                 assert inside.all() and good.sum() >= 8, f"view {view} person {name}: {kp}"
@@ -217,6 +210,31 @@ def test_movenet_joints_inside_boxes_in_anatomical_order(backend, models_dir, pi
                 assert max(y[J["l_hip"]], y[J["r_hip"]]) < min(y[J["l_ankle"]], y[J["r_ankle"]])
                 assert y[J["nose"]] < min(y[J["l_shoulder"]], y[J["r_shoulder"]])
                 assert kp[list(range(5, 13)), 2].mean() > 0.25
+
+
+def test_movenet_thunder_at_its_crop_puts_joints_closer_to_the_calibration_than_lightning(models_dir, pizza,
+                                                                                          tmp_path):
+    """Each backend at its own default crop (Thunder's measured for its 256 px input, docs/results.md) on the
+    labelled pizza people: each joint triangulated with the Panoptic calibration from its other views
+    reprojects closer to Thunder's joint (median 12.7 px) than to Lightning's (15.0 px)."""
+    from pme_sfm.datasets.convert import main as convert
+    from pme_sfm.evaluation.camera_metrics import leave_one_out_reprojection_px
+    from pme_sfm.scene import read_gt
+    from pme_sfm.scene.cameras import read_cameras
+    from pme_sfm.skeleton import BODY_JOINTS
+
+    scene = convert("pizza", shared_path("data", "panoptic_pizza"), tmp_path / "scene", {})
+    cameras, gt = read_cameras(scene / "cameras.json"), read_gt(scene)
+    crop = {b: plugins.get("pose", b).default_conf["crop_scale"] for b in ("movenet", "movenet_thunder")}
+    assert crop["movenet_thunder"] < crop["movenet"]
+    medians = {}
+    for backend in crop:
+        estimator = plugins.create("pose", backend, models_dir=models_dir)
+        views = {f"view_{v}": dict(zip(PIZZA[v], estimator(pizza[v], labelled_boxes(v)))) for v in PIZZA}
+        err = leave_one_out_reprojection_px(views, cameras, gt.cam_from_world, 0.3, BODY_JOINTS)
+        assert len(err) > 100, backend
+        medians[backend] = float(np.median(err))
+    assert medians["movenet_thunder"] < medians["movenet"] - 1.0, medians
 
 
 def test_movenet_no_boxes(movenet):

@@ -25,7 +25,8 @@ default_conf = {
     "models_dir": None,     # folder with the model files (else $PME_SFM_MODELS); nothing is downloaded
     "detector": "yolox",    # person detector backend (plugins registry name)
     "detector_conf": {},    # options of the detector backend (its default_conf keys)
-    "pose": "movenet",      # pose backend: movenet, rtmpose, precomputed (joints from disk)
+    "pose": "movenet",      # pose backend: movenet (Lightning), movenet_thunder, rtmpose, precomputed (joints
+                            # from disk); Lightning for speed: docs/results.md, "MoveNet Thunder against Lightning"
     "pose_conf": {},        # options of the pose backend
     "reid": None,           # re-ID backend; None = reid_onnx if its model file is found, else color_histogram
     "reid_conf": {},        # options of the re-ID backend
@@ -221,7 +222,9 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                         help="folder with the ONNX model files (default: $PME_SFM_MODELS)")
     parser.add_argument("--detector", default=default_conf["detector"], help="person detector backend")
     parser.add_argument("--pose", default=default_conf["pose"],
-                        help="pose backend (movenet, rtmpose, precomputed)")
+                        help="pose backend: movenet (MoveNet Lightning, 192 px crops), movenet_thunder (MoveNet "
+                             "Thunder, 256 px crops of its own crop_scale: more accurate joints, about 1.4x the CPU "
+                             "time; docs/results.md), rtmpose, precomputed (joints from disk)")
     parser.add_argument("--reid", default=None,
                         help="re-ID backend (reid_onnx, color_histogram); default: reid_onnx when its model "
                              "file is in the models folder, else color_histogram")
