@@ -33,106 +33,18 @@ from __future__ import annotations
 import logging
 
 import numpy as np
-from scipy.optimize import linear_sum_assignment
 from sklearn.base import BaseEstimator, ClusterMixin
+
+from pme_sfm.matching.kmeans_step import (SOLVERS, cluster_means, constrained_kmeans,  # noqa: F401
+                                          half_sq_distances, kmeans_plusplus_seeds, shortest_path_repair,
+                                          size_constrained_assignment)
 
 logger = logging.getLogger(__name__)
 
-SOLVERS = ("assignment", "linprog")
 REASSIGN_ORDERS = ("sds", "input")
 
 
-# ----------------------------------------------------------------------------- step 1
-
-def half_sq_distances(X: np.ndarray, centers: np.ndarray) -> np.ndarray:
-    """1/2 ||x_i - c_k||^2, [N x K] (the paper's objective term)."""
-    d2 = (X * X).sum(1)[:, None] - 2.0 * X @ centers.T + (centers * centers).sum(1)[None, :]
-    return 0.5 * np.maximum(d2, 0.0)
-
-
-def size_constrained_assignment(cost: np.ndarray, min_size: int, max_size: int,
-                                solver: str = "assignment") -> np.ndarray:
-    """Exact min-cost assignment of N samples to K clusters with min_size <= |cluster| <= max_size.
-
-    cost: [N x K] finite. Returns labels [N]. Raises ValueError when the bounds are infeasible.
-    """
-    n, k = cost.shape
-    if n < k * min_size or n > k * max_size:
-        raise ValueError(f"cannot put {n} samples into {k} clusters of {min_size}..{max_size} "
-                         "members each.")
-    if solver == "assignment":
-        # The nearest cluster of every sample is optimal without the bounds; when it meets them it is the
-        # optimum with them too (exact, and most frames of well-separated people need nothing more).
-        nearest = cost.argmin(1)
-        sizes = np.bincount(nearest, minlength=k)
-        if sizes.min() >= min_size and sizes.max() <= max_size:
-            return nearest
-        # At most n - (k - 1) * min_size members fit in one cluster anyway.
-        slots = min(max_size, n - (k - 1) * min_size)
-        span = float(cost.max() - cost.min()) if cost.size else 0.0
-        # Bonus so large that any solution leaving a mandatory slot empty costs more.
-        bonus = n * span + 1.0
-        slot_cost = np.repeat(cost, slots, axis=1)  # column k * slots + s
-        mandatory = (np.arange(k * slots) % slots) < min_size
-        slot_cost[:, mandatory] -= bonus
-        _, cols = linear_sum_assignment(slot_cost)
-        return cols // slots
-    if solver == "linprog":
-        from scipy.optimize import linprog
-        from scipy.sparse import coo_matrix, vstack
-
-        idx = np.arange(n * k).reshape(n, k)  # variable A[i, k]
-        rows_eq = np.repeat(np.arange(n), k)
-        a_eq = coo_matrix((np.ones(n * k), (rows_eq, idx.ravel())), shape=(n, n * k))
-        col_sum = coo_matrix((np.ones(n * k), (np.tile(np.arange(k), n), idx.ravel())),
-                             shape=(k, n * k))
-        a_ub = vstack([col_sum, -col_sum]).tocsr()
-        b_ub = np.concatenate([np.full(k, max_size), np.full(k, -min_size)])
-        res = linprog(cost.ravel(), A_ub=a_ub, b_ub=b_ub, A_eq=a_eq.tocsr(), b_eq=np.ones(n),
-                      bounds=(0, 1), method="highs")
-        if res.status != 0:
-            raise ValueError(f"size-constrained assignment LP failed: {res.message}")
-        return res.x.reshape(n, k).argmax(1)
-    raise ValueError(f"{solver=} but expected one of {SOLVERS}.")
-
-
-def kmeans_plusplus_seeds(X: np.ndarray, n_clusters: int, rng: np.random.Generator,
-                          sq_dist: np.ndarray | None = None) -> np.ndarray:
-    """k-means++ seeding (Arthur & Vassilvitskii 2007): indices [K] of the initial centres.
-
-    sq_dist: [N x N] squared distances between the samples, when computed once for several seedings."""
-    n = len(X)
-
-    def from_sample(i):
-        return sq_dist[i] if sq_dist is not None else ((X - X[i]) ** 2).sum(1)
-
-    seeds = [int(rng.integers(n))]
-    d2 = from_sample(seeds[0])
-    for _ in range(1, n_clusters):
-        total = d2.sum()
-        if total > 0:  # rng.choice(n, p=d2 / total), written out (the same draw, without its checks)
-            cdf = np.cumsum(d2 / total)
-            nxt = min(int(np.searchsorted(cdf / cdf[-1], rng.random(), side="right")), n - 1)
-        else:
-            nxt = int(rng.integers(n))
-        seeds.append(nxt)
-        d2 = np.minimum(d2, from_sample(nxt))
-    return np.array(seeds)
-
-
-def cluster_means(X: np.ndarray, labels: np.ndarray, fallback: np.ndarray) -> np.ndarray:
-    """Mean of each cluster's members [K x D]; clusters without members keep ``fallback``."""
-    k = len(fallback)
-    valid = labels >= 0
-    member = np.zeros((k, len(X)))
-    member[labels[valid], np.flatnonzero(valid)] = 1.0  # one matrix product instead of np.add.at (20x slower)
-    sums = member @ X
-    counts = np.bincount(labels[valid], minlength=k)
-    out = fallback.copy()
-    has = counts > 0
-    out[has] = sums[has] / counts[has, None]
-    return out
-
+# ----------------------------------------------------------------------------- step 1 (kmeans_step.py)
 
 def pair_cost_to_clusters(pair_cost: np.ndarray, labels: np.ndarray, groups: np.ndarray,
                           n_clusters: int, neutral: float, usable: np.ndarray | None = None) -> np.ndarray:
@@ -261,7 +173,7 @@ class MultiStepClustering(ClusterMixin, BaseEstimator):
         groups = np.asarray(groups)
         if groups.shape != (n,):
             raise ValueError(f"{groups.shape=} but expected ({n},), one group (camera) per sample.")
-        _, groups = np.unique(groups, return_inverse=True)
+        distinct, groups = np.unique(groups, return_inverse=True)
         if pair_cost is not None:
             pair_cost = np.asarray(pair_cost, dtype=float)
             if pair_cost.shape != (n, n):
@@ -271,7 +183,7 @@ class MultiStepClustering(ClusterMixin, BaseEstimator):
             raise ValueError(f"n_clusters={self.n_clusters} but expected >= 1.")
         if k > n:
             raise ValueError(f"n_clusters={k} but only {n} samples.")
-        max_size = len(np.unique(groups)) if self.max_size is None else int(self.max_size)
+        max_size = len(distinct) if self.max_size is None else int(self.max_size)
         min_size = int(self.min_size)
         if min_size < 0 or max_size < max(min_size, 1):
             raise ValueError(f"min_size={min_size}, max_size={max_size}: expected "
@@ -289,25 +201,6 @@ class MultiStepClustering(ClusterMixin, BaseEstimator):
                              f"{REASSIGN_ORDERS}.")
         return X, groups, pair_cost, k, min_size, max_size
 
-    def _kmeans(self, X, groups, pair, k, min_size, max_size, rng, sq_dist):
-        """One restart. pair: None or (pair_cost with 0 where unusable, usable mask, neutral cost)."""
-        centers = X[kmeans_plusplus_seeds(X, k, rng, sq_dist)].copy()
-        labels = None
-        for it in range(1, int(self.max_iter) + 1):
-            cost = half_sq_distances(X, centers)
-            if pair is not None and labels is not None:
-                cost = cost + self.pair_weight * pair_cost_to_clusters(pair[0], labels, groups, k, pair[2], pair[1])
-            new = size_constrained_assignment(cost, min_size, max_size, self.solver)
-            centers = cluster_means(X, new, centers)
-            if labels is not None and np.array_equal(new, labels):
-                labels = new
-                break
-            labels = new
-        cost = half_sq_distances(X, centers)
-        if pair is not None:
-            cost = cost + self.pair_weight * pair_cost_to_clusters(pair[0], labels, groups, k, pair[2], pair[1])
-        return labels, centers, float(cost[np.arange(len(X)), labels].sum()), it, cost
-
     def fit(self, X, y=None, groups=None, pair_cost=None):
         """Cluster X [N x D]; groups [N] = camera of each sample (None = all distinct).
 
@@ -320,14 +213,18 @@ class MultiStepClustering(ClusterMixin, BaseEstimator):
         pair = None
         if pair_cost is not None:  # what every restart and iteration needs, once
             usable = np.isfinite(pair_cost) & (groups[:, None] != groups[None, :])
-            neutral = float(np.nanmedian(pair_cost)) if np.isfinite(pair_cost).any() else 0.0
+            known = pair_cost[~np.isnan(pair_cost)]  # np.nanmedian's value, without its copies and checks
+            neutral = float(np.median(known)) if np.isfinite(pair_cost).any() else 0.0
             pair = (np.where(usable, pair_cost, 0.0), usable, neutral)
         sq = (X * X).sum(1)
         # squared distances for the k-means++ seedings of all restarts (one product, not N per restart)
-        sq_dist = np.maximum(sq[:, None] - 2.0 * X @ X.T + sq[None], 0.0) if len(X) <= 4000 else None
+        gram = X @ X.T if len(X) <= 4000 else None
+        sq_dist = np.maximum(sq[:, None] - 2.0 * gram + sq[None], 0.0) if gram is not None else None
+        # the seedings draw from rng in restart order, as restarts run one after the other would
+        seeds = np.array([kmeans_plusplus_seeds(X, k, rng, sq_dist) for _ in range(max(int(self.n_init), 1))])
         best = None
-        for _ in range(max(int(self.n_init), 1)):
-            run = self._kmeans(X, groups, pair, k, min_size, max_size, rng, sq_dist)
+        for run in constrained_kmeans(X, seeds, min_size, max_size, pair, self.pair_weight, int(self.max_iter),
+                                      self.solver, gram if len(X) <= 2 * X.shape[1] else None):
             if best is None or run[2] < best[2] - 1e-12:
                 best = run
         labels, centers, self.inertia_, self.n_iter_, cost = best

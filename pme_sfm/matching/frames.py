@@ -87,11 +87,13 @@ def frame_cluster_bounds(n_samples: int, groups: np.ndarray, num_people: int) ->
 
 def unmatch_single_camera_clusters(labels: np.ndarray, groups: np.ndarray) -> np.ndarray:
     """Clusters whose members all come from one camera are no cross-view match: -1."""
-    labels = labels.copy()
-    for c in np.unique(labels[labels >= 0]):
-        members = labels == c
-        if len(np.unique(groups[members])) < 2:
-            labels[members] = -1
+    labels, valid = labels.copy(), labels >= 0
+    if not valid.any():
+        return labels
+    span = int(groups.max()) + 1
+    pairs = np.unique(labels[valid] * span + groups[valid])  # distinct (cluster, camera)
+    cameras = np.bincount(pairs // span, minlength=int(labels.max()) + 1)
+    labels[valid & (cameras[np.maximum(labels, 0)] < 2)] = -1
     return labels
 
 
