@@ -17,6 +17,7 @@ import numpy as np
 from pme_sfm import geometry
 from pme_sfm.atomic import write_colmap_model, write_json
 from pme_sfm.export.palette import PALETTE, identity_rgb
+from pme_sfm.export.ply import mesh_ply, point_cloud_ply
 from pme_sfm.reconstruction.database import index_keys, scene_feature_report
 from pme_sfm.reconstruction.pairs import failure_reason
 from pme_sfm.scene import Camera, Scene, write_skeletons
@@ -31,9 +32,7 @@ def rotation_to_quat_wxyz(R: np.ndarray) -> list[float]:
 
 
 def write_joints_ply(path: Path, skeletons: dict[int, dict[int, np.ndarray]]) -> Path:
-    """Every triangulated joint as a PLY vertex coloured by person id (binary PLY, trimesh)."""
-    import trimesh
-
+    """Every triangulated joint as a PLY vertex coloured by person id (binary PLY)."""
     pts, cols = [], []
     for people in skeletons.values():
         for pid, joints in people.items():
@@ -43,7 +42,7 @@ def write_joints_ply(path: Path, skeletons: dict[int, dict[int, np.ndarray]]) ->
     vertices = np.concatenate(pts) if pts else np.zeros((0, 3))
     colours = np.concatenate(cols) if cols else np.zeros((0, 3), np.uint8)
     rgba = np.c_[colours, np.full(len(colours), 255, np.uint8)]
-    Path(path).write_bytes(trimesh.PointCloud(vertices, colors=rgba).export(file_type="ply"))
+    Path(path).write_bytes(point_cloud_ply(vertices, rgba))
     return Path(path)
 
 
@@ -51,18 +50,15 @@ FRUSTUM_FACES = np.array([[0, 1, 2], [0, 2, 3], [0, 3, 4], [0, 4, 1], [1, 3, 2],
 
 
 def write_cameras_ply(path: Path, cameras: dict[str, Camera], cam_from_world: dict, depth_m: float) -> Path:
-    """Camera frustums as one triangle mesh (PLY, trimesh), one colour per camera."""
-    import trimesh
-
+    """Camera frustums as one triangle mesh (binary PLY), one colour per camera."""
     verts, faces, cols = [], [], []
     for i, (name, (R, t)) in enumerate(cam_from_world.items()):
         v, f = geometry.frustum_vertices(cameras[name], R, t, depth_m), FRUSTUM_FACES
         faces.append(f + 5 * i)
         verts.append(v)
         cols.append(np.repeat(np.r_[PALETTE[i % len(PALETTE)], 255][None], len(f), axis=0))
-    mesh = trimesh.Trimesh(vertices=np.concatenate(verts), faces=np.concatenate(faces),
-                           face_colors=np.concatenate(cols).astype(np.uint8), process=False)
-    Path(path).write_bytes(mesh.export(file_type="ply"))
+    Path(path).write_bytes(mesh_ply(np.concatenate(verts), np.concatenate(faces),
+                                    np.concatenate(cols).astype(np.uint8)))
     return Path(path)
 
 
