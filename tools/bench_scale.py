@@ -24,6 +24,11 @@ crowd. Both run ``pme-sfm run`` end to end in a child process (``--config`` pass
 
     .venv/bin/python tools/bench_scale.py cameras --values 5,15,31 --repeats 3
     .venv/bin/python tools/bench_scale.py people --values 4,20 --repeats 3
+
+``clustering`` (tools/bench_clustering.py): one frame's clustering at 31 cameras, this checkout and other
+checkouts' trees in turn (``git archive COMMIT | tar -x -C DIR``):
+
+    .venv/bin/python tools/bench_scale.py clustering --code DIR --repeats 3
 """
 from __future__ import annotations
 
@@ -37,6 +42,9 @@ import sys
 import tempfile
 import time
 from pathlib import Path
+
+sys.path.insert(0, str(Path(__file__).resolve().parent))
+import bench_clustering  # noqa: E402  (the clustering grid, a module of its own)
 
 # ----------------------------------------------------------------------------- child processes
 
@@ -321,8 +329,10 @@ def main() -> int:
         axis_parser.add_argument("--config", type=Path, default=None, help="stage options for every `pme-sfm run`")
         axis_parser.add_argument("--dome-noise-px", type=float, default=2.0, help="pixel noise of the dome's joints")
         axis_parser.add_argument("--people-frames", type=int, default=50, help="frames of the people scenes")
+    bench_clustering.add_parser(sub)
     args = parser.parse_args()
-    return {"frames": frames_main, "subset": subset_main, "cameras": axes_main, "people": axes_main}[args.grid](args)
+    return {"frames": frames_main, "subset": subset_main, "cameras": axes_main, "people": axes_main,
+            "clustering": bench_clustering.clustering_main}[args.grid](args)
 
 
 if __name__ == "__main__":

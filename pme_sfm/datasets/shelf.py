@@ -21,7 +21,6 @@ from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
-from tqdm import tqdm
 
 from pme_sfm import skeleton
 from pme_sfm.datasets import check_file, project_world, write_scene_folder
@@ -189,6 +188,8 @@ def _in_image(px: np.ndarray, camera: Camera) -> np.ndarray:
 def convert(src: str | Path, out_dir: str | Path, conf: dict | None = None,
             overwrite: bool = False) -> Path:
     """Shelf source folder -> scene folder with gt/ (see the module docstring)."""
+    from pme_sfm.progress import bar  # tqdm imported here, not by every command's parser
+
     conf = merge_options(conf, default_conf, "convert shelf", option_constraints)
     src = Path(src)
     if not src.is_dir():
@@ -199,7 +200,7 @@ def convert(src: str | Path, out_dir: str | Path, conf: dict | None = None,
     files: dict[str, Path] = {}
     identities: dict[tuple[str, int], np.ndarray] = {}
     errors_px, n_det, person_views, found = [], 0, 0, 0
-    for name, camera in tqdm(calib.cameras.items(), desc="shelf cameras", leave=False):
+    for name, camera in bar(calib.cameras.items(), desc="shelf cameras", leave=False):
         det_dir = src / "openpose" / name
         paths = sorted(det_dir.glob("*.json")) if det_dir.is_dir() else []
         if not paths:

@@ -18,10 +18,15 @@ logger = logging.getLogger(__name__)
 def draw_people(image: np.ndarray, keypoints: np.ndarray, ids: np.ndarray | None = None,
                 min_score: float = 0.2) -> np.ndarray:
     """Draw skeletons [P x 17 x 3] with boxes and id labels on a copy of ``image`` (BGR)."""
+    return _draw_in_place(image.copy(), keypoints, ids, min_score)
+
+
+def _draw_in_place(out: np.ndarray, keypoints: np.ndarray, ids: np.ndarray | None, min_score: float = 0.2
+                   ) -> np.ndarray:
+    """draw_people on ``out`` itself (BGR; returned)."""
     import cv2
 
-    out = image.copy()
-    thick = max(2, int(round(max(image.shape[:2]) / 400)))
+    thick = max(2, int(round(max(out.shape[:2]) / 400)))
     ids = np.full(len(keypoints), -1) if ids is None else np.asarray(ids)
     for kp, pid in zip(keypoints, ids):
         color = identity_bgr(int(pid))
@@ -62,7 +67,8 @@ default_conf = {
     "background": "media",  # "media": the camera's image (blank canvas without media); "blank": always blank
     "overwrite": False,    # replace an existing output folder (only one that pme_sfm wrote)
 }
-BLANK_BGR = (48, 48, 48)
+BLANK_GREY = 48
+BLANK_BGR = (BLANK_GREY,) * 3  # one grey: the canvas is one memset, not a fill per pixel and channel
 MAX_VIEW_SIDE_PX = 4096
 
 
@@ -120,7 +126,7 @@ def render_views(scene_dir: str | Path, identities: dict[tuple[str, int], np.nda
         scale = min(1.0, MAX_VIEW_SIDE_PX / max(camera.width, camera.height))
         size_wh = (max(1, round(camera.width * scale)), max(1, round(camera.height * scale)))
         if image is None:
-            image = np.full((size_wh[1], size_wh[0], 3), BLANK_BGR, np.uint8)
+            image = np.full((size_wh[1], size_wh[0], 3), BLANK_GREY, np.uint8)
         elif scale < 1:
             import cv2
 
@@ -130,7 +136,7 @@ def render_views(scene_dir: str | Path, identities: dict[tuple[str, int], np.nda
         ids = identities.get((cam, frame))
         if ids is not None and len(ids) != len(kps):
             raise InputError(f"identities of ({cam!r}, frame {frame}) list {len(ids)} ids for {len(kps)} people")
-        views[cam] = draw_people(image, kps, ids)
+        views[cam] = _draw_in_place(image, kps, ids)  # the image is this function's own (read or made here)
     return frame, views
 
 
