@@ -190,7 +190,10 @@ def _refine_pose(xa, xb, R, t, fa, fb, scale_px, max_iterations: int = 20):
     for _ in range(max_iterations):
         basis = np.linalg.svd(tk[None])[2][1:].T  # [3 x 2] orthogonal to t
         h = 1e-6
-        J = np.stack([(residuals(*pose(h * e, Rk, tk, basis)) - rk) / h for e in np.eye(5)], 1)
+        steps = [pose(h * e, Rk, tk, basis) for e in np.eye(5)]
+        # the 5 residual vectors in one call (elementwise: the same numbers as 5 calls)
+        J = np.ascontiguousarray(((symmetric_epipolar_px(np.stack([skew(t1) @ R1 for R1, t1 in steps]),
+                                                         xa[None], xb[None], fa, fb) - rk) / h).T)
         w = 1 / np.sqrt(1 + (rk / scale_px) ** 2)  # IRLS weight of the soft-L1 loss
         A, g = J.T @ (w[:, None] * J), J.T @ (w * rk)
         for _ in range(10):
