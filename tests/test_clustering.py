@@ -5,11 +5,13 @@ import itertools
 
 import numpy as np
 import pytest
+from hypothesis import given, settings
+from hypothesis import strategies as st
 from sklearn.metrics import adjusted_rand_score
 
-from pme_sfm.matching.clustering import (MultiStepClustering, reassign_violators,
-                                         sample_distinguishability, size_constrained_assignment,
-                                         source_violations)
+from pme_sfm.matching.clustering import (MultiStepClustering, kmeans_plusplus_seeds, reassign_violators,
+                                         sample_distinguishability, shortest_path_repair,
+                                         size_constrained_assignment, source_violations)
 
 
 def people_frame(n_people=6, n_cams=5, dim=64, noise=0.15, seed=0, visible=1.0):
@@ -186,3 +188,86 @@ def test_pair_cost_can_override_ambiguous_appearance():
         labels = MultiStepClustering(2, pair_weight=1.0, random_state=seed).fit_predict(
             X, groups=groups, pair_cost=pair)
         assert labels[0] == labels[3] and labels[1] == labels[2] and labels[0] != labels[1]
+
+
+# ----------------------------------------------------------------------------- the fast step 1 against a plain one
+
+def reference_assignment(cost, min_size, max_size):
+    """The size-constrained assignment as an assignment problem every time (no shortcut)."""
+    from scipy.optimize import linear_sum_assignment
+
+    n, k = cost.shape
+    slots = min(max_size, n - (k - 1) * min_size)
+    slot_cost = np.repeat(cost, slots, axis=1)
+    slot_cost[:, (np.arange(k * slots) % slots) < min_size] -= n * float(np.ptp(cost)) + 1.0
+    return linear_sum_assignment(slot_cost)[1] // slots
+
+
+def reference_step1(X, groups, pair_cost, k, min_size, max_size, n_init=4, max_iter=30, pair_weight=1.0, seed=0):
+    """Step 1 as the clustering did it before kmeans_step.py: restarts one after the other, each iterated
+    until its assignment is stable or max_iter. Returns (objective, labels, iterations) of the best."""
+    from pme_sfm.matching.clustering import cluster_means, half_sq_distances, pair_cost_to_clusters
+
+    rng = np.random.default_rng(seed)
+    pair = None
+    if pair_cost is not None:
+        usable = np.isfinite(pair_cost) & (groups[:, None] != groups[None, :])
+        pair = (np.where(usable, pair_cost, 0.0), usable, float(np.nanmedian(pair_cost)))
+
+    def costs(centers, labels):
+        cost = half_sq_distances(X, centers)
+        if pair is not None and labels is not None:
+            cost = cost + pair_weight * pair_cost_to_clusters(pair[0], labels, groups, k, pair[2], pair[1])
+        return cost
+
+    best = None
+    for _ in range(n_init):
+        centers, labels = X[kmeans_plusplus_seeds(X, k, rng)], None
+        for it in range(1, max_iter + 1):
+            new = reference_assignment(costs(centers, labels), min_size, max_size)
+            centers = cluster_means(X, new, centers)
+            stable, labels = labels is not None and np.array_equal(new, labels), new
+            if stable:
+                break
+        objective = costs(centers, labels)[np.arange(len(X)), labels].sum()
+        if best is None or objective < best[0] - 1e-12:
+            best = (objective, labels, it)
+    return best
+
+
+@settings(max_examples=60, deadline=None)
+@given(seed=st.integers(0, 2**31 - 1), n_people=st.integers(2, 7), n_cams=st.integers(2, 9),
+       noise=st.floats(0.05, 0.8), with_pair=st.booleans(), min_size=st.integers(0, 2))
+def test_fast_step1_gives_the_plain_labels(seed, n_people, n_cams, noise, with_pair, min_size):
+    """kmeans_step.constrained_kmeans (restarts in lock-step, shortest-path repairs, followers, cycles
+    jumped) ends where the restarts one after the other with the assignment problem end."""
+    X, cams, ids = people_frame(n_people, n_cams, dim=16, noise=noise, seed=seed, visible=0.85)
+    if np.bincount(cams).max() > n_people or len(X) < 2 * n_people:
+        return
+    pair = None
+    if with_pair:
+        rng = np.random.default_rng(seed + 1)
+        pair = np.where(ids[:, None] == ids[None, :], 0.2, 1.5) + rng.random((len(X), len(X)))
+        pair = np.where(rng.random(pair.shape) < 0.2, np.nan, (pair + pair.T) / 2)
+    est = MultiStepClustering(n_people, min_size=min_size, random_state=seed % 1000, pair_weight=0.5)
+    est.fit(X, groups=cams, pair_cost=pair)
+    objective, labels, iterations = reference_step1(X, cams, pair, n_people, min_size, len(np.unique(cams)),
+                                                    pair_weight=0.5, seed=seed % 1000)
+    np.testing.assert_array_equal(est.step1_labels_, labels)
+    assert est.inertia_ == pytest.approx(objective, rel=1e-9, abs=1e-9) and est.n_iter_ == iterations
+
+
+@settings(max_examples=200, deadline=None)
+@given(seed=st.integers(0, 2**31 - 1), k=st.integers(1, 8), n=st.integers(1, 60), crowd=st.floats(0, 1))
+def test_shortest_path_repair_is_the_exact_assignment(seed, k, n, crowd):
+    rng = np.random.default_rng(seed)
+    n = max(n, k)
+    min_size = int(rng.integers(0, n // k + 1))
+    max_size = int(rng.integers(max(min_size, 1, -(-n // k)), n + 1))
+    cost = rng.random((n, k))
+    cost[:, 0] -= crowd  # many samples nearest to one cluster
+    nearest = cost.argmin(1)
+    labels = shortest_path_repair(cost, nearest, min_size, max_size)
+    sizes = np.bincount(labels, minlength=k)
+    assert sizes.min() >= min_size and sizes.max() <= max_size
+    np.testing.assert_array_equal(labels, reference_assignment(cost, min_size, max_size))
