@@ -251,12 +251,12 @@ def _follow(labels: np.ndarray, active: np.ndarray, leader: np.ndarray, k: int) 
     idx = np.flatnonzero(active)
     if len(idx) < 2:
         return
-    lab = labels[:, idx]
-    member = lab[:, :, None] == np.arange(k)
-    full = member.any(0).all(1)
+    lab = labels[:, idx].T
+    member = lab[:, :, None] == np.arange(k)  # [R' x N x K]
+    full = member.any(1).all(1)
     # renumber each restart's clusters by their first member: equal partitions give equal labels
-    rank = np.argsort(np.argsort(member.argmax(0), axis=1), axis=1)
-    canon = np.take_along_axis(rank, lab.T, 1)
+    rank = member.argmax(1).argsort(1).argsort(1)
+    canon = rank[np.arange(len(idx))[:, None], lab]
     for b in range(1, len(idx)):
         for a in range(b):
             if full[a] and full[b] and active[idx[a]] and np.array_equal(canon[a], canon[b]):
