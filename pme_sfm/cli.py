@@ -53,7 +53,15 @@ class _HelpFormatter(argparse.HelpFormatter):
         return text + " (default: %(default)s)"
 
 
-def build_parser() -> argparse.ArgumentParser:
+def requested_command(argv: list[str]) -> str | None:
+    """The command in ``argv`` (the first word that is not a top-level option), None if there is none."""
+    word = next((a for a in argv if not a.startswith("-")), None)
+    return word if word in COMMANDS else None
+
+
+def build_parser(only: str | None = None) -> argparse.ArgumentParser:
+    """The parser of every command; with ``only`` (a command, or "" for none), the other commands are listed
+    but their stage modules not imported (a command's start-up then costs its own imports only)."""
     parser = argparse.ArgumentParser(
         prog="pme-sfm",
         description="Cameras and 3D people from several uncalibrated static cameras "
@@ -64,9 +72,11 @@ def build_parser() -> argparse.ArgumentParser:
     parser.add_argument("-q", "--quiet", action="store_true", help="warnings and errors only")
     sub = parser.add_subparsers(dest="command", metavar="COMMAND", required=True)
     for name, (module_name, help_text) in COMMANDS.items():
-        module = importlib.import_module(module_name)
         p = sub.add_parser(name, help=help_text, description=help_text,
                            formatter_class=_HelpFormatter)
+        if only is not None and name != only:
+            continue
+        module = importlib.import_module(module_name)
         getattr(module, f"add_{name}_arguments", module.add_arguments)(p)
         if name in CONFIGURABLE:
             add_option_arguments(p, name, getattr(module, "default_conf", None))
@@ -119,7 +129,8 @@ def _terminated(signum, frame):
 
 
 def main(argv: list[str] | None = None) -> int:
-    args = build_parser().parse_args(argv)
+    argv = sys.argv[1:] if argv is None else argv
+    args = build_parser(requested_command(argv) or "").parse_args(argv)  # no command: help or an error, no stage
     setup_logging(args.verbose, args.quiet)
     if threading.current_thread() is threading.main_thread():
         signal.signal(signal.SIGTERM, _terminated)
