@@ -36,34 +36,15 @@ import numpy as np
 from sklearn.base import BaseEstimator, ClusterMixin
 
 from pme_sfm.matching.kmeans_step import (SOLVERS, cluster_means, constrained_kmeans,  # noqa: F401
-                                          half_sq_distances, kmeans_plusplus_seeds, shortest_path_repair,
-                                          size_constrained_assignment)
+                                          half_sq_distances, kmeans_plusplus_seeds, pair_cost_to_clusters,
+                                          shortest_path_repair, size_constrained_assignment)
 
 logger = logging.getLogger(__name__)
 
 REASSIGN_ORDERS = ("sds", "input")
 
 
-# ----------------------------------------------------------------------------- step 1 (kmeans_step.py)
-
-def pair_cost_to_clusters(pair_cost: np.ndarray, labels: np.ndarray, groups: np.ndarray,
-                          n_clusters: int, neutral: float, usable: np.ndarray | None = None) -> np.ndarray:
-    """Mean pairwise cost [N x K] of each sample to the other-camera members of each cluster.
-
-    pair_cost [N x N] (NaN = unknown); a cluster with no usable member gets ``neutral``. usable: the
-    [N x N] mask of known costs between different cameras, when computed once for many calls (then
-    ``pair_cost`` may hold anything where it is False)."""
-    n = len(labels)
-    onehot = np.zeros((n, n_clusters))
-    valid = labels >= 0
-    onehot[np.flatnonzero(valid), labels[valid]] = 1.0
-    if usable is None:
-        usable = np.isfinite(pair_cost) & (groups[:, None] != groups[None, :])
-        pair_cost = np.where(usable, pair_cost, 0.0)
-    total = pair_cost @ onehot
-    count = usable.astype(float) @ onehot
-    return np.where(count > 0, total / np.maximum(count, 1), neutral)
-
+# ----------------------------------------------------------------------------- step 1: kmeans_step.py
 
 # ----------------------------------------------------------------------------- steps 2, 3
 

@@ -178,6 +178,24 @@ def cluster_means(X: np.ndarray, labels: np.ndarray, fallback: np.ndarray) -> np
     out[has] = sums[has] / counts[has, None]
     return out
 
+def pair_cost_to_clusters(pair_cost: np.ndarray, labels: np.ndarray, groups: np.ndarray,
+                          n_clusters: int, neutral: float, usable: np.ndarray | None = None) -> np.ndarray:
+    """Mean pairwise cost [N x K] of each sample to the other-camera members of each cluster.
+
+    pair_cost [N x N] (NaN = unknown); a cluster with no usable member gets ``neutral``. usable: the
+    [N x N] mask of known costs between different cameras, when computed once for many calls (then
+    ``pair_cost`` may hold anything where it is False)."""
+    n = len(labels)
+    onehot = np.zeros((n, n_clusters))
+    valid = labels >= 0
+    onehot[np.flatnonzero(valid), labels[valid]] = 1.0
+    if usable is None:
+        usable = np.isfinite(pair_cost) & (groups[:, None] != groups[None, :])
+        pair_cost = np.where(usable, pair_cost, 0.0)
+    total = pair_cost @ onehot
+    count = usable.astype(float) @ onehot
+    return np.where(count > 0, total / np.maximum(count, 1), neutral)
+
 
 def constrained_kmeans(X: np.ndarray, seeds: np.ndarray, min_size: int, max_size: int, pair: tuple | None,
                        pair_weight: float, max_iter: int, solver: str = "assignment",
@@ -197,15 +215,23 @@ def constrained_kmeans(X: np.ndarray, seeds: np.ndarray, min_size: int, max_size
     stacked = None if pair is None else np.concatenate([pair[0], pair[1].astype(float)])
     costs = lambda w, onehot: _restart_costs(X, gram, sq, w, stacked, onehot, pair, pair_weight)
     labels, n_iter, leader = _iterate(costs, weights, n, k, min_size, max_size, solver, max_iter)
-    onehot = (labels[:, :, None] == np.arange(k)).reshape(n, r * k).astype(float)
-    cost = costs(weights, onehot).reshape(n, r, k)
     centers = (weights.T @ X).reshape(r, k, -1)
-    rows, out = np.arange(n), []
-    for i in range(r):
-        c = np.ascontiguousarray(cost[:, leader[i]])  # a follower: bit for bit its leader's figures
-        j = leader[i]
-        out.append((labels[:, j].copy(), centers[j], float(c[rows, labels[:, j]].sum()), int(n_iter[j]), c))
-    return out
+    rows, out = np.arange(n), {}
+    for i in leader:  # a follower gets its leader's figures
+        if i not in out:
+            out[i] = _final(X, labels[:, i], centers[i], int(n_iter[i]), pair, pair_weight, rows)
+    return [out[i] for i in leader]
+
+
+def _final(X, labels, fallback, n_iter, pair, pair_weight, rows) -> tuple:
+    """A restart's result computed as the restarts one after the other compute it (the centres from the
+    members, costs from the centres): the same numbers, so ties decide alike in steps 2 and 3 (two samples
+    of one camera alone in a cluster are exactly as far from its centre)."""
+    centers = cluster_means(X, labels, fallback)  # an empty cluster keeps its centre
+    cost = half_sq_distances(X, centers)
+    if pair is not None:
+        cost = cost + pair_weight * pair_cost_to_clusters(pair[0], labels, None, len(centers), pair[2], pair[1])
+    return labels.copy(), centers, float(cost[rows, labels].sum()), n_iter, cost
 
 
 def _iterate(costs, weights, n, k, min_size, max_size, solver, max_iter) -> tuple:
