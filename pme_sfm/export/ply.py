@@ -28,7 +28,8 @@ def mesh_ply(vertices: np.ndarray, faces: np.ndarray, face_rgba: np.ndarray) -> 
     n, f = len(vertices), len(faces)
     points = np.asarray(vertices, float).reshape(n, 3).astype("<f4")
     body = np.zeros(f, dtype=[("count", "u1"), ("index", "<i4", 3), ("rgba", "u1", 4)])
-    body["count"], body["index"], body["rgba"] = 3, np.asarray(faces).reshape(f, 3), np.asarray(face_rgba).reshape(f, 4)
+    body["count"], body["index"] = 3, np.asarray(faces).reshape(f, 3)
+    body["rgba"] = np.asarray(face_rgba).reshape(f, 4)
     header = (f"{_HEADER}element vertex {n}\n{_XYZ}element face {f}\nproperty list uchar int vertex_indices\n"
               f"{_RGBA}end_header\n")
     return header.encode("ascii") + points.tobytes() + body.tobytes()

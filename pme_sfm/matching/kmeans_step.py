@@ -46,7 +46,7 @@ def size_constrained_assignment(cost: np.ndarray, min_size: int, max_size: int,
         if sizes.min() >= min_size and sizes.max() <= max_size:
             return nearest
         moves = int(np.maximum(sizes - max_size, 0).sum() + np.maximum(min_size - sizes, 0).sum())
-        if moves <= MAX_PATH_MOVES and k <= MAX_PATH_CLUSTERS:  # a few samples too many or too few: cheaper than the assignment problem
+        if moves <= MAX_PATH_MOVES and k <= MAX_PATH_CLUSTERS:  # a few out of bounds: cheaper than the solver
             return shortest_path_repair(cost, nearest, min_size, max_size)
         # At most n - (k - 1) * min_size members fit in one cluster anyway.
         slots = min(max_size, n - (k - 1) * min_size)
@@ -257,7 +257,8 @@ def _iterate(costs, weights, n, k, min_size, max_size, solver, max_iter) -> tupl
         full = has.reshape(r, k).all(1)
         history.append((labels.copy(), full))
         for i in np.flatnonzero(active & full):
-            before = [t for t in range(it - 2) if history[t][1][i] and np.array_equal(history[t][0][:, i], labels[:, i])]
+            before = [t for t in range(it - 2)
+                      if history[t][1][i] and np.array_equal(history[t][0][:, i], labels[:, i])]
             if before:  # iterations before[0] + 1 and it hold the same state: a cycle of it - 1 - before[0]
                 start, period = before[0] + 1, it - 1 - before[0]
                 last = history[start - 1 + (max_iter - start) % period][0][:, i]
