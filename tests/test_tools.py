@@ -245,3 +245,12 @@ def test_uint8_input_cast_keeps_the_model_output():
     assert runs[1].get_inputs()[0].name == "input_uint8" and runs[1].get_inputs()[0].type == "tensor(uint8)"
     before = runs[0].run(None, {"data": pixels.astype(np.float32)})[0]
     assert np.array_equal(runs[1].run(None, {"input_uint8": pixels})[0], before)
+
+
+@pytest.mark.slow
+def test_bench_clustering_times_each_measure(tmp_path):
+    out = run_tool(tool("bench_scale.py"), "clustering", "--cameras", "4", "--frames", "8", "--repeats", "1",
+                   "--work", str(tmp_path))
+    rows = {line.split("|")[1].strip(): line.split("|")[2:-1] for line in out.splitlines() if line.startswith("| ")}
+    for name in ("appearance clustering", "geometry round: clustering with the pair cost"):
+        assert float(rows[name][1]) > 0  # the median wall ms of this checkout

@@ -147,8 +147,7 @@ def clustering_table(codes: list, runs: dict, scene: Path) -> str:
     return "\n".join(lines)
 
 
-def add_parser(sub) -> None:
-    parser = sub.add_parser("clustering", help="one frame's clustering at many cameras, per code checkout")
+def add_arguments(parser) -> None:
     parser.add_argument("--scene", type=Path, default=None,
                         help="scene folder with re-ID features (default: synthetic, --cameras x --frames)")
     parser.add_argument("--cameras", type=int, default=31, help="cameras of the synthetic scene")
@@ -158,3 +157,16 @@ def add_parser(sub) -> None:
     parser.add_argument("--repeats", type=int, default=3, help="timed runs per code (the median is shown)")
     parser.add_argument("--work", type=Path, default=None, help="keep the scene and recorded inputs here")
     parser.add_argument("--reuse", action="store_true", help="use the inputs recorded in --work before")
+
+
+def main() -> int:
+    """The same as ``bench_scale.py clustering``."""
+    import argparse
+
+    parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    add_arguments(parser)
+    return clustering_main(parser.parse_args())
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -329,7 +329,8 @@ def main() -> int:
         axis_parser.add_argument("--config", type=Path, default=None, help="stage options for every `pme-sfm run`")
         axis_parser.add_argument("--dome-noise-px", type=float, default=2.0, help="pixel noise of the dome's joints")
         axis_parser.add_argument("--people-frames", type=int, default=50, help="frames of the people scenes")
-    bench_clustering.add_parser(sub)
+    bench_clustering.add_arguments(sub.add_parser("clustering", help="one frame's clustering at many cameras, "
+                                                  "per code checkout (tools/bench_clustering.py)"))
     args = parser.parse_args()
     return {"frames": frames_main, "subset": subset_main, "cameras": axes_main, "people": axes_main,
             "clustering": bench_clustering.clustering_main}[args.grid](args)
