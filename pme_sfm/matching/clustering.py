@@ -11,7 +11,8 @@ cluster between ``min_size`` and ``max_size`` members. As in Bradley, Bennett & 
 - ``solver="linprog"``: the transportation LP solved by HiGHS (``scipy.optimize.linprog``);
   its constraint matrix is totally unimodular, so the vertex solution is integral.
 k-means++ seeding, ``n_init`` restarts, the lowest objective (sum of 1/2 squared
-distances) is kept.
+distances) is kept. Step 1 lives in kmeans_step.py (the restarts in lock-step; a few samples out of
+bounds moved by shortest paths before any assignment problem).
 
 Step 2, false-match detection: members of one cluster that come from the same camera
 (``groups``) violate the source constraint.
