@@ -278,3 +278,12 @@ def test_bench_run_times_the_whole_run_and_checks_the_cameras(tmp_path):
     assert row["registered"] == "5/5" and float(row["rotation_deg_max"]) < 0.5
     assert float(row["wall_s"]) >= float(row["match_s"]) > 0 and int(row["mapper_runs"]) >= 1
     assert median[0].strip() == "this median"
+
+
+@pytest.mark.slow
+def test_bench_clustering_times_each_measure(tmp_path):
+    out = run_tool(tool("bench_scale.py"), "clustering", "--cameras", "4", "--frames", "8", "--repeats", "1",
+                   "--work", str(tmp_path))
+    rows = {line.split("|")[1].strip(): line.split("|")[2:-1] for line in out.splitlines() if line.startswith("| ")}
+    for name in ("appearance clustering", "geometry round: clustering with the pair cost"):
+        assert float(rows[name][1]) > 0  # the median wall ms of this checkout
