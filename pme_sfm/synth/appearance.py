@@ -24,12 +24,15 @@ from __future__ import annotations
 
 import numpy as np
 
+from pme_sfm.synth.draws import ReservedDraws
+
 # Component weights (amplitudes; cosines scale with their squares).
 DEFAULT_WEIGHTS = {
     "common": 0.44, "identity": 0.84, "view": 0.3, "shared_view": 0.12, "camera": 0.5,
     "pose": 0.1, "track": 0.1, "jitter": 0.9,
 }
 _HARMONICS = (1.0, 0.55)  # amplitudes of cos/sin(m * view angle), m = 1, 2
+_WINDOW_FRAMES = 1000     # track noise made this many frames at a time
 
 
 def _unit_gaussian(rng: np.random.Generator, *shape_dim) -> np.ndarray:
@@ -72,16 +75,9 @@ class AppearanceModel:
             self.view[b] = c * self.view[a] + s * self.view[b]
         self.shared_view = _unit_gaussian(rng, M, 2, D)
         self.camera = {name: _unit_gaussian(rng, D) for name in camera_names}
-        # AR(1) track noise per camera and person, over frames; unit stationary variance
-        self.track = {}
-        rho = track_correlation
-        for name in camera_names:
-            noise = _unit_gaussian(rng, num_frames, P, D)
-            tr = np.empty_like(noise)
-            tr[0] = noise[0]
-            for f in range(1, num_frames):
-                tr[f] = rho * tr[f - 1] + np.sqrt(1 - rho ** 2) * noise[f]
-            self.track[name] = tr
+        # AR(1) track noise per camera and person, over frames; unit stationary variance. Reserved, not
+        # held: 30,000 frames of it are 184 MB per camera
+        self.track = {name: TrackNoise(rng, num_frames, P, D, track_correlation) for name in camera_names}
 
     def _view_term(self, basis: np.ndarray, angle: np.ndarray) -> np.ndarray:
         """basis [N x M x 2 x D], angle [N] -> [N x D]"""
@@ -97,20 +93,29 @@ class AppearanceModel:
                 + w["view"] * self._view_term(self.view[person], view_angle_rad)
                 + w["shared_view"] * self._view_term(shared, view_angle_rad))
 
+    def reserve(self, n: int) -> "FeatureDraws":
+        """The random numbers of ``n`` detections' features, taken from the model's stream now in the order
+        ``features`` (or ``spurious_features``) would draw them, handed out later chunk by chunk."""
+        return FeatureDraws(self.rng, n, self.dim, flips=self.sign_flip_prob > 0)
+
     def features(self, camera: str, frame: np.ndarray, person: np.ndarray, view_angle_rad: np.ndarray,
                  gait_phase_rad: np.ndarray, occluded_fraction: np.ndarray | None = None,
                  occluder: np.ndarray | None = None,
-                 occluder_view_rad: np.ndarray | None = None) -> np.ndarray:
-        """Embeddings [N x D] of N detections (arrays [N]) in one camera."""
+                 occluder_view_rad: np.ndarray | None = None, draws: "FeatureDraws | None" = None) -> np.ndarray:
+        """Embeddings [N x D] of N detections (arrays [N], frames in increasing order) in one camera.
+
+        draws: the next N rows of a ``reserve``; None draws them now (the same numbers)."""
         w, N = self.w, len(person)
+        draws = draws if draws is not None else self.reserve(N)
+        jitter, flip_u = draws.take(N)
         person = np.asarray(person, int)
         x = self.person_look(person, view_angle_rad)
         x = x + w["camera"] * self.camera[camera]
         x = x + w["pose"] * np.einsum("nc,ncd->nd", np.stack([np.cos(gait_phase_rad),
                                                                np.sin(gait_phase_rad)], -1),
                                       self.pose[person])
-        x = x + w["track"] * self.track[camera][np.asarray(frame, int), person]
-        x = x + w["jitter"] * _unit_gaussian(self.rng, N, self.dim)
+        x = x + w["track"] * self.track[camera].at(np.asarray(frame, int), person)
+        x = x + w["jitter"] * jitter
         if occluder is not None and occluded_fraction is not None:
             mix = (occluder >= 0) * self.occlusion_mixing * np.asarray(occluded_fraction, float)
             if mix.any():
@@ -118,25 +123,74 @@ class AppearanceModel:
                 other = self.person_look(q, occluder_view_rad if occluder_view_rad is not None
                                          else view_angle_rad)
                 x = x + mix[:, None] * other
-        return self._flip(_normalize(x))
+        return self._flip(_normalize(x), flip_u)
 
-    def spurious_features(self, camera: str, parent: np.ndarray, parent_features: np.ndarray | None):
+    def spurious_features(self, camera: str, parent: np.ndarray, parent_features: np.ndarray | None,
+                          draws: "FeatureDraws | None" = None):
         """Features of false detections [N x D]: a fragment looks partly like its parent person,
-        a ghost like nobody in particular."""
+        a ghost like nobody in particular. draws: as for ``features``."""
         N = len(parent)
-        x = (self.w["common"] * self.common + self.w["camera"] * self.camera[camera]
-             + 0.7 * _unit_gaussian(self.rng, N, self.dim))
+        draws = draws if draws is not None else self.reserve(N)
+        noise, flip_u = draws.take(N)
+        x = (self.w["common"] * self.common + self.w["camera"] * self.camera[camera] + 0.7 * noise)
         if parent_features is not None:
             x = x + np.where((np.asarray(parent) >= 0)[:, None], 0.7 * parent_features, 0.0)
-        return self._flip(_normalize(x))
+        return self._flip(_normalize(x), flip_u)
 
-    def _flip(self, x: np.ndarray) -> np.ndarray:
-        """Flip the sign of some small-magnitude elements (per detection, per dimension)."""
+    def _flip(self, x: np.ndarray, u: np.ndarray | None) -> np.ndarray:
+        """Flip the sign of some small-magnitude elements (per detection, per dimension); u: uniform [N x D]."""
         if self.sign_flip_prob <= 0 or not len(x):
             return x
         small = np.abs(x) < np.quantile(np.abs(x), self.flip_quantile, axis=-1, keepdims=True)
-        flip = small & (self.rng.random(x.shape) < self.sign_flip_prob)
+        flip = small & (u < self.sign_flip_prob)
         return np.where(flip, -x, x)
+
+
+class FeatureDraws:
+    """The random numbers of n features: unit Gaussian vectors [n x D], then (when signs flip) uniforms [n x D],
+    reserved in that order as one call of ``features`` draws them."""
+
+    def __init__(self, rng: np.random.Generator, n: int, dim: int, flips: bool):
+        self._dim = dim
+        self._normal = ReservedDraws(rng, "standard_normal", (dim,), n)
+        self._uniform = ReservedDraws(rng, "random", (dim,), n) if flips and n else None
+
+    def take(self, n: int) -> tuple[np.ndarray, np.ndarray | None]:
+        """(Gaussian rows / sqrt(D) [n x D], uniform rows [n x D] or None) of the next n features."""
+        normal = self._normal.take(n) / np.sqrt(self._dim)
+        return normal, None if self._uniform is None else self._uniform.take(n)
+
+
+class TrackNoise:
+    """One camera's AR(1) feature noise [F x P x D] over frames, unit stationary variance, made frame by
+    frame when ``at`` asks for it: one window of frames in memory, not all F. Asking for increasing frames
+    makes each frame once; an earlier frame starts again from frame 0 (the same numbers)."""
+
+    def __init__(self, rng: np.random.Generator, num_frames: int, num_people: int, dim: int, rho: float):
+        self._draws = ReservedDraws(rng, "standard_normal", (num_people, dim), num_frames)
+        self._dim, self._rho, self._shape = dim, rho, (num_people, dim)
+        self._next = 0          # the first frame not made yet
+        self._last = None       # the noise at frame _next - 1
+
+    def at(self, frame: np.ndarray, person: np.ndarray) -> np.ndarray:
+        """The noise [N x D] of N (frame, person) pairs."""
+        if not len(frame):
+            return np.zeros((0, self._dim))
+        first, stop = int(frame.min()), int(frame.max()) + 1
+        if first < self._next:
+            self._draws.restart()
+            self._next, self._last = 0, None
+        window = np.empty((stop - first,) + self._shape)
+        step = np.sqrt(1 - self._rho ** 2)
+        while self._next < stop:
+            n = min(stop - self._next, _WINDOW_FRAMES)
+            noise = self._draws.take(n) / np.sqrt(self._dim)
+            for i in range(n):
+                self._last = noise[i] if self._last is None else self._rho * self._last + step * noise[i]
+                if self._next + i >= first:
+                    window[self._next + i - first] = self._last
+            self._next += n
+        return window[frame - first, person]
 
 
 def cross_view_cosines(poses: dict, identities: dict) -> dict[str, float]:

@@ -74,13 +74,14 @@ def segment_distance(p0, p1, q0, q1) -> np.ndarray:
 
 
 def occlusion(center_world: np.ndarray, joints: np.ndarray, caps_a: np.ndarray, caps_b: np.ndarray,
-              radii: np.ndarray, margin_m: float = 0.12, chunk: int = 32):
+              radii: np.ndarray, margin_m: float = 0.12, max_block: int = 1 << 20):
     """Which joints another person's body hides from a camera at ``center_world``.
 
     joints [F x P x 17 x 3], capsules [F x P x S x 3] and radii [P x S]: a joint is occluded when
     the ray from the camera to it (stopped ``margin_m`` short, so touching is not hiding) passes
     within a capsule radius of another person. Returns (occluded [F x P x 17] bool,
-    occluder [F x P x 17] GT index of the nearest hiding person or -1).
+    occluder [F x P x 17] GT index of the nearest hiding person or -1). Works on blocks of frames
+    and people of about ``max_block`` ray-capsule pairs (200 people: one frame is 13 million).
     """
     F, P = joints.shape[:2]
     occluded = np.zeros((F, P, NUM_JOINTS), bool)
@@ -91,17 +92,22 @@ def occlusion(center_world: np.ndarray, joints: np.ndarray, caps_a: np.ndarray, 
     length = np.linalg.norm(ray, axis=-1, keepdims=True)
     end = center_world + ray * np.clip(1 - margin_m / np.maximum(length, 1e-9), 0, 1)
     not_self = ~np.eye(P, dtype=bool)[:, None, :, None]  # [P x 1 x Q x 1]
-    for f0 in range(0, F, chunk):
-        sl = slice(f0, f0 + chunk)
-        d = segment_distance(center_world, end[sl][:, :, :, None, None],   # [f x P x 17 x 1 x 1]
-                             caps_a[sl][:, None, None], caps_b[sl][:, None, None])  # [f x 1 x 1 x Q x S]
-        hit = (d < radii[None, None, None]) & not_self[None]                 # [f x P x 17 x Q x S]
-        hit_q = hit.any(-1)                                                  # [f x P x 17 x Q]
-        occluded[sl] = hit_q.any(-1)
+    pairs_per_person = NUM_JOINTS * P * caps_a.shape[2]
+    people_step = int(np.clip(max_block // pairs_per_person, 1, P))
+    frame_step = max(1, max_block // (pairs_per_person * P)) if people_step == P else 1
+    for f0 in range(0, F, frame_step):
+        sl = slice(f0, f0 + frame_step)
         # the occluder nearest to the camera is the one that shows in the bounding box
         depth = np.linalg.norm(caps_a[sl].mean(-2) - center_world, axis=-1)  # [f x Q]
-        score = np.where(hit_q, -depth[:, None, None, :], -np.inf)
-        occluder[sl] = np.where(occluded[sl], np.argmax(score, -1), -1)
+        for p0 in range(0, P, people_step):
+            ps = slice(p0, p0 + people_step)
+            d = segment_distance(center_world, end[sl, ps][:, :, :, None, None],   # [f x p x 17 x 1 x 1]
+                                 caps_a[sl][:, None, None], caps_b[sl][:, None, None])  # [f x 1 x 1 x Q x S]
+            hit = (d < radii[None, None, None]) & not_self[None, ps]             # [f x p x 17 x Q x S]
+            hit_q = hit.any(-1)                                                  # [f x p x 17 x Q]
+            occluded[sl, ps] = hit_q.any(-1)
+            score = np.where(hit_q, -depth[:, None, None, :], -np.inf)
+            occluder[sl, ps] = np.where(occluded[sl, ps], np.argmax(score, -1), -1)
     return occluded, occluder
 
 

@@ -19,8 +19,12 @@ import numpy as np
 
 from pme_sfm.errors import InputError
 from pme_sfm.options import parse_key_values
-from pme_sfm.scene import GroundTruth, PoseFrame, write_scene
-from pme_sfm.synth import appearance, observe, people, rig, timing
+from pme_sfm.atomic import atomic_dir
+from pme_sfm.scene import GroundTruth, PoseFrame
+from pme_sfm.scene.cameras import write_cameras
+from pme_sfm.scene.detections import write_pose_frames
+from pme_sfm.scene.ground_truth import write_gt
+from pme_sfm.synth import appearance, observe, people, pose_files, rig, timing
 # the config lives in synth/config.py; DEFAULT_CONFIG and SCENES_DIR are offered here too, as before
 from pme_sfm.synth.config import (DEFAULT_CONFIG, SCENES_DIR, list_presets, resolve_config,  # noqa: F401
                                   validate_config)
@@ -43,24 +47,36 @@ def generate_scene(config: dict):
     gt: GroundTruth (world->camera poses, COCO-17 joints in metres, identity of every pose entry,
     info with seed, lower-leg lengths, scene and area size, measured observation rates).
     """
+    poses: dict[str, dict[int, PoseFrame]] = {}
+    cameras, gt = stream_scene(config, lambda name, frames: poses.setdefault(name, {}).update(frames))
+    return cameras, poses, gt
+
+
+def stream_scene(config: dict, emit, frames_per_chunk: int | None = None):
+    """``generate_scene`` that hands the pose frames to ``emit(camera, {frame: PoseFrame})`` camera by
+    camera, a chunk of frames at a time (default ``pose_files.chunk_frames``), instead of holding them all:
+    a chunk's re-ID features are in memory, not the recording's. Returns (cameras, gt); the same scene for
+    any chunk size."""
     cfg = validate_config(config)
     streams = _random_streams(cfg["seed"])
     names = _camera_names(cfg["num_cameras"])
     cameras, cam_from_world = _make_rig(cfg, names, streams.rig)
     cast = _simulate_people(cfg, names, streams.people)
     model = _appearance_model(cfg, names, cast.views, streams.appearance)
+    frames_per_chunk = frames_per_chunk or pose_files.chunk_frames(cfg["num_people"])
 
-    poses: dict[str, dict[int, PoseFrame]] = {}
     identities: dict[tuple[str, int], np.ndarray] = {}
     tally = np.zeros(8, int)
     n_spurious = 0
     for name in names:
-        per_frame, flag_counts, n = _observe_view(cfg, name, cameras[name], cam_from_world[name],
-                                                  cast.views[name], model, streams.observations)
+        det, flag_counts = _observe_view(cfg, name, cameras[name], cam_from_world[name], cast.views[name],
+                                         model, streams.observations)
         tally += flag_counts
-        n_spurious += n
-        poses[name], ids = _shuffled_frames(per_frame, model is not None, cast.joints.shape[2], streams.order)
-        identities.update({(name, f): v for f, v in ids.items()})
+        n_spurious += len(det.spurious)
+        for frames, ids in pose_files.pose_chunks(det, model, cast.joints.shape[2], streams.order,
+                                                  frames_per_chunk):
+            emit(name, frames)
+            identities.update({(name, f): v for f, v in ids.items()})
 
     stats = _observation_stats(cfg, tally, identities, n_spurious)
     gt = _ground_truth(cfg, cam_from_world, cast, identities, stats)
@@ -68,7 +84,7 @@ def generate_scene(config: dict):
         gt.info["time"] = timing.gt_time_info(cast.clocks, names[0])
     if cfg["background_images"]:
         gt.info["background"] = _background_info(cfg["seed"])
-    return cameras, poses, gt
+    return cameras, gt
 
 
 @dataclass
@@ -148,11 +164,8 @@ def _appearance_model(cfg: dict, names: list[str], views: dict, rng: np.random.G
 
 
 def _observe_view(cfg: dict, name: str, camera, cam_from_world, view, model, rng: np.random.Generator):
-    """What the detector reports in one camera.
-
-    Returns ({frame: [(keypoints [17 x 3], GT id or -1, feature or None)]}, the detected people's
-    joint flag counts [8], the number of false detections).
-    """
+    """What the detector reports in one camera: (pose_files.CameraDetections with the features' draws
+    reserved, the detected people's joint flag counts [8])."""
     R, t = cam_from_world
     obs = observe.observe_camera(
         camera, R, t, view.joints, view.heading_rad, view.head_yaw_rad, view.capsules, rng,
@@ -164,60 +177,9 @@ def _observe_view(cfg: dict, name: str, camera, cam_from_world, view, model, rng
         max_occluded_fraction=cfg["max_occluded_fraction"])
     flag_counts = np.bincount(obs.flags[obs.detected].ravel(), minlength=8)[:8]
     spurious = observe.spurious_detections(obs, camera, cfg["spurious_rate"], rng, noise_px=cfg["noise_px"])
-    per_frame = _true_detections(name, obs, view, model)
-    _add_spurious(per_frame, spurious, name, model, cfg["feature_dim"])
-    return per_frame, flag_counts, len(spurious)
-
-
-def _true_detections(name: str, obs: observe.CameraObservations, view, model) -> dict[int, list]:
-    """{frame: [(keypoints [17 x 3], GT id, feature or None)]} of the detected GT people of one camera."""
-    ff, pp = np.nonzero(obs.detected)
-    feats = None
-    if model is not None:
-        q = obs.occluder[ff, pp]
-        feats = model.features(name, ff, pp, obs.view_angle_rad[ff, pp], view.gait_phase_rad[ff, pp],
-                               obs.occluded_fraction[ff, pp], q,
-                               obs.view_angle_rad[ff, np.where(q >= 0, q, 0)])
-    per_frame: dict[int, list] = {f: [] for f in range(view.num_frames)}
-    for i, (f, p) in enumerate(zip(ff, pp)):
-        per_frame[f].append((obs.keypoints[f, p], int(p), None if feats is None else feats[i]))
-    return per_frame
-
-
-def _add_spurious(per_frame: dict[int, list], spurious: list, name: str, model, feature_dim: int) -> None:
-    """Append the false detections (GT id -1) to ``per_frame``; a fragment's feature derives from its
-    parent's feature in the same frame (no parent there: a ghost's)."""
-    if not spurious:
-        return
-    sf, skp, sparent = zip(*spurious)
-    sparent = np.array(sparent)
-    sfeats = None
-    if model is not None:
-        parent_feats = np.zeros((len(sparent), feature_dim))
-        for k, (f, par) in enumerate(zip(sf, sparent)):
-            match = [e[2] for e in per_frame[f] if e[1] == par]
-            if match:
-                parent_feats[k] = match[0]
-            else:
-                sparent[k] = -1
-        sfeats = model.spurious_features(name, sparent, parent_feats)
-    for k, (f, kp) in enumerate(zip(sf, skp)):
-        per_frame[f].append((kp, -1, None if sfeats is None else sfeats[k]))
-
-
-def _shuffled_frames(per_frame: dict[int, list], with_features: bool, num_joints: int,
-                     rng: np.random.Generator) -> tuple[dict[int, PoseFrame], dict[int, np.ndarray]]:
-    """({frame: PoseFrame}, {frame: [P] GT ids}) with the people of each frame in random order."""
-    frames, ids = {}, {}
-    for f, entries in per_frame.items():
-        order = rng.permutation(len(entries))  # file order carries no identity
-        entries = [entries[i] for i in order]
-        kps = (np.stack([e[0] for e in entries]) if entries
-               else np.zeros((0, num_joints, 3)))
-        fe = (np.stack([e[2] for e in entries]) if (entries and with_features) else None)
-        frames[f] = PoseFrame(keypoints=kps, features=fe)
-        ids[f] = np.array([e[1] for e in entries], int)
-    return frames, ids
+    det = pose_files.CameraDetections(name, obs, view, spurious)
+    pose_files.reserve_features(det, model)
+    return det, flag_counts
 
 
 def _observation_stats(cfg: dict, tally: np.ndarray, identities: dict, n_spurious: int) -> dict:
@@ -285,20 +247,22 @@ def main(out_dir: str | Path, preset: str = "default", overrides: dict | None = 
     """Write a synthetic scene folder (cameras.json, poses/, gt/) at ``out_dir`` atomically."""
     cfg = resolve_config(preset, overrides)
     t0 = time.perf_counter()
-    cameras, poses, gt = generate_scene(cfg)
-    t1 = time.perf_counter()
-    out = write_scene(out_dir, cameras, poses, gt, overwrite=overwrite)
+    out = Path(out_dir)
+    with atomic_dir(out, overwrite=overwrite) as tmp:   # the pose files are written as they are made
+        cameras, gt = stream_scene(cfg, lambda name, frames: write_pose_frames(tmp / "poses" / name, frames))
+        write_cameras(tmp / "cameras.json", cameras)
+        write_gt(tmp / "gt", gt)
     if "time" in gt.info:
         timing.write_camera_fps(out / "cameras.json", gt.info["time"]["fps"])
     if cfg["background_images"]:
         write_background_images(out, cameras, gt)
     s = gt.info["stats"]
     logger.info("synth %s: %d cameras, %d people, %d frames, %d person views (%.0f%%), %d spurious, "
-                "occluded joints %.1f%%; generated in %.1f s, written in %.1f s -> %s",
+                "occluded joints %.1f%%; generated and written in %.1f s -> %s",
                 cfg["preset"], len(cameras), cfg["num_people"], cfg["num_frames"], s["person_views"],
                 100 * s["person_view_fraction"], s["spurious_detections"],
                 100 * (s["occluded_degraded_fraction"] + s["occluded_missing_fraction"]),
-                t1 - t0, time.perf_counter() - t1, out)
+                time.perf_counter() - t0, out)
     return out
 
 
