@@ -89,16 +89,37 @@ def test_written_scene_is_the_generated_scene(tmp_path):
             np.testing.assert_array_equal(gt.identities[(cam, f)], gt_mem.identities[(cam, f)])
 
 
-def test_occlusion_in_small_blocks_is_the_same():
+def _occlusion_every_pair(center_world, joints, caps_a, caps_b, radii, margin_m=0.12, chunk=32):
+    """The code before: every person against every other, 32 frames at a time."""
+    F, P = joints.shape[:2]
+    occluded = np.zeros((F, P, 17), bool)
+    occluder = np.full((F, P, 17), -1)
+    ray = joints - center_world
+    length = np.linalg.norm(ray, axis=-1, keepdims=True)
+    end = center_world + ray * np.clip(1 - margin_m / np.maximum(length, 1e-9), 0, 1)
+    not_self = ~np.eye(P, dtype=bool)[:, None, :, None]
+    for f0 in range(0, F, chunk):
+        sl = slice(f0, f0 + chunk)
+        d = observe.segment_distance(center_world, end[sl][:, :, :, None, None],
+                                     caps_a[sl][:, None, None], caps_b[sl][:, None, None])
+        hit_q = ((d < radii[None, None, None]) & not_self[None]).any(-1)
+        occluded[sl] = hit_q.any(-1)
+        depth = np.linalg.norm(caps_a[sl].mean(-2) - center_world, axis=-1)
+        score = np.where(hit_q, -depth[:, None, None, :], -np.inf)
+        occluder[sl] = np.where(occluded[sl], np.argmax(score, -1), -1)
+    return occluded, occluder
+
+
+def test_occlusion_of_near_pairs_in_small_blocks_is_every_pairs():
     rng = np.random.default_rng(1)
     bodies = people.sample_bodies(9, (1.55, 1.95), rng)
     motion = people.simulate_motion(9, 12, 25.0, (3.0, 3.0), rng, bodies)
     joints = people.pose_joints(motion, bodies)
     capsules = people.body_capsules(joints, np.array([b.stature_m for b in bodies]))
     centre = np.array([4.0, -3.0, 2.0])
-    whole = observe.occlusion(centre, joints, *capsules)
+    whole = _occlusion_every_pair(centre, joints, *capsules)
     assert whole[0].any()
-    for block in (1, 5000, 100000):       # one person of one frame; two people; six frames
+    for block in (1, 5000, 1 << 20):      # one pair at a time; three frames; every frame at once
         part = observe.occlusion(centre, joints, *capsules, max_block=block)
         np.testing.assert_array_equal(part[0], whole[0])
         np.testing.assert_array_equal(part[1], whole[1])

@@ -80,8 +80,10 @@ def occlusion(center_world: np.ndarray, joints: np.ndarray, caps_a: np.ndarray, 
     joints [F x P x 17 x 3], capsules [F x P x S x 3] and radii [P x S]: a joint is occluded when
     the ray from the camera to it (stopped ``margin_m`` short, so touching is not hiding) passes
     within a capsule radius of another person. Returns (occluded [F x P x 17] bool,
-    occluder [F x P x 17] GT index of the nearest hiding person or -1). Works on blocks of frames
-    and people of about ``max_block`` ray-capsule pairs (200 people: one frame is 13 million).
+    occluder [F x P x 17] GT index of the nearest hiding person or -1).
+
+    Only the (person, other person) pairs where a ray passes the other's bounding sphere are tested
+    capsule by capsule (in a crowd of 200 almost none are), in blocks of about ``max_block`` numbers.
     """
     F, P = joints.shape[:2]
     occluded = np.zeros((F, P, NUM_JOINTS), bool)
@@ -91,24 +93,41 @@ def occlusion(center_world: np.ndarray, joints: np.ndarray, caps_a: np.ndarray, 
     ray = joints - center_world
     length = np.linalg.norm(ray, axis=-1, keepdims=True)
     end = center_world + ray * np.clip(1 - margin_m / np.maximum(length, 1e-9), 0, 1)
-    not_self = ~np.eye(P, dtype=bool)[:, None, :, None]  # [P x 1 x Q x 1]
-    pairs_per_person = NUM_JOINTS * P * caps_a.shape[2]
-    people_step = int(np.clip(max_block // pairs_per_person, 1, P))
-    frame_step = max(1, max_block // (pairs_per_person * P)) if people_step == P else 1
+    frame_step = max(1, max_block // (P * NUM_JOINTS * P))
+    pair_step = max(1, max_block // (NUM_JOINTS * caps_a.shape[2]))
     for f0 in range(0, F, frame_step):
         sl = slice(f0, f0 + frame_step)
+        ff, pp, qq = np.nonzero(_near_pairs(center_world, end[sl], caps_a[sl], caps_b[sl], radii))
+        hit_q = np.zeros(end[sl].shape[:3] + (P,), bool)                       # [f x P x 17 x Q]
+        for k in range(0, len(ff), pair_step):
+            f, p, q = ff[k:k + pair_step], pp[k:k + pair_step], qq[k:k + pair_step]
+            d = segment_distance(center_world, end[sl][f, p][:, :, None],       # [n x 17 x 1]
+                                 caps_a[sl][f, q][:, None], caps_b[sl][f, q][:, None])  # [n x 1 x S]
+            hit_q[f, p, :, q] = (d < radii[q][:, None]).any(-1)                # [n x 17]
+        occluded[sl] = hit_q.any(-1)
         # the occluder nearest to the camera is the one that shows in the bounding box
         depth = np.linalg.norm(caps_a[sl].mean(-2) - center_world, axis=-1)  # [f x Q]
-        for p0 in range(0, P, people_step):
-            ps = slice(p0, p0 + people_step)
-            d = segment_distance(center_world, end[sl, ps][:, :, :, None, None],   # [f x p x 17 x 1 x 1]
-                                 caps_a[sl][:, None, None], caps_b[sl][:, None, None])  # [f x 1 x 1 x Q x S]
-            hit = (d < radii[None, None, None]) & not_self[None, ps]             # [f x p x 17 x Q x S]
-            hit_q = hit.any(-1)                                                  # [f x p x 17 x Q]
-            occluded[sl, ps] = hit_q.any(-1)
-            score = np.where(hit_q, -depth[:, None, None, :], -np.inf)
-            occluder[sl, ps] = np.where(occluded[sl, ps], np.argmax(score, -1), -1)
+        score = np.where(hit_q, -depth[:, None, None, :], -np.inf)
+        occluder[sl] = np.where(occluded[sl], np.argmax(score, -1), -1)
     return occluded, occluder
+
+
+def _near_pairs(center: np.ndarray, end: np.ndarray, caps_a: np.ndarray, caps_b: np.ndarray,
+                radii: np.ndarray) -> np.ndarray:
+    """[f x P x Q] True where one of person p's joint rays (camera -> end [f x P x 17 x 3]) passes
+    within person q's bounding sphere (q != p): the only pairs where q can hide a joint of p."""
+    mid = 0.5 * (caps_a.mean(-2) + caps_b.mean(-2))                              # [f x Q x 3]
+    reach = np.maximum(np.linalg.norm(caps_a - mid[:, :, None], axis=-1),
+                       np.linalg.norm(caps_b - mid[:, :, None], axis=-1)) + radii  # [f x Q x S]
+    reach = reach.max(-1) * (1 + 1e-6) + 1e-6                                    # a margin for rounding
+    v = end - center                                                             # [f x P x 17 x 3]
+    w = mid - center                                                             # [f x Q x 3]
+    t = np.clip(np.einsum("fpjc,fqc->fpjq", v, w)
+                / np.maximum(np.einsum("fpjc,fpjc->fpj", v, v), 1e-12)[..., None], 0, 1)
+    gap = np.linalg.norm(w[:, None, None] - t[..., None] * v[:, :, :, None], axis=-1)  # [f x P x 17 x Q]
+    near = (gap <= reach[:, None, None]).any(2)
+    near &= ~np.eye(near.shape[1], dtype=bool)
+    return near
 
 
 def project_points(camera: Camera, R: np.ndarray, t: np.ndarray, points_world: np.ndarray):
