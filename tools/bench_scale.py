@@ -115,6 +115,7 @@ STEP_GROUPS = (  # table column: report.json steps (reading_s is the report's ow
     ("pairs + database", ("correspondences_s", "two_view_geometry_s", "database_s")),
     ("mapping", ("mapping_s",)),
     ("BA", ("bundle_adjustment_s",)),
+    ("final BA", ("final_bundle_adjustment_s",)),
     ("triangulation", ("triangulation_s",)),
     ("clean-up", ("skeleton_cleanup_s",)),
     ("scale", ("scale_s",)),
@@ -124,7 +125,7 @@ STEP_GROUPS = (  # table column: report.json steps (reading_s is the report's ow
 
 def _step_seconds(report: dict, steps) -> float:
     table = {"reading_s": report["reading_s"], **report["timings_s"]}
-    return sum(table[s] for s in steps)
+    return sum(table.get(s, 0.0) for s in steps)  # reports before the final BA have no final_bundle_adjustment_s
 
 
 def frames_table(rows: list[dict], reference: int, reference_poses: dict | None) -> str:
@@ -153,7 +154,7 @@ def frames_table(rows: list[dict], reference: int, reference_poses: dict | None)
         rep = r["runs"][0]["report"]["peak_memory_mb"]
         cells = [str(r["frames"]), "-" if r["synth"] is None else f"{r['synth']['peak_mb']:.0f}",
                  "-" if r["match"] is None else f"{r['match']['peak_mb']:.0f}"]
-        cells += [f"{max(rep[s] for s in steps):.0f}" for steps in steps_mem]
+        cells += [f"{max(rep.get(s, 0.0) for s in steps):.0f}" for steps in steps_mem]
         cells.append(f"{max(x['peak_mb'] for x in r['runs']):.0f}")
         lines.append("| " + " | ".join(cells) + " |")
     return "\n".join(lines)

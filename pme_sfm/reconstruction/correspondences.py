@@ -76,12 +76,34 @@ def mapping_frames(obs: Observations, max_frames: int | None) -> np.ndarray | No
     frames have matched people in two or more cameras, else ``max_frames`` of those, evenly spread
     over the recording. The cameras are static, so a spread subset constrains them as well as
     every frame does, while the mapper's cost grows with every frame's joints (new 3D points)."""
-    frames, counts = np.unique(np.concatenate([np.unique(k[:, 0]) for k in obs.keys.values()] or
-                                              [np.zeros(0, np.int64)]), return_counts=True)
-    shared = frames[counts >= 2]
+    shared = shared_frames(obs)
     if max_frames is None or len(shared) <= max_frames:
         return None
-    return shared[np.unique(np.linspace(0, len(shared) - 1, int(max_frames)).round().astype(int))]
+    return evenly_spread(shared, max_frames)
+
+
+def shared_frames(obs: Observations) -> np.ndarray:
+    """The frames with matched people in two or more cameras, sorted."""
+    frames, counts = np.unique(np.concatenate([np.unique(k[:, 0]) for k in obs.keys.values()] or
+                                              [np.zeros(0, np.int64)]), return_counts=True)
+    return frames[counts >= 2]
+
+
+def evenly_spread(frames: np.ndarray, count: int) -> np.ndarray:
+    """``count`` of ``frames`` (sorted), evenly spread from the first to the last."""
+    return frames[np.unique(np.linspace(0, len(frames) - 1, int(count)).round().astype(int))]
+
+
+def adjustment_frames(obs: Observations, mapping_subset: np.ndarray | None, max_frames: int | None):
+    """The frames of the final bundle adjustment (``final_adjustment``): ``max_frames`` of the frames with people
+    in two or more cameras, evenly spread (all of them when fewer); None when there is none to do (the mapper saw
+    every frame, the option is off, or it would hold no more frames than the mapper saw)."""
+    if mapping_subset is None or max_frames is None:
+        return None
+    shared = shared_frames(obs)
+    if min(max_frames, len(shared)) <= len(mapping_subset):
+        return None
+    return shared if len(shared) <= max_frames else evenly_spread(shared, max_frames)
 
 
 def min_score_per_joint(min_score) -> np.ndarray:

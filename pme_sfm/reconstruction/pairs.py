@@ -10,8 +10,8 @@ import numpy as np
 
 from pme_sfm.errors import ReconstructionError
 from pme_sfm.geometry import PairGeometry, estimate_essential
-from pme_sfm.reconstruction.correspondences import (Observations, all_matches, build_observations, mapping_frames,
-                                                    thinnest_spread_px)
+from pme_sfm.reconstruction.correspondences import (Observations, adjustment_frames, all_matches, build_observations,
+                                                    mapping_frames, thinnest_spread_px)
 from pme_sfm.scene import Scene
 
 logger = logging.getLogger(__name__)
@@ -27,6 +27,7 @@ class Correspondences:
     matches: dict[tuple[str, str], np.ndarray]       # ... the pairs with min_num_matches
     shared: dict[str, int]                           # {camera: its most matches with one other camera}
     thresholds: dict[str, int]                       # min_num_matches / min_num_inliers, "auto" resolved
+    adjustment_observations: Observations | None = None  # the joints of the final BA's frames (final_ba_frames)
 
 
 @dataclass
@@ -56,6 +57,8 @@ def find_correspondences(scene: Scene, identities: dict[tuple[str, int], np.ndar
     """Joints of the people with an id, their matches, and the pair thresholds resolved."""
     obs = build_observations(scene, identities, joints=conf["joints"], min_score=conf["min_score"])
     subset = mapping_frames(obs, conf["max_mapping_frames"])
+    adjust = adjustment_frames(obs, subset, conf["final_ba_frames"])
+    adjustment_obs = None if adjust is None else obs.frames_subset(adjust)
     if subset is not None:
         logger.info("mapping on %d of the recording's frames (max_mapping_frames), evenly spread; the skeletons "
                     "cover every frame", len(subset))
@@ -64,7 +67,7 @@ def find_correspondences(scene: Scene, identities: dict[tuple[str, int], np.ndar
     shared = {c: max([len(m) for p, m in raw_counts.items() if c in p], default=0) for c in obs.cameras}
     thresholds = pair_thresholds(conf, raw_counts)
     matches = {p: m for p, m in raw_counts.items() if len(m) >= thresholds["min_num_matches"]}
-    return Correspondences(obs, subset, raw_counts, matches, shared, thresholds)
+    return Correspondences(obs, subset, raw_counts, matches, shared, thresholds, adjustment_obs)
 
 
 def verify_pairs(scene: Scene, corr: Correspondences, conf: dict) -> VerifiedPairs:

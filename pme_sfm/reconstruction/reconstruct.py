@@ -24,7 +24,8 @@ driver of named steps, each returning a typed result that holds what later steps
 2. ``pairs.verify_pairs`` -> ``VerifiedPairs`` (two-view geometries, degenerate pairs, per camera figures)
 3. ``database.build_database`` -> ``ColmapDatabase`` (+ background SIFT)
 4. ``restarts.map_cameras`` -> ``MapperRuns`` (mapper in a child process, restarted until two runs agree)
-5. ``mapping.refine_model`` -> ``Refinement`` (merged tracks, bundle adjustment, pruned points)
+5. ``mapping.refine_model`` -> ``Refinement`` (merged tracks, bundle adjustment, pruned points), then
+   ``final_adjustment`` (long recordings: cameras adjusted over more frames than the mapper saw)
 6. ``triangulate_people`` -> ``People`` (``skeletons``: DLT, left/right repair, clean-up, rigidity check)
 7. ``scale.metric_world_frame`` -> ``WorldFrame`` (metric scale, world frame, origin camera)
 8. ``outputs.report_of`` / ``outputs.write_outputs`` (report.json written from the results)
@@ -50,6 +51,7 @@ from pme_sfm.export import outputs
 from pme_sfm.reconstruction import mapping
 from pme_sfm.reconstruction.correspondences import Observations, min_score_per_joint
 from pme_sfm.reconstruction.database import build_database, check_scene_feature_media
+from pme_sfm.reconstruction.final_adjustment import final_adjustment
 from pme_sfm.reconstruction.joints2d import clean_tracklet_joints
 from pme_sfm.reconstruction.pairs import find_correspondences, verify_pairs
 from pme_sfm.reconstruction.restarts import map_cameras
@@ -77,6 +79,9 @@ default_conf = {
                                       # spread (correspondences.mapping_frames); skeletons cover every frame.
                                       # None = every frame. 1000 synthetic frames: mapping 49.8 -> 12.7 s,
                                       # rotation 0.009 -> 0.013 deg (docs/scale.md)
+    "final_ba_frames": 3000,          # longer recordings: cameras and the joints of this many frames (evenly
+                                      # spread) bundle-adjusted from the mapper's cameras (final_adjustment);
+                                      # None = off. Skipped when the mapper saw every frame
     "mapper": "incremental",          # "incremental" (COLMAP) or "global" (GLOMAP)
     "max_reproj_error": 4.0,          # model points: drop observations beyond this, x joint_noise_px
     "min_track_length": 2,            # model points seen by fewer cameras are dropped; 2 keeps two-view
@@ -143,6 +148,7 @@ option_constraints = {
     "min_num_inliers": (OneOf(("auto",)), Number(5, 10**9, integer=True)),
     "min_inlier_ratio": FRACTION,
     "max_mapping_frames": (Number(2, 10**9, integer=True), None),
+    "final_ba_frames": (Number(2, 10**9, integer=True), None),
     "mapper": OneOf(("incremental", "global")),
     "max_reproj_error": _PX,
     "min_track_length": Number(2, 1000, integer=True),
@@ -276,6 +282,8 @@ def run_reconstruction(scene: Scene, identities: dict[tuple[str, int], np.ndarra
     lap("mapping_s", children=mapped.runs)
     refined = mapping.refine_model(mapped.model, db.image_ids, db.image_keys, conf, constant_poses=mapped.fixed)
     lap("bundle_adjustment_s")
+    final_adjustment(scene, corr, db, mapped, refined, conf)
+    lap("final_bundle_adjustment_s")
     people = triangulate_people(scene, identities, mapped.model, db, refined.cam_from_world, conf)
     lap("triangulation_s")
     people = clean_people(people, refined.cam_from_world, conf)

@@ -1,0 +1,100 @@
+"""Step 5b of ``reconstruct``: a final bundle adjustment over more frames than the mapper saw (no I/O).
+
+The mapper works on ``max_mapping_frames`` frames (500) of a long recording: its cost grows with every frame's
+joints. Which 500 frames it sees then moves the cameras by a few hundredths of a degree (0.038 deg between the
+3,000 and the 30,000-frame runs of one synthetic scene, docs/scale.md). This step starts from the mapper's
+cameras, DLT-triangulates the joints of ``final_ba_frames`` frames (evenly spread over the frames with people
+in two or more cameras, like the mapping frames) with them, and bundle-adjusts cameras and points together,
+intrinsics fixed: points dropped beyond ``max_reproj_error``, adjusted again. The mapper's model then keeps
+its points, re-adjusted to the final cameras (poses held). Recordings whose frames the mapper saw all
+(at most ``max_mapping_frames``) skip it: their model already is that adjustment.
+"""
+from __future__ import annotations
+
+import logging
+import time
+
+import numpy as np
+
+from pme_sfm.evaluation.metrics import rotation_error_deg
+from pme_sfm.reconstruction import mapping
+from pme_sfm.reconstruction.correspondences import Observations
+
+logger = logging.getLogger(__name__)
+
+
+def final_adjustment(scene, corr, db, mapped, refined, conf: dict) -> None:
+    """Adjust the cameras over ``corr.adjustment_observations`` when there are any (``refined`` and
+    ``mapped.model`` in place; the figures go to report.json "model_cleanup"["final_bundle_adjustment"])."""
+    if corr.adjustment_observations is None or mapped.fixed:
+        return
+    refined.cam_from_world, refined.stats["final_bundle_adjustment"] = adjust_cameras(
+        scene.cameras, corr.adjustment_observations, db.image_ids, mapped.model, refined.cam_from_world, conf)
+
+
+def adjust_cameras(cameras: dict, obs: Observations, image_ids: dict[str, int], model, cam_from_world: dict,
+                   conf: dict) -> tuple[dict, dict]:
+    """(cam_from_world after the adjustment, report.json figures); ``model`` (the mapper's) gets the new
+    poses and its points adjusted to them."""
+    tic = time.perf_counter()
+    noise = float(conf["joint_noise_px"])
+    rec = mapping.model_from_fixed_cameras(cameras, obs, image_ids, cam_from_world,
+                                           conf["triangulation_max_error"] * noise, conf["min_tri_angle_deg"],
+                                           conf["min_track_length"])
+    num_points = int(rec.num_points3D())
+    bundle_adjust(rec, loss_scale_px=noise)
+    adjusted = mapping.registered_cam_from_world(rec, image_ids)
+    set_poses(model, image_ids, adjusted)
+    bundle_adjust(model, constant_poses=True)
+    model.update_point_3d_errors()
+    names = sorted(adjusted)
+    change = max((rotation_error_deg(adjusted[b][0] @ adjusted[a][0].T, cam_from_world[b][0] @ cam_from_world[a][0].T)
+                  for i, a in enumerate(names) for b in names[i + 1:]), default=0.0)
+    frames = int(len(np.unique(np.concatenate([k[:, 0] for k in obs.keys.values()]))))
+    stats = {"frames": frames,
+             "rule": f"{frames} frames evenly spread over those with people in two or more cameras "
+                     f"(final_ba_frames {conf['final_ba_frames']}), from the mapper's cameras",
+             "points3D": num_points, "observations": int(sum(p.track.length() for p in rec.points3D.values())),
+             "largest_relative_rotation_change_deg": round(float(change), 5),
+             "seconds": round(time.perf_counter() - tic, 3)}
+    logger.info("final bundle adjustment over %d frames (%d points): relative rotations moved by %.4f deg at "
+                "most, %.1f s", stats["frames"], num_points, change, stats["seconds"])
+    return adjusted, stats
+
+
+def bundle_adjust(rec, constant_poses: bool = False, loss_scale_px: float | None = None) -> None:
+    """``mapping.bundle_adjust`` as the final adjustment needs it: from a start near the optimum, so it stops
+    once the cost changes by less than 1e-6 per iteration (Ceres' default; the mapper's runs go on to the
+    gradient tolerance), with a soft-L1 loss of scale ``loss_scale_px`` instead of pruning and adjusting twice."""
+    import pycolmap
+
+    opts = pycolmap.BundleAdjustmentOptions()
+    opts.refine_focal_length = opts.refine_principal_point = opts.refine_extra_params = False
+    opts.refine_rig_from_world = not constant_poses
+    opts.ceres.solver_options.function_tolerance = 1e-6
+    opts.ceres.solver_options.num_threads = 1  # reproducible, as the mapper
+    if loss_scale_px is not None:
+        opts.ceres.loss_function_type = pycolmap.LossFunctionType.SOFT_L1
+        opts.ceres.loss_function_scale = float(loss_scale_px)
+    opts.print_summary = False
+    if rec.num_points3D() == 0:
+        return
+    cfg = pycolmap.BundleAdjustmentConfig()  # the low-level adjuster: pycolmap.bundle_adjustment() resets the log level
+    for image_id, image in rec.images.items():
+        if image.has_pose:
+            cfg.add_image(image_id)
+    for camera_id in rec.cameras:
+        cfg.set_constant_cam_intrinsics(camera_id)
+    if not constant_poses:
+        cfg.fix_gauge(pycolmap.BundleAdjustmentGauge.TWO_CAMS_FROM_WORLD)
+    pycolmap.create_default_bundle_adjuster(opts, cfg, rec).solve()
+
+
+def set_poses(model, image_ids: dict[str, int], cam_from_world: dict) -> None:
+    """Give the model's registered images these cam_from_world poses (trivial rigs: frame pose = image pose)."""
+    import pycolmap
+
+    for name, (R, t) in cam_from_world.items():
+        image = model.image(image_ids[name])
+        model.frame(image.frame_id).rig_from_world = pycolmap.Rigid3d(
+            pycolmap.Rotation3d(np.asarray(R, float)), np.asarray(t, float).reshape(3))
