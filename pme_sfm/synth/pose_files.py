@@ -38,7 +38,7 @@ def reserve_features(det: CameraDetections, model) -> None:
         det.spurious_draws = model.reserve(len(det.spurious))
 
 
-def chunk_frames(num_people: int, detections_per_chunk: int = 20000) -> int:
+def chunk_frames(num_people: int, detections_per_chunk: int = 4000) -> int:
     """Frames per chunk: about ``detections_per_chunk`` people's features at a time."""
     return max(1, detections_per_chunk // max(num_people, 1))
 
