@@ -5,8 +5,9 @@ joints. Which 500 frames it sees then moves the cameras by a few hundredths of a
 3,000 and the 30,000-frame runs of one synthetic scene, docs/scale.md). This step starts from the mapper's
 cameras, DLT-triangulates the joints of ``final_ba_frames`` frames (evenly spread over the frames with people
 in two or more cameras, like the mapping frames) with them, and bundle-adjusts cameras and points together,
-intrinsics fixed: points dropped beyond ``max_reproj_error``, adjusted again. The mapper's model then keeps
-its points, re-adjusted to the final cameras (poses held). Recordings whose frames the mapper saw all
+intrinsics fixed, with a soft-L1 loss (the DLT has dropped views beyond ``triangulation_max_error``). The
+mapper's model then keeps its points, re-adjusted to the final cameras (poses held). When the mapper refined the
+intrinsics (the first pass of ``run --intrinsics``) the step is skipped. Recordings whose frames the mapper saw all
 (at most ``max_mapping_frames``) skip it: their model already is that adjustment.
 """
 from __future__ import annotations
@@ -27,6 +28,9 @@ def final_adjustment(scene, corr, db, mapped, refined, conf: dict) -> None:
     """Adjust the cameras over ``corr.adjustment_observations`` when there are any (``refined`` and
     ``mapped.model`` in place; the figures go to report.json "model_cleanup"["final_bundle_adjustment"])."""
     if corr.adjustment_observations is None or mapped.fixed:
+        return
+    if intrinsics_refined(mapped.model, scene.cameras, db.image_ids):  # run --intrinsics' first pass
+        refined.stats["final_bundle_adjustment"] = {"skipped": "the mapper refined the intrinsics"}
         return
     refined.cam_from_world, refined.stats["final_bundle_adjustment"] = adjust_cameras(
         scene.cameras, corr.adjustment_observations, db.image_ids, mapped.model, refined.cam_from_world, conf)
@@ -88,6 +92,17 @@ def bundle_adjust(rec, constant_poses: bool = False, loss_scale_px: float | None
     if not constant_poses:
         cfg.fix_gauge(pycolmap.BundleAdjustmentGauge.TWO_CAMS_FROM_WORLD)
     pycolmap.create_default_bundle_adjuster(opts, cfg, rec).solve()
+
+
+def intrinsics_refined(model, cameras: dict, image_ids: dict[str, int]) -> bool:
+    """True when a registered camera's intrinsics in ``model`` are not the scene's (the mapper refined them):
+    the adjustment's model is built from the scene's."""
+    for name, iid in image_ids.items():
+        if model.exists_image(iid) and model.image(iid).has_pose:
+            fitted = np.asarray(model.camera(model.image(iid).camera_id).params, float)
+            if not np.allclose(fitted, np.asarray(cameras[name].to_pycolmap(camera_id=iid).params, float)):
+                return True
+    return False
 
 
 def set_poses(model, image_ids: dict[str, int], cam_from_world: dict) -> None:
