@@ -75,10 +75,11 @@ default_conf = {
     "min_inlier_ratio": 0.35,         # ... and at least this fraction of its matches (true pairs 0.43-0.99 on
                                       # pose2sim, Shelf, pizza, synthetic; people who are not the same in both
                                       # views 0.18-0.79: a partial check, see docs/reliability.md)
-    "max_mapping_frames": 500,        # the COLMAP database holds the joints of at most this many frames, evenly
-                                      # spread (correspondences.mapping_frames); skeletons cover every frame.
-                                      # None = every frame. 1000 synthetic frames: mapping 49.8 -> 12.7 s,
-                                      # rotation 0.009 -> 0.013 deg (docs/scale.md)
+    "max_mapping_frames": 100,        # the COLMAP database holds the joints of at most this many frames, evenly
+                                      # spread (correspondences.mapping_frames); skeletons cover every frame,
+                                      # and the final BA (final_ba_frames) refines the cameras on more. None =
+                                      # every frame. Shelf (301 frames): mapper CPU 7.6 -> 1.7 s, rotation
+                                      # 0.532 -> 0.476 deg; 3000 synthetic frames 0.006 deg (docs/scale.md)
     "final_ba_frames": 3000,          # longer recordings: cameras and the joints of this many frames (evenly
                                       # spread) bundle-adjusted from the mapper's cameras (final_adjustment);
                                       # None = off. Skipped when the mapper saw every frame
