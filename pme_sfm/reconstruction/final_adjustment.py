@@ -1,7 +1,7 @@
 """Step 5b of ``reconstruct``: a final bundle adjustment over more frames than the mapper saw (no I/O).
 
-The mapper works on ``max_mapping_frames`` frames (500) of a long recording: its cost grows with every frame's
-joints. Which 500 frames it sees then moves the cameras by a few hundredths of a degree (0.038 deg between the
+The mapper works on ``max_mapping_frames`` frames (100) of a long recording: its cost grows with every frame's
+joints. Which frames it sees then moves the cameras by a few hundredths of a degree (0.038 deg between the
 3,000 and the 30,000-frame runs of one synthetic scene, docs/scale.md). This step starts from the mapper's
 cameras, DLT-triangulates the joints of ``final_ba_frames`` frames (evenly spread over the frames with people
 in two or more cameras, like the mapping frames) with them, and bundle-adjusts cameras and points together,
