@@ -2,6 +2,8 @@
 benchmarks in tools/). Linux first; elsewhere ``resource``'s figures."""
 from __future__ import annotations
 
+import time
+
 
 def cpu_seconds() -> float:
     """User + system CPU seconds of this process."""
@@ -21,3 +23,24 @@ def peak_memory_mb() -> float:
         import resource
 
         return round(resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024, 1)
+
+
+class StepLaps:
+    """Per step: seconds, CPU seconds (this process and the mapper's children: on a shared machine
+    the steadier figure) and the peak memory so far, for report.json's "timings_s", "cpu_s" and
+    "peak_memory_mb"."""
+
+    def __init__(self):
+        self.timings: dict[str, float] = {}
+        self.cpu: dict[str, float] = {}
+        self.peak_mb: dict[str, float] = {}
+        self._tic, self._cpu, self._child_peak_mb = time.perf_counter(), cpu_seconds(), 0.0
+
+    def __call__(self, name: str, children: list[dict] = ()) -> None:
+        """``children``: the usage ({"cpu_s", "peak_memory_mb"}) of the step's child processes."""
+        now, cpu = time.perf_counter(), cpu_seconds()
+        self._child_peak_mb = max([self._child_peak_mb] + [c["peak_memory_mb"] for c in children])
+        self.timings[name] = round(now - self._tic, 3)
+        self.cpu[name] = round(cpu - self._cpu + sum(c["cpu_s"] for c in children), 3)
+        self.peak_mb[name] = max(peak_memory_mb(), self._child_peak_mb)
+        self._tic, self._cpu = now, cpu

@@ -23,7 +23,7 @@ driver of named steps, each returning a typed result that holds what later steps
 1. ``pairs.find_correspondences`` -> ``Correspondences`` (joints, matches, pair thresholds)
 2. ``pairs.verify_pairs`` -> ``VerifiedPairs`` (two-view geometries, degenerate pairs, per camera figures)
 3. ``database.build_database`` -> ``ColmapDatabase`` (+ background SIFT)
-4. ``restarts.map_cameras`` -> ``MapperRuns`` (mapper in a child process, restarted until two runs agree)
+4. ``restarts.map_cameras`` -> ``MapperRuns`` (mapper in a child process; one run, or until two agree)
 5. ``mapping.refine_model`` -> ``Refinement`` (merged tracks, bundle adjustment, pruned points), then
    ``final_adjustment`` (long recordings: cameras adjusted over more frames than the mapper saw)
 6. ``triangulate_people`` -> ``People`` (``skeletons``: DLT, left/right repair, clean-up, rigidity check)
@@ -57,8 +57,8 @@ from pme_sfm.reconstruction.pairs import find_correspondences, verify_pairs
 from pme_sfm.reconstruction.restarts import map_cameras
 from pme_sfm.reconstruction.scale import metric_world_frame
 from pme_sfm.reconstruction.skeletons import clean_people, triangulate_people
-from pme_sfm.scene import Scene, check_identities, load_scene, read_identities
-from pme_sfm.usage import cpu_seconds, peak_memory_mb
+from pme_sfm.scene import Scene, check_identities, load_scene, read_fixed_cameras, read_identities
+from pme_sfm.usage import StepLaps, peak_memory_mb
 
 logger = logging.getLogger(__name__)
 
@@ -240,27 +240,6 @@ def check_camera_names(conf: dict, scene: Scene) -> None:
 
 # ----------------------------------------------------------------------------- the in-memory part
 
-class _Laps:
-    """Per step: seconds, CPU seconds (this process and the mapper's children: on a shared machine
-    the steadier figure) and the peak memory so far, for report.json's "timings_s", "cpu_s" and
-    "peak_memory_mb"."""
-
-    def __init__(self):
-        self.timings: dict[str, float] = {}
-        self.cpu: dict[str, float] = {}
-        self.peak_mb: dict[str, float] = {}
-        self._tic, self._cpu, self._child_peak_mb = time.perf_counter(), cpu_seconds(), 0.0
-
-    def __call__(self, name: str, children: list[dict] = ()) -> None:
-        """``children``: the usage ({"cpu_s", "peak_memory_mb"}) of the step's child processes."""
-        now, cpu = time.perf_counter(), cpu_seconds()
-        self._child_peak_mb = max([self._child_peak_mb] + [c["peak_memory_mb"] for c in children])
-        self.timings[name] = round(now - self._tic, 3)
-        self.cpu[name] = round(cpu - self._cpu + sum(c["cpu_s"] for c in children), 3)
-        self.peak_mb[name] = max(peak_memory_mb(), self._child_peak_mb)
-        self._tic, self._cpu = now, cpu
-
-
 def run_reconstruction(scene: Scene, identities: dict[tuple[str, int], np.ndarray], work_dir: Path,
                        config: dict | None = None) -> Reconstruction:
     """Correspondences -> verified pairs -> database -> mapping -> refinement -> skeletons -> metric
@@ -273,7 +252,7 @@ def run_reconstruction(scene: Scene, identities: dict[tuple[str, int], np.ndarra
     if not conf["fixed_cam_from_world"]:
         check_scene_feature_media(scene, conf["scene_features"])
     work_dir = Path(work_dir)
-    lap = _Laps()
+    lap = StepLaps()
     scene, _ = clean_tracklet_joints(scene, identities, conf["fix_2d_flips"], conf["smooth_2d_frames"],
                                      float(min_score_per_joint(conf["min_score"]).min()))
     corr = find_correspondences(scene, identities, conf)
@@ -332,19 +311,6 @@ def main(scene_dir, identities_path, out_dir, config: dict | None = None, scene:
                 res.report["num_points3D"], res.report["mean_reprojection_error_px"],
                 res.report["scale_factor"], time.perf_counter() - t0, out_dir)
     return out_dir
-
-
-def read_fixed_cameras(path: str | Path) -> dict:
-    """A gt/cameras.json-style file {"cameras": {name: {"R", "t"}}} -> fixed_cam_from_world."""
-    path = Path(path)
-    try:
-        data = json.loads(path.read_text())
-        return {n: [np.asarray(c["R"], float).reshape(3, 3).tolist(), np.asarray(c["t"], float).reshape(3).tolist()]
-                for n, c in data["cameras"].items()}
-    except FileNotFoundError:
-        raise InputError(f"{path}: file not found") from None
-    except (json.JSONDecodeError, KeyError, TypeError, ValueError, AttributeError) as e:
-        raise InputError(f"{path}: expected {{\"cameras\": {{name: {{\"R\": 3x3, \"t\": 3}}}}}} ({e})") from None
 
 
 def add_arguments(parser) -> None:

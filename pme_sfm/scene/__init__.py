@@ -29,4 +29,4 @@ from pme_sfm.scene.folder import (IMAGE_EXTENSIONS, VIDEO_EXTENSIONS, Scene, che
                                   find_media, load_scene, pose_frame_indices, write_scene)
 from pme_sfm.scene.results import (MAX_PERSON_ID, check_identities, read_identities, read_skeletons,  # noqa: F401
                                    write_identities, write_skeletons)
-from pme_sfm.scene.ground_truth import GroundTruth, read_gt, write_gt  # noqa: F401
+from pme_sfm.scene.ground_truth import GroundTruth, read_fixed_cameras, read_gt, write_gt  # noqa: F401

@@ -65,3 +65,15 @@ def read_gt(scene_root: str | Path) -> GroundTruth | None:
     if (gt_dir / "identities.jsonl").is_file():
         gt.identities = read_identities(gt_dir / "identities.jsonl")
     return gt
+
+
+def read_fixed_cameras(path: str | Path) -> dict:
+    """A gt/cameras.json-style file {"cameras": {name: {"R", "t"}}} -> reconstruct's ``fixed_cam_from_world``
+    ({name: [R 3x3, t 3]} as lists). InputError naming the file when it is missing or of another shape."""
+    path = Path(path)
+    data = load_json(path)
+    try:
+        return {n: [np.asarray(c["R"], float).reshape(3, 3).tolist(), np.asarray(c["t"], float).reshape(3).tolist()]
+                for n, c in data["cameras"].items()}
+    except (KeyError, TypeError, ValueError, AttributeError) as e:
+        raise InputError(f"{path}: expected {{\"cameras\": {{name: {{\"R\": 3x3, \"t\": 3}}}}}} ({e})") from None
