@@ -119,7 +119,8 @@ default_conf = {
     "seed": 0,                        # RANSAC and mapper seed (runs are reproducible)
     "mapper_restarts": 8,             # at most this many mapper runs (seeds seed, seed + 1, ...), stopping
                                       # when two agree (same cameras, observations within 1%) and both
-                                      # agree with the two-view geometries; the model that agrees with
+                                      # agree with the two-view geometries, or after one run that is
+                                      # enough (single_run_min_observations); the model that agrees with
                                       # them, registering the most cameras with the most observations, is
                                       # kept (on pose2sim 6 seeds in 10 end in a self-consistent model
                                       # 180 deg off, with 15% fewer observations)
