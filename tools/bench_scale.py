@@ -45,6 +45,7 @@ from pathlib import Path
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 import bench_clustering  # noqa: E402  (the clustering grid, a module of its own)
+from pme_sfm.evaluation.camera_metrics import relative_rotation_change_deg  # noqa: E402
 
 # ----------------------------------------------------------------------------- child processes
 
@@ -77,15 +78,6 @@ def run_child(stage: str, *args: str) -> dict:
 
 
 # ----------------------------------------------------------------------------- frames grid
-
-def relative_rotation_change_deg(poses_a: dict, poses_b: dict) -> float:
-    """Largest angle between the relative rotations R_j R_i^T of two runs (gauge-free), degrees."""
-    from pme_sfm.evaluation.metrics import rotation_error_deg
-
-    names = sorted(set(poses_a) & set(poses_b))
-    return max((rotation_error_deg(poses_a[j][0] @ poses_a[i][0].T, poses_b[j][0] @ poses_b[i][0].T)
-                for k, i in enumerate(names) for j in names[k + 1:]), default=float("nan"))
-
 
 def bench_length(work: Path, frames: int, identities: str, repeats: int, reuse: bool = False) -> dict:
     """Synthesis (unless ``reuse`` and ``work`` has the scene), matching and ``repeats``

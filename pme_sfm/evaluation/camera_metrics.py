@@ -21,6 +21,14 @@ def rotation_error_deg(R_a: np.ndarray, R_b: np.ndarray) -> float:
     return float(np.degrees(np.arctan2(sin, cos)))
 
 
+def relative_rotation_change_deg(poses_a: dict, poses_b: dict) -> float:
+    """Largest angle between the relative rotations R_j R_i^T of two sets of {camera: (R, t)} poses over
+    the cameras of both (gauge-free), degrees; NaN with fewer than two such cameras."""
+    names = sorted(set(poses_a) & set(poses_b))
+    return max((rotation_error_deg(poses_a[j][0] @ poses_a[i][0].T, poses_b[j][0] @ poses_b[i][0].T)
+                for k, i in enumerate(names) for j in names[k + 1:]), default=float("nan"))
+
+
 def camera_errors(est: dict, gt: dict, align: str = "similarity",
                   points_est: np.ndarray | None = None, points_gt: np.ndarray | None = None) -> dict:
     """Camera pose errors of an estimate against GT, after an optional similarity alignment.

@@ -17,11 +17,13 @@ import time
 
 import numpy as np
 
-from pme_sfm.evaluation.metrics import rotation_error_deg
+from pme_sfm.evaluation.camera_metrics import relative_rotation_change_deg
 from pme_sfm.reconstruction import mapping
 from pme_sfm.reconstruction.correspondences import Observations
 
 logger = logging.getLogger(__name__)
+
+FUNCTION_TOLERANCE = 1e-6  # Ceres' default; relative cost change per iteration at which the adjustment stops
 
 
 def final_adjustment(scene, corr, db, mapped, refined, conf: dict) -> None:
@@ -46,14 +48,14 @@ def adjust_cameras(cameras: dict, obs: Observations, image_ids: dict[str, int], 
                                            conf["triangulation_max_error"] * noise, conf["min_tri_angle_deg"],
                                            conf["min_track_length"])
     num_points = int(rec.num_points3D())
-    bundle_adjust(rec, loss_scale_px=noise)
+    # from a start near the optimum: stop once the cost changes by < 1e-6 (the mapper's runs go on to the
+    # gradient tolerance), with a soft-L1 loss instead of pruning and adjusting twice
+    mapping.bundle_adjust(rec, function_tolerance=FUNCTION_TOLERANCE, loss_scale_px=noise)
     adjusted = mapping.registered_cam_from_world(rec, image_ids)
     set_poses(model, image_ids, adjusted)
-    bundle_adjust(model, constant_poses=True)
+    mapping.bundle_adjust(model, constant_poses=True, function_tolerance=FUNCTION_TOLERANCE)
     model.update_point_3d_errors()
-    names = sorted(adjusted)
-    change = max((rotation_error_deg(adjusted[b][0] @ adjusted[a][0].T, cam_from_world[b][0] @ cam_from_world[a][0].T)
-                  for i, a in enumerate(names) for b in names[i + 1:]), default=0.0)
+    change = relative_rotation_change_deg(adjusted, cam_from_world)
     frames = int(len(np.unique(np.concatenate([k[:, 0] for k in obs.keys.values()]))))
     stats = {"frames": frames,
              "rule": f"{frames} frames evenly spread over those with people in two or more cameras "
@@ -64,34 +66,6 @@ def adjust_cameras(cameras: dict, obs: Observations, image_ids: dict[str, int], 
     logger.info("final bundle adjustment over %d frames (%d points): relative rotations moved by %.4f deg at "
                 "most, %.1f s", stats["frames"], num_points, change, stats["seconds"])
     return adjusted, stats
-
-
-def bundle_adjust(rec, constant_poses: bool = False, loss_scale_px: float | None = None) -> None:
-    """``mapping.bundle_adjust`` as the final adjustment needs it: from a start near the optimum, so it stops
-    once the cost changes by less than 1e-6 per iteration (Ceres' default; the mapper's runs go on to the
-    gradient tolerance), with a soft-L1 loss of scale ``loss_scale_px`` instead of pruning and adjusting twice."""
-    import pycolmap
-
-    opts = pycolmap.BundleAdjustmentOptions()
-    opts.refine_focal_length = opts.refine_principal_point = opts.refine_extra_params = False
-    opts.refine_rig_from_world = not constant_poses
-    opts.ceres.solver_options.function_tolerance = 1e-6
-    opts.ceres.solver_options.num_threads = 1  # reproducible, as the mapper
-    if loss_scale_px is not None:
-        opts.ceres.loss_function_type = pycolmap.LossFunctionType.SOFT_L1
-        opts.ceres.loss_function_scale = float(loss_scale_px)
-    opts.print_summary = False
-    if rec.num_points3D() == 0:
-        return
-    cfg = pycolmap.BundleAdjustmentConfig()  # the low-level adjuster: pycolmap.bundle_adjustment() resets the log level
-    for image_id, image in rec.images.items():
-        if image.has_pose:
-            cfg.add_image(image_id)
-    for camera_id in rec.cameras:
-        cfg.set_constant_cam_intrinsics(camera_id)
-    if not constant_poses:
-        cfg.fix_gauge(pycolmap.BundleAdjustmentGauge.TWO_CAMS_FROM_WORLD)
-    pycolmap.create_default_bundle_adjuster(opts, cfg, rec).solve()
 
 
 def intrinsics_refined(model, cameras: dict, image_ids: dict[str, int]) -> bool:

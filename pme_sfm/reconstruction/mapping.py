@@ -165,11 +165,14 @@ def merge_split_tracks(rec, image_keys: dict[int, np.ndarray]) -> int:
 
 def bundle_adjust(rec, constant_poses: bool = False, max_num_iterations: int = 100,
                   refine_intrinsics: tuple[bool, bool, bool] = (False, False, False),
-                  constant_cameras=None) -> None:
+                  constant_cameras=None, function_tolerance: float = 0.0,
+                  loss_scale_px: float | None = None) -> None:
     """Global BA of every posed image (one thread, reproducible as the mapper).
 
     ``refine_intrinsics``: (focal length, principal point, extra params) refined; ``constant_cameras``: the
     camera ids whose intrinsics are held (None = all of them); ``constant_poses``: poses held too.
+    ``function_tolerance``: Ceres stops once the cost changes by less than this (relative; 0 = run to the
+    gradient tolerance, as the mapper's runs); ``loss_scale_px``: a soft-L1 loss of this scale (None = squared).
     """
     import pycolmap
 
@@ -177,6 +180,10 @@ def bundle_adjust(rec, constant_poses: bool = False, max_num_iterations: int = 1
     opts.refine_focal_length, opts.refine_principal_point, opts.refine_extra_params = refine_intrinsics
     opts.refine_rig_from_world = not constant_poses
     opts.ceres.solver_options.max_num_iterations = int(max_num_iterations)
+    opts.ceres.solver_options.function_tolerance = float(function_tolerance)
+    if loss_scale_px is not None:
+        opts.ceres.loss_function_type = pycolmap.LossFunctionType.SOFT_L1
+        opts.ceres.loss_function_scale = float(loss_scale_px)
     opts.print_summary = False
     opts.ceres.solver_options.num_threads = 1  # reproducible, as the mapper
     if rec.num_points3D() == 0:
