@@ -81,7 +81,7 @@ def load_scene(root: str | Path, require_poses: bool = True, features: bool = Tr
         return scene
     feature_dims: dict[int, Path] = {}
     without_features: Path | None = None  # a file whose people carry no feature
-    for cam_dir in sorted(p for p in poses_dir.iterdir() if p.is_dir() and not p.name.startswith(".")):
+    for cam_dir in camera_pose_dirs(poses_dir):
         if cam_dir.name not in cameras:
             raise InputError(f"{cam_dir}: camera {cam_dir.name!r} is not in {cameras_path} "
                              f"(cameras there: {sorted(cameras)})")
@@ -117,8 +117,13 @@ def pose_frame_indices(root: str | Path) -> list[int]:
     poses_dir = Path(root) / "poses"
     if not poses_dir.is_dir():
         return []
-    return sorted({frame_index_from_name(path) for cam_dir in poses_dir.iterdir()
-                   if cam_dir.is_dir() and not cam_dir.name.startswith(".") for path in cam_dir.glob("*.json")})
+    return sorted({frame_index_from_name(path) for cam_dir in camera_pose_dirs(poses_dir)
+                   for path in cam_dir.glob("*.json")})
+
+
+def camera_pose_dirs(poses_dir: Path) -> list[Path]:
+    """``poses/<camera>/`` folders, sorted; hidden ones (e.g. a stage's temporaries) are not cameras."""
+    return sorted(p for p in poses_dir.iterdir() if p.is_dir() and not p.name.startswith("."))
 
 
 def check_inside_image(path: Path, frame: PoseFrame, camera: Camera) -> None:
