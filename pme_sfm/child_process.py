@@ -25,12 +25,26 @@ class ChildTimeout(StageError):
     """The call did not finish within its time limit (the child was ended)."""
 
 
+# what the children run, loaded once in the server: each child then starts in 0.02 s, not 0.12 s
+_PRELOAD = ["pme_sfm", "pycolmap", "pme_sfm.reconstruction.mapping"]
+
+
 def _context():
     # forkserver: children fork from a clean server that has pycolmap loaded, not from a parent
     # that may hold OpenCV / onnxruntime threads (fork) and without re-importing everything (spawn)
     ctx = mp.get_context("forkserver")
-    ctx.set_forkserver_preload(["pme_sfm", "pycolmap"])
+    ctx.set_forkserver_preload(_PRELOAD)
     return ctx
+
+
+def prestart() -> None:
+    """Start the server that children fork from now, so that its imports (about 0.5 s) overlap the
+    work before the first ``call`` instead of delaying it. Idempotent."""
+    from multiprocessing import forkserver
+
+    _context()
+    with _without_main_module():
+        forkserver.ensure_running()
 
 
 @contextlib.contextmanager

@@ -302,6 +302,31 @@ def reprojection_px(P: np.ndarray, X: np.ndarray, uv: np.ndarray, focal_px: np.n
     return np.where((Xc[..., 2] > 0) & np.isfinite(e), e, 1e9)
 
 
+def _pair_hypothesis_blocks(valid: np.ndarray, max_rows: int = 200_000):
+    """(point indices, first view, second view) [M] of every point seen by both views of a pair,
+    pairs in order (0, 1), (0, 2), ..., in blocks of at most about ``max_rows`` rows (bounded memory)."""
+    block, size = [], 0
+    c = valid.shape[1]
+    for a in range(c):
+        for b in range(a + 1, c):
+            idx = np.flatnonzero(valid[:, a] & valid[:, b])
+            if len(idx):
+                block.append((idx, a, b))
+                size += len(idx)
+            if size >= max_rows:
+                yield _block_arrays(block)
+                block, size = [], 0
+    if block:
+        yield _block_arrays(block)
+
+
+def _block_arrays(block):
+    keys = np.concatenate([idx for idx, _, _ in block])
+    first = np.concatenate([np.full(len(idx), a) for idx, a, _ in block])
+    second = np.concatenate([np.full(len(idx), b) for idx, _, b in block])
+    return keys, first, second
+
+
 def triangulate_dlt(cam_from_world: np.ndarray, uv: np.ndarray, valid: np.ndarray, focal_px: np.ndarray,
                     max_error_px: float, min_angle_deg: float = 1.0, weights: np.ndarray | None = None,
                     num_refinements: int = 3):
@@ -325,19 +350,26 @@ def triangulate_dlt(cam_from_world: np.ndarray, uv: np.ndarray, valid: np.ndarra
     w = np.where(valid, np.maximum(w, 1e-3), 0.0)
     best = np.full(n, -np.inf)
     inl = np.zeros((n, c), bool)
-    for a in range(c):
-        for b in range(a + 1, c):
-            idx = np.flatnonzero(valid[:, a] & valid[:, b])
-            if len(idx) == 0:
-                continue
-            Xp = linear_triangulation(P[[a, b]], uv[idx][:, [a, b]], np.ones((len(idx), 2)))
-            ok = valid[idx] & (reprojection_px(P, Xp, uv[idx], focal_px) <= max_error_px)
-            ok &= ok[:, [a]] & ok[:, [b]]  # the pair must explain itself
-            # tiny tie-break towards more views, then towards the lower pair index (deterministic)
-            support = np.where(ok.any(1), (w[idx] * ok).sum(1) + 1e-6 * ok.sum(1), -np.inf)
-            better = support > best[idx]
-            best[idx[better]] = support[better]
-            inl[idx[better]] = ok[better]
+    for keys, first, second in _pair_hypothesis_blocks(valid):
+        # every (point, view pair) of the block triangulated at once, as linear_triangulation would
+        Pa, Pb = P[first], P[second]
+        ua, ub = uv[keys, first], uv[keys, second]
+        A = np.stack([ua[:, 0:1] * Pa[:, 2] - Pa[:, 0], ub[:, 0:1] * Pb[:, 2] - Pb[:, 0],
+                      ua[:, 1:2] * Pa[:, 2] - Pa[:, 1], ub[:, 1:2] * Pb[:, 2] - Pb[:, 1]], axis=1)
+        with np.errstate(divide="ignore", invalid="ignore"):
+            Xh = smallest_right_singular_vectors(A)
+            Xp = Xh[:, :3] / Xh[:, 3:4]
+        ok = valid[keys] & (reprojection_px(P, Xp, uv[keys], focal_px) <= max_error_px)
+        rows = np.arange(len(keys))
+        ok &= ok[rows, first][:, None] & ok[rows, second][:, None]  # the pair must explain itself
+        # tiny tie-break towards more views, then towards the lower pair index (deterministic)
+        support = np.where(ok.any(1), (w[keys] * ok).sum(1) + 1e-6 * ok.sum(1), -np.inf)
+        # per point, the first pair (in pair order) with the most support: the order a loop over pairs keeps
+        order = np.lexsort((rows, -support, keys))
+        head = order[np.r_[True, keys[order][1:] != keys[order][:-1]]]
+        better = support[head] > best[keys[head]]
+        best[keys[head[better]]] = support[head[better]]
+        inl[keys[head[better]]] = ok[head[better]]
     X = np.full((n, 3), np.nan)
     err = np.full((n, c), 1e9)
     active = np.flatnonzero(inl.sum(1) >= 2)

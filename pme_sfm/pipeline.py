@@ -69,12 +69,14 @@ def main(scene_dir: str | Path, out_dir: str | Path, config: dict | None = None)
     from pme_sfm.atomic import check_output_dir
     from pme_sfm.detect import detect_people
     from pme_sfm.scene import load_scene
+    from pme_sfm import child_process
 
     conf = merge_conf(config)  # every stage's options and the output folder before the long stages
     scene_dir, out_dir = Path(scene_dir), Path(out_dir)
     if not (scene_dir / "cameras.json").is_file():
         raise InputError(f"{scene_dir / 'cameras.json'}: missing; a scene needs cameras.json")
     check_output_dir(out_dir, [scene_dir], replace=False)
+    child_process.prestart()  # the mapper's child process server loads while the first stages run
     if conf["view"]:
         from pme_sfm.viewer import require_rerun
 

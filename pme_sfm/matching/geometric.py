@@ -72,6 +72,8 @@ default_conf = {
                                    # has fewer than this many, then only to connect the camera graph;
                                    # None = every pair (with <= 7 cameras every pair anyway)
     "tracking": {"max_length": None, "max_gap_frames": 2},  # passed to track_camera
+    "threads": 0,                  # camera pairs' geometries estimated in this many threads (0 = CPU
+                                   # cores); the same geometries whatever the number
 }
 
 
@@ -113,6 +115,7 @@ option_constraints = {
     "min_link_votes": (Number(1, 10**6, integer=True), None),
     "pair_graph_degree": (Number(1, 10**4, integer=True), None),
     "tracking": OBJECT,
+    "threads": Number(0, 1024, integer=True),
 }
 tracking_constraints = {"max_length": (COUNT, None), "max_gap_frames": Number(0, 1000, integer=True)}
 

@@ -10,6 +10,9 @@ from __future__ import annotations
 
 import itertools
 import logging
+import os
+from collections import deque
+from concurrent.futures import ThreadPoolExecutor
 
 import numpy as np
 
@@ -51,26 +54,51 @@ def estimate_all(cameras, poses, tracks, conf, norm, labels=None, previous=None)
             c = component[c]
         return c
 
+    def needed(phase, cam_a, cam_b):
+        # monotone: a pair not needed now stays unneeded as geometries are added (counts only grow,
+        # components only merge), so deciding again when its turn comes gives the sequential order's answer
+        if (cam_a, cam_b) in tried:
+            return False
+        if degree is not None and phase == "degree" and min(count[cam_a], count[cam_b]) >= degree:
+            return False
+        return not (phase == "connect" and root(cam_a) == root(cam_b))
+
+    def estimate(cam_a, cam_b, corr):
+        return _estimate_pair(cameras, cam_a, cam_b, corr, conf, labels is not None,
+                              (previous or {}).get((cam_a, cam_b)))
+
     tried = set()
-    for phase in ("degree", "connect"):
-        for _, cam_a, cam_b, corr in candidates:
-            if (cam_a, cam_b) in tried:
-                continue
-            if degree is not None and phase == "degree" and min(count[cam_a], count[cam_b]) >= degree:
-                continue
-            if phase == "connect" and root(cam_a) == root(cam_b):
-                continue
-            tried.add((cam_a, cam_b))
-            geom = _estimate_pair(cameras, cam_a, cam_b, corr, conf, labels is not None, (previous or {}).get((cam_a, cam_b)))
-            if geom is None:
-                logger.debug("cameras %s-%s: no consistent epipolar geometry", cam_a, cam_b)
-                continue
-            out[(cam_a, cam_b)] = geom
-            count[cam_a] += 1
-            count[cam_b] += 1
-            component[root(cam_a)] = root(cam_b)
-        if degree is None:
-            break
+    threads = int(conf.get("threads") or 0) or os.cpu_count() or 1
+    # OpenCV's RANSAC and USAC are deterministic per call and release the GIL: the next pairs are
+    # estimated ahead in threads, each result taken in the sequential order (the same geometries)
+    with ThreadPoolExecutor(max_workers=threads) as pool:
+        for phase in ("degree", "connect"):
+            ahead = deque()
+            queue = iter(candidates)
+            while True:
+                while len(ahead) < threads:
+                    cand = next(queue, None)
+                    if cand is None:
+                        break
+                    if needed(phase, cand[1], cand[2]):
+                        ahead.append((cand, pool.submit(estimate, *cand[1:])))
+                if not ahead:
+                    break
+                (_, cam_a, cam_b, _), future = ahead.popleft()
+                if not needed(phase, cam_a, cam_b):
+                    future.cancel()
+                    continue
+                tried.add((cam_a, cam_b))
+                geom = future.result()
+                if geom is None:
+                    logger.debug("cameras %s-%s: no consistent epipolar geometry", cam_a, cam_b)
+                    continue
+                out[(cam_a, cam_b)] = geom
+                count[cam_a] += 1
+                count[cam_b] += 1
+                component[root(cam_a)] = root(cam_b)
+            if degree is None:
+                break
     logger.info("pair geometries: %d of %d camera pairs tried, %d found", len(tried), len(candidates), len(out))
     return {pair: out[pair] for pair in itertools.combinations(names, 2) if pair in out}
 

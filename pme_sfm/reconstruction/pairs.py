@@ -4,6 +4,8 @@ that explain a failure to register (no I/O)."""
 from __future__ import annotations
 
 import logging
+import os
+from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass
 
 import numpy as np
@@ -75,14 +77,24 @@ def verify_pairs(scene: Scene, corr: Correspondences, conf: dict) -> VerifiedPai
     few inliers or too low an inlier ratio are left out. ``conf`` holds the resolved thresholds."""
     obs, noise = corr.observations, float(conf["joint_noise_px"])
     geometries, degenerate = {}, {}
-    for (a, b), m in corr.matches.items():
+
+    def verify(pair):
+        (a, b), m = pair
         spread = min(thinnest_spread_px(obs.xy[a][m[:, 0]]), thinnest_spread_px(obs.xy[b][m[:, 1]]))
+        if spread < noise:
+            return spread, None
+        return spread, estimate_essential(scene.cameras[a], scene.cameras[b], obs.xy[a][m[:, 0]],
+                                          obs.xy[b][m[:, 1]], max_error_px=conf["two_view_max_error"] * noise,
+                                          confidence=conf["two_view_confidence"], seed=conf["seed"])
+
+    # OpenCV's RANSAC is deterministic per call and releases the GIL: pairs in threads, the same results
+    threads = int(conf.get("threads") or 0) or os.cpu_count() or 1
+    with ThreadPoolExecutor(max_workers=threads) as pool:
+        results = list(pool.map(verify, corr.matches.items()))
+    for ((a, b), m), (spread, geo) in zip(corr.matches.items(), results):
         if spread < noise:
             degenerate[f"{a}-{b}"] = round(spread, 3)
             continue
-        geo = estimate_essential(scene.cameras[a], scene.cameras[b], obs.xy[a][m[:, 0]], obs.xy[b][m[:, 1]],
-                                 max_error_px=conf["two_view_max_error"] * noise,
-                                 confidence=conf["two_view_confidence"], seed=conf["seed"])
         n_in = 0 if geo is None else int(geo.inliers.sum())
         logger.debug("pair %s-%s: %d matches, %d inliers", a, b, len(m), n_in)
         # unrelated people fit an essential matrix by chance at a ratio near 0.3, true matches at 0.6+

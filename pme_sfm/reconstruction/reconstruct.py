@@ -42,7 +42,7 @@ from pathlib import Path
 
 import numpy as np
 
-from pme_sfm import skeleton
+from pme_sfm import child_process, skeleton
 from pme_sfm.atomic import staged_outputs
 from pme_sfm.errors import InputError, ReconstructionError
 from pme_sfm.options import (BOOL, command_line_options, FRACTION, OBJECT, POSITIVE, TEXT, Items, ListOf, Number, OneOf,
@@ -68,6 +68,7 @@ default_conf = {
     "joint_noise_px": 3.0,            # expected 2D joint error; every pixel threshold is a multiple of it
     "two_view_max_error": 3.0,        # essential-matrix RANSAC threshold, x joint_noise_px
     "two_view_confidence": 0.9999,    # RANSAC confidence
+    "threads": 0,                     # camera pairs verified in this many threads (0 = CPU cores)
     "min_num_matches": "auto",        # matched joints for a camera pair to be used; auto = half the median
                                       # pair's matches, clipped to 12..30 (30 on video, lower on one instant)
     "min_num_inliers": "auto",        # two-view inliers for a pair to be used (also the mapper's
@@ -149,6 +150,7 @@ option_constraints = {
     "joint_noise_px": Number(0, 100, low_open=True),
     "two_view_max_error": _PX,
     "two_view_confidence": Number(0, 1, low_open=True, high_open=True),
+    "threads": Number(0, 1024, integer=True),
     "min_num_matches": (OneOf(("auto",)), Number(5, 10**9, integer=True)),
     "min_num_inliers": (OneOf(("auto",)), Number(5, 10**9, integer=True)),
     "min_inlier_ratio": FRACTION,
@@ -293,6 +295,7 @@ def main(scene_dir, identities_path, out_dir, config: dict | None = None, scene:
     ``scene``: SCENE already read by ``load_scene`` (the pipeline reads it once for every stage)."""
     conf = merge_conf(config)
     t0 = time.perf_counter()
+    child_process.prestart()  # the mapper's child process server loads while the scene is read
     # the features are the matching stage's
     scene = scene.without_features() if scene is not None else load_scene(scene_dir, features=False)
     identities = read_identities(identities_path)
