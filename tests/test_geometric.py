@@ -252,3 +252,21 @@ def test_short_recording_matches_with_the_defaults(tmp_path):
     assert score["f_score"] >= 0.95, score
     with pytest.raises(ValueError, match="min_common_frames"):
         match_by_geometry(scene.cameras, scene.poses, config={"min_common_frames": 1})
+
+
+def test_pair_geometries_in_threads_are_the_sequential_ones(synth_scene):
+    """The camera graph's pairs estimated ahead in threads: the same pairs and geometries, bit for bit,
+    as one thread (the graph's choices depend on the earlier pairs' results)."""
+    from pme_sfm.scene import load_scene
+
+    scene = load_scene(synth_scene("default", num_frames=30, num_cameras=10, features=False))
+    results = {}
+    for threads in (1, 2, 3):
+        geoms = estimate_pair_geometries(scene.cameras, scene.poses, config={"pair_graph_degree": 3,
+                                                                               "threads": threads})
+        results[threads] = {pair: (g.E, g.num_inliers) for pair, g in geoms.items()}
+    assert 9 <= len(results[1]) < 45  # a spanning set, not all 45 pairs
+    for threads in (2, 3):
+        assert results[threads].keys() == results[1].keys()
+        for pair, (E, n) in results[1].items():
+            assert np.array_equal(results[threads][pair][0], E) and results[threads][pair][1] == n

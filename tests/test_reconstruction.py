@@ -434,3 +434,20 @@ def test_mapping_on_a_subset_of_frames_keeps_cameras_and_covers_every_frame(scen
     errors = {name: camera_errors(read_cam_from_world(out), gt.cam_from_world) for name, out in
               (("full", full), ("part", part))}
     assert errors["part"]["rotation_deg_max"] < errors["full"]["rotation_deg_max"] + 0.2
+
+
+def test_pair_verification_in_threads_is_the_sequential_one(synth_scene):
+    """Camera pairs verified in threads (RANSAC per pair): the same geometries and inliers as one thread."""
+    from pme_sfm.reconstruction.pairs import find_correspondences, verify_pairs
+
+    root = synth_scene("default", num_frames=20, num_cameras=8, features=False)
+    s, ids = load_scene(root), read_identities(root / "gt" / "identities.jsonl")
+    verified = {}
+    for threads in (1, 2):
+        conf = reconstruct.merge_conf({"threads": threads})
+        corr = find_correspondences(s, ids, conf)
+        verified[threads] = verify_pairs(s, corr, {**conf, **corr.thresholds}).geometries
+    assert len(verified[1]) == 28  # all pairs of 8 cameras
+    assert verified[2].keys() == verified[1].keys()
+    for pair, g in verified[1].items():
+        assert np.array_equal(verified[2][pair].E, g.E) and np.array_equal(verified[2][pair].inliers, g.inliers)

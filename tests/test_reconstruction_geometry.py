@@ -346,3 +346,56 @@ def test_frustum_corners_project_onto_the_image_corners(model, params):
     # (OpenCV's undistortion is iterative: a fraction of a pixel at the corners of a strongly distorted lens)
     np.testing.assert_allclose(cam.project(points_cam), [[-0.5, -0.5], [1279.5, -0.5], [1279.5, 719.5], [-0.5, 719.5]],
                                atol=1e-3 if model == "PINHOLE" else 0.25)
+
+
+def _dlt_hypotheses_by_loop(P, uv, valid, focal_px, max_error_px, w):
+    """The robust DLT's pair hypotheses one view pair at a time (the reference of the batched code)."""
+    n, c = valid.shape
+    w = np.where(valid, np.maximum(w, 1e-3), 0.0)
+    best, inl = np.full(n, -np.inf), np.zeros((n, c), bool)
+    for a in range(c):
+        for b in range(a + 1, c):
+            idx = np.flatnonzero(valid[:, a] & valid[:, b])
+            if not len(idx):
+                continue
+            Xp = geometry.linear_triangulation(P[[a, b]], uv[idx][:, [a, b]], np.ones((len(idx), 2)))
+            ok = valid[idx] & (geometry.reprojection_px(P, Xp, uv[idx], focal_px) <= max_error_px)
+            ok &= ok[:, [a]] & ok[:, [b]]
+            support = np.where(ok.any(1), (w[idx] * ok).sum(1) + 1e-6 * ok.sum(1), -np.inf)
+            better = support > best[idx]
+            best[idx[better]], inl[idx[better]] = support[better], ok[better]
+    return inl
+
+
+@pytest.mark.parametrize("num_cameras, block_rows", [(3, 200_000), (12, 200_000), (12, 50)])
+def test_robust_dlt_batched_hypotheses_choose_as_a_loop_over_pairs(num_cameras, block_rows, monkeypatch):
+    """All view pairs' hypotheses at once (in blocks of rows) pick each point's inliers as a loop over the
+    pairs in order would, ties and outliers included, and give the loop's points bit for bit."""
+    rng = np.random.default_rng(num_cameras)
+    P = []
+    for k in range(num_cameras):
+        a = 2 * np.pi * k / num_cameras
+        C = np.array([4 * np.cos(a), 4 * np.sin(a), 1.5])
+        z = -C / np.linalg.norm(C)
+        x = np.cross(z, [0, 0, 1.0]); x /= np.linalg.norm(x)
+        R = np.stack([x, np.cross(z, x), z])
+        P.append(np.c_[R, -R @ C])
+    P = np.stack(P)
+    X = rng.uniform(-1, 1, (300, 3))
+    Xc = np.einsum("cij,nj->nci", P[:, :, :3], X) + P[None, :, :, 3]
+    uv = Xc[..., :2] / Xc[..., 2:3] + rng.normal(0, 0.001, (300, num_cameras, 2))
+    uv[rng.random((300, num_cameras)) < 0.15] += 0.05  # gross outliers (50 px)
+    valid = rng.random((300, num_cameras)) < 0.8
+    w = rng.choice([0.5, 1.0], (300, num_cameras))  # equal weights: ties between pairs
+    focal = np.full(num_cameras, 1000.0)
+    expected = _dlt_hypotheses_by_loop(P, uv, valid, focal, 4.0, w)
+    real = geometry._pair_hypothesis_blocks
+    monkeypatch.setattr(geometry, "_pair_hypothesis_blocks", lambda v: real(v, max_rows=block_rows))
+    est, used, _ = geometry.triangulate_dlt(P, uv, valid, focal, 4.0, weights=w, num_refinements=0)
+    # no refinement: each point is the DLT on the chosen pair hypothesis' inliers
+    seen = expected.sum(1) >= 2
+    assert seen.sum() > 200
+    ref = geometry.linear_triangulation(P, uv[seen], expected[seen].astype(float))
+    finite = np.isfinite(est[seen]).all(1)
+    assert finite.mean() > 0.95
+    assert np.array_equal(est[seen][finite], ref[finite])
