@@ -16,7 +16,11 @@ identities.jsonl (e.g. ``tools/eval_real.py``'s OUT/pose2sim/scene and OUT/pose2
    changed scene, with the defaults. "own": each joint keeps its own residual (s = 1 gives the real
    joints back, restricted to those triangulated); "shuffled": the residual vectors are permuted over
    all joints (seeds), which keeps their sizes and removes their pattern (a joint type's or a
-   tracklet's consistent offset). Joints that did not triangulate get score 0.
+   tracklet's consistent offset); "own - camera shift": each keeps its own residual minus its camera's
+   mean residual (an image-wide shift per camera, e.g. a principal point or a time offset against the
+   calibration, taken out); "own - camera x joint shift": minus the mean residual of its joint type in
+   its camera (a model's view-dependent offset of a joint, taken out). Joints that did not triangulate
+   get score 0.
 The table gives the residuals' median and the largest / median camera rotation error after a
 similarity alignment, the largest position error relative to the camera spread (as ``eval_real``).
 So it answers: how good must the 2D joints be for the cameras to reach a target, on this scene's
@@ -81,17 +85,25 @@ def consistent_people(scene, identities: dict, cam_from_world: dict, min_score: 
             for key, v in out.items()}
 
 
-def residual_scene(scene, consistent: dict, scale: float, shuffle_seed: int | None):
-    """The scene's poses with every consistent joint at projection + scale x residual (the residuals
-    permuted over all joints with ``shuffle_seed``; None = each its own) and every other joint of a
-    matched view at score 0. Returns (poses, median residual px before scaling)."""
+def residual_scene(scene, consistent: dict, scale: float, kind: str, shuffle_seed: int | None):
+    """The scene's poses with every consistent joint at projection + scale x residual and every other
+    joint of a matched view at score 0. ``kind``: "own" (each joint its own residual), "shuffled"
+    (the residuals permuted over all joints with ``shuffle_seed``), "own - camera shift" (each its own
+    minus the mean residual of its camera). Returns (poses, median residual px before scaling)."""
     from pme_sfm.scene import PoseFrame
 
     order = sorted(consistent)
     residuals = np.concatenate([scene.poses[c][f].keypoints[consistent[(c, f)][0], consistent[(c, f)][1], :2]
                                 - consistent[(c, f)][2] for c, f in order])
-    if shuffle_seed is not None:
+    if kind == "shuffled":
         residuals = residuals[np.random.default_rng(shuffle_seed).permutation(len(residuals))]
+    elif kind in ("own - camera shift", "own - camera x joint shift"):
+        # the mean residual of each camera (or of each joint type in each camera) taken out
+        group = np.concatenate([[f"{c}" if kind == "own - camera shift" else f"{c}/{j}" for j in consistent[(c, f)][1]]
+                                for c, f in order])
+        group = np.unique(group, return_inverse=True)[1]
+        shift = np.stack([np.bincount(group, weights=residuals[:, k]) / np.bincount(group) for k in range(2)], 1)
+        residuals = residuals - shift[group]
     poses = {c: {f: PoseFrame(pf.keypoints.copy(), pf.features) for f, pf in frames.items()}
              for c, frames in scene.poses.items()}
     start = 0
@@ -152,10 +164,12 @@ def main() -> int:
     print("|---|---|---|---|---|---|---|---|")
     rows = []
     for scale in [float(s) for s in args.scales.split(",")]:
-        variants = [("own", None)] + ([("shuffled", int(s)) for s in args.seeds.split(",")] if scale > 0 else [])
+        variants = [("own", None)] + ([("own - camera shift", None), ("own - camera x joint shift", None)] + [("shuffled", int(s)) for s in
+                                                                           args.seeds.split(",")] if scale > 0 else [])
         for kind, seed in variants:
-            poses, median_px = residual_scene(scene, consistent, scale, seed)
-            out = args.output / f"{kind}_{scale:g}" / (f"seed{seed}" if seed is not None else "")
+            poses, median_px = residual_scene(scene, consistent, scale, kind, seed)
+            out = args.output / f"{kind.replace(' - ', '_minus_').replace(' x ', '_x_').replace(' ', '_')}_{scale:g}" / (
+                f"seed{seed}" if seed is not None else "")
             res = run_variant(args.scene, scene, gt, poses, args.identities, out)
             row = {"residuals": kind, "scale": scale, "seed": seed, "median_px": round(scale * median_px, 2), **res}
             rows.append(row)
