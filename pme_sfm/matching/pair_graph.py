@@ -10,12 +10,12 @@ from __future__ import annotations
 
 import itertools
 import logging
-import os
 from collections import deque
 from concurrent.futures import ThreadPoolExecutor
 
 import numpy as np
 
+from pme_sfm.threads import num_threads
 from pme_sfm.matching.tracklet_ransac import (TrackletPairGeometry, _collect, _fit_pair, _hypotheses,
                                               _labelled_pairs)
 
@@ -68,10 +68,11 @@ def estimate_all(cameras, poses, tracks, conf, norm, labels=None, previous=None)
                               (previous or {}).get((cam_a, cam_b)))
 
     tried = set()
-    threads = int(conf.get("threads") or 0) or os.cpu_count() or 1
+    threads = num_threads(conf.get("threads"))
     # OpenCV's RANSAC and USAC are deterministic per call and release the GIL: the next pairs are
     # estimated ahead in threads, each result taken in the sequential order (the same geometries)
-    with ThreadPoolExecutor(max_workers=threads) as pool:
+    pool = ThreadPoolExecutor(max_workers=threads)
+    try:
         for phase in ("degree", "connect"):
             ahead = deque()
             queue = iter(candidates)
@@ -99,6 +100,8 @@ def estimate_all(cameras, poses, tracks, conf, norm, labels=None, previous=None)
                 component[root(cam_a)] = root(cam_b)
             if degree is None:
                 break
+    finally:
+        pool.shutdown(wait=True, cancel_futures=True)  # on an error or Ctrl-C: no queued work left running
     logger.info("pair geometries: %d of %d camera pairs tried, %d found", len(tried), len(candidates), len(out))
     return {pair: out[pair] for pair in itertools.combinations(names, 2) if pair in out}
 

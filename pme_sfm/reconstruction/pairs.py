@@ -4,8 +4,6 @@ that explain a failure to register (no I/O)."""
 from __future__ import annotations
 
 import logging
-import os
-from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass
 
 import numpy as np
@@ -15,6 +13,7 @@ from pme_sfm.geometry import PairGeometry, estimate_essential
 from pme_sfm.reconstruction.correspondences import (Observations, adjustment_frames, all_matches, build_observations,
                                                     mapping_frames, thinnest_spread_px)
 from pme_sfm.scene import Scene
+from pme_sfm.threads import num_threads, thread_map
 
 logger = logging.getLogger(__name__)
 
@@ -88,9 +87,7 @@ def verify_pairs(scene: Scene, corr: Correspondences, conf: dict) -> VerifiedPai
                                           confidence=conf["two_view_confidence"], seed=conf["seed"])
 
     # OpenCV's RANSAC is deterministic per call and releases the GIL: pairs in threads, the same results
-    threads = int(conf.get("threads") or 0) or os.cpu_count() or 1
-    with ThreadPoolExecutor(max_workers=threads) as pool:
-        results = list(pool.map(verify, corr.matches.items()))
+    results = thread_map(verify, corr.matches.items(), num_threads(conf.get("threads")))
     for ((a, b), m), (spread, geo) in zip(corr.matches.items(), results):
         if spread < noise:
             degenerate[f"{a}-{b}"] = round(spread, 3)
