@@ -155,18 +155,22 @@ def draw_overlays(scene_dir: str | Path, identities: dict[tuple[str, int], np.nd
     import cv2
 
     from pme_sfm.atomic import atomic_dir, disk_full_hint
+    from pme_sfm.threads import num_threads, thread_map
 
     frame, views = render_views(scene_dir, identities, frame, background)
     out_dir = Path(out_dir)
     images = {f"{cam}_{frame:06d}.jpg": view for cam, view in views.items()}
     images["all_views.jpg"] = views_sheet(frame, views)
-    with atomic_dir(out_dir, overwrite=overwrite, inputs=[scene_dir]) as tmp:
-        for name, image in images.items():
-            if not cv2.imwrite(str(tmp / name), image):
-                import errno
+    def write(item):
+        name, image = item
+        if not cv2.imwrite(str(tmp / name), image):
+            import errno
 
-                raise OSError(errno.EIO, f"could not write the image{disk_full_hint(out_dir.parent)}",
-                              str(out_dir / name))
+            raise OSError(errno.EIO, f"could not write the image{disk_full_hint(out_dir.parent)}",
+                          str(out_dir / name))
+
+    with atomic_dir(out_dir, overwrite=overwrite, inputs=[scene_dir]) as tmp:
+        thread_map(write, images.items(), num_threads(0))  # JPEG encoding releases the GIL
     return [out_dir / name for name in images]
 
 
