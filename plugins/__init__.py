@@ -171,12 +171,14 @@ def resolve_model(path_or_name: str | Path, models_dir: str | Path | None, what:
                      f"Get it from: {source}")
 
 
-def onnx_session(path: Path, expected: dict[str, tuple], num_threads: int = 0):
+def onnx_session(path: Path, expected: dict[str, tuple], num_threads: int = 0,
+                 session_config: dict[str, str] | None = None):
     """An onnxruntime CPU session for ``path`` whose inputs match ``expected``.
 
     expected: {description: (rank, dtype, {axis: size})}, one entry per input in graph order;
     e.g. {"image": (4, "tensor(float)", {1: 3})}. A mismatch raises an InputError naming the file,
-    the expected and the actual signature.
+    the expected and the actual signature. session_config: onnxruntime session config entries
+    (``SessionOptions.add_session_config_entry``), e.g. ``FOLD_INT8_WEIGHTS``.
     """
     import onnxruntime as ort
 
@@ -185,6 +187,8 @@ def onnx_session(path: Path, expected: dict[str, tuple], num_threads: int = 0):
         opts.intra_op_num_threads = int(num_threads)
         opts.inter_op_num_threads = 1
     opts.log_severity_level = 3
+    for key, value in (session_config or {}).items():
+        opts.add_session_config_entry(key, value)
     try:
         sess = ort.InferenceSession(str(path), sess_options=opts, providers=["CPUExecutionProvider"])
     except Exception as e:  # onnxruntime raises its own types for corrupt/unsupported files
@@ -202,6 +206,14 @@ def onnx_session(path: Path, expected: dict[str, tuple], num_threads: int = 0):
         raise InputError(f"{path}: wrong model input signature; expected {want}; got {actual}. "
                          "Is this the right model file for this backend?")
     return sess
+
+
+# For a model with int8 weights and float activations (DequantizeLinear on constant weights only): onnxruntime
+# keeps such Q/DQ nodes for its int8 kernels and so dequantizes every weight on every run; without its Q/DQ
+# handling, constant folding dequantizes them once when the session is created. Same arithmetic, same outputs
+# (tests/test_detect_speed.py), and MoveNet Lightning runs in about half the CPU time (docs/results.md).
+# Not for a model quantized throughout, whose int8 kernels it would turn off.
+FOLD_INT8_WEIGHTS = {"session.disable_quant_qdq": "1"}
 
 
 def _dim_ok(shape: list, axis: int, size: int) -> bool:

@@ -5,8 +5,8 @@ from pathlib import Path
 
 import numpy as np
 
-from pme_sfm.plugins import (PoseEstimator, apply_affine, crop_affine, fixed_hw, invert_affine, onnx_session,
-                     register, resolve_model, run_batched)
+from pme_sfm.plugins import (FOLD_INT8_WEIGHTS, PoseEstimator, apply_affine, crop_affine, fixed_hw, invert_affine,
+                             onnx_session, register, resolve_model, run_batched)
 from pme_sfm.options import TEXT, Kind, Number
 
 
@@ -56,8 +56,9 @@ class MoveNet(PoseEstimator):
     def _setup(self):
         self.model_path = resolve_model(self.conf["model"], self.models_dir, "MoveNet pose",
                                         self.model_source)
+        # The Lightning file has int8 weights and float activations; Thunder has no Q/DQ nodes (no effect).
         self.session = onnx_session(self.model_path, {"image": (4, "tensor(uint8)", {0: 1, 3: 3})},
-                                    self.num_threads)
+                                    self.num_threads, FOLD_INT8_WEIGHTS)
         self.input_hw = fixed_hw(self.session, 1, 2, (192, 192))
 
     def __call__(self, image: np.ndarray, boxes: np.ndarray) -> np.ndarray:

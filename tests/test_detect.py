@@ -123,7 +123,7 @@ def test_detect_precomputed_keypoints_adds_features(pizza_scene, models_dir, tmp
 @pytest.mark.slow
 def test_parallel_workers_give_the_serial_result(video_scene, models_dir, tmp_path):
     conf = {"models_dir": models_dir, "max_frames": 1, "progress": False}
-    serial = load_scene(detect_people.main(video_scene, conf).parent)
+    serial = load_scene(detect_people.main(video_scene, {**conf, "workers": 1}).parent)
     detect_people.main(video_scene, {**conf, "workers": 2, "overwrite": True})
     parallel = load_scene(video_scene)
     for cam in VIDEO_SIZES:

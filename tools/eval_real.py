@@ -102,7 +102,7 @@ def summarize_consistency(rows: list[dict], tolerance_px: float) -> dict:
 # ----------------------------------------------------------------------------- runs
 
 def run_scene(name: str, out: Path, models_dir: Path, data_dir: Path, every: int = 1,
-              max_frames: int | None = None, workers: int = 1, overwrite: bool = False,
+              max_frames: int | None = None, workers: int | None = None, overwrite: bool = False,
               tolerance_px: float = 25.0, detect_conf: dict | None = None, run_conf: dict | None = None,
               result_name: str = "result") -> dict:
     """Convert, detect, run the pipeline and evaluate one real scene -> figures.
@@ -192,7 +192,8 @@ def main(argv=None) -> int:
     ap.add_argument("--models-dir", type=Path, default=None, help="ONNX models (default ../shared/models)")
     ap.add_argument("--every", type=int, default=1, help="pose2sim: process every N-th frame")
     ap.add_argument("--max-frames", type=int, default=None, help="pose2sim: at most N frames per camera")
-    ap.add_argument("--workers", type=int, default=1, help="detection processes")
+    ap.add_argument("--workers", type=int, default=None,
+                    help="detection workers (default: detect's, one per CPU core)")
     ap.add_argument("--match-tolerance-px", type=float, default=25.0)
     ap.add_argument("--overwrite", action="store_true", help="redo conversion and detection")
     ap.add_argument("--detect-config", type=json.loads, default={},

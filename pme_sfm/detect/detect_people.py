@@ -37,8 +37,10 @@ default_conf = {
                             # its size (two boxes on one person); None = keep all. Repeats lie within
                             # 0.03, close neighbours 0.1 or more (pizza, pose2sim)
     "cameras": None,        # names of the cameras to process (None = every camera with media)
-    "workers": 1,           # cameras processed in parallel processes (engine local)
-    "threads": 0,           # onnxruntime threads per process (0 = CPU cores / workers; engine ray: 1)
+    "workers": None,        # engine local: cameras processed at once, each on a thread of this process with
+                            # its own backends; None = one per CPU core, at most one per camera. On 2 cores
+                            # two single-threaded workers beat one 2-thread session (docs/results.md)
+    "threads": 0,           # onnxruntime threads per worker (0 = CPU cores / workers; engine ray: 1)
     "engine": "local",      # local: this machine's processes; ray: chunks of frames on Ray workers
                             # (pme_sfm/detect/ray_engine.py; needs the ray extra)
     "ray_address": None,    # engine ray: the cluster to join ("auto", "HOST:6379");
@@ -64,7 +66,7 @@ option_constraints = {
     "max_people": Number(1, 1000, integer=True),
     "pose_nms_frac": (Number(0, 1, low_open=True, high_open=True), None),
     "cameras": (ListOf(TEXT, min_length=1), None),
-    "workers": Number(1, 256, integer=True),
+    "workers": (Number(1, 256, integer=True), None),
     "threads": Number(0, 1024, integer=True),
     "engine": OneOf(("local", "ray")),
     "ray_address": (TEXT, None),
@@ -98,6 +100,8 @@ def choose_reid(conf: dict) -> str:
 def detect_camera(camera: str, media_path: Path, conf: dict, models: Models | None = None,
                   position: int = 0, size_wh: tuple[int, int] | None = None) -> dict[int, PoseFrame]:
     """All processed frames of one camera -> {frame: PoseFrame}. Decodes each frame once."""
+    import time
+
     from pme_sfm.progress import bar
 
     from pme_sfm.detect.media import open_media
@@ -107,15 +111,23 @@ def detect_camera(camera: str, media_path: Path, conf: dict, models: Models | No
     if size_wh is not None:
         _check_size(camera, info, size_wh)
     if models is None:
-        models = Models(conf, num_threads=_threads(conf))
+        models = Models(conf, num_threads=_threads(conf, 1))
     total = -(-info.num_frames // conf["every"])
     if conf["max_frames"]:
         total = min(total, conf["max_frames"])
     out: dict[int, PoseFrame] = {}
     frames = bar(media.frames(conf["every"], conf["max_frames"]), conf["progress"], total=total, desc=camera,
                  unit="frame", position=position, leave=True)
+    wall_s, cpu_s = time.perf_counter(), time.thread_time()
     for frame, image in frames:
         out[frame] = models.people(camera, frame, image)
+    wall_s, cpu_s = time.perf_counter() - wall_s, time.thread_time() - cpu_s
+    # CPU time of this thread: all of the camera's work when onnxruntime runs on 1 thread (the default with
+    # one worker per core); tools/bench_detect.py reads these figures.
+    logger.info("detect: %s: %d frames in %.1f s (%.1f frames/s, %.1f frames per CPU-second of its thread)", camera,
+                len(out), wall_s, len(out) / max(wall_s, 1e-9), len(out) / max(cpu_s, 1e-9),
+                extra={"camera_stats": {"camera": camera, "frames": len(out), "wall_s": wall_s, "cpu_s": cpu_s,
+                                        "threads": models.num_threads}})
     return out
 
 
@@ -126,13 +138,13 @@ def _check_size(camera: str, info, size_wh: tuple[int, int]) -> None:
                          "the frames")
 
 
-def _threads(conf: dict) -> int:
-    return int(conf["threads"]) or max(1, (os.cpu_count() or 1) // conf["workers"])
+def local_workers(conf: dict, num_cameras: int) -> int:
+    """Cameras the local engine processes at once: ``workers``, or one per CPU core; at most one per camera."""
+    return max(1, min(conf["workers"] or os.cpu_count() or 1, num_cameras))
 
 
-def _worker(args):
-    camera, media_path, conf, position, size_wh = args
-    return camera, detect_camera(camera, media_path, conf, position=position, size_wh=size_wh)
+def _threads(conf: dict, workers: int) -> int:
+    return int(conf["threads"]) or max(1, (os.cpu_count() or 1) // workers)
 
 
 def main(scene_dir: str | Path, config: dict | None = None) -> Path:
@@ -154,8 +166,9 @@ def main(scene_dir: str | Path, config: dict | None = None) -> Path:
         _check_size(cam, info, (cameras[cam].width, cameras[cam].height))
     check_alignment(infos)
     conf["reid"] = choose_reid(conf)
+    workers = 1 if conf["engine"] == "ray" else local_workers(conf, len(media))
     # Built here first so missing or wrong model files fail before any decoding.
-    models = Models(conf, num_threads=_threads(conf))
+    models = Models(conf, num_threads=_threads(conf, workers))
     logger.info("detect: %d camera(s), detector %s, pose %s, re-ID %s", len(media),
                 None if models.detector is None else conf["detector"], conf["pose"], conf["reid"])
     sizes = {cam: (cameras[cam].width, cameras[cam].height) for cam in media}
@@ -194,24 +207,41 @@ def _cameras_with_media(root: Path, conf: dict) -> tuple[dict, dict[str, Path]]:
 
 
 def _detect_all(media: dict[str, Path], infos: dict, sizes: dict, conf: dict, models) -> dict[str, dict]:
-    """{camera: {frame: PoseFrame}} on the chosen engine: Ray, this process, or worker processes."""
+    """{camera: {frame: PoseFrame}} on the chosen engine: Ray, or this process (one thread per local worker)."""
     if conf["engine"] == "ray":
         from pme_sfm.detect import ray_engine
 
         del models  # each Ray worker builds its own sessions
         return ray_engine.detect(media, {cam: info.num_frames for cam, info in infos.items()}, conf)
-    workers = min(conf["workers"], len(media))
+    workers = local_workers(conf, len(media))
     if workers == 1:
         return {cam: detect_camera(cam, path, conf, models, position=0, size_wh=sizes[cam])
                 for cam, path in media.items()}
-    import multiprocessing as mp
-    from concurrent.futures import ProcessPoolExecutor
+    import queue
+    from concurrent.futures import ThreadPoolExecutor
 
-    del models  # each worker process builds its own sessions
-    # spawn: onnxruntime's thread pools do not survive fork reliably.
-    with ProcessPoolExecutor(workers, mp_context=mp.get_context("spawn")) as pool:
-        jobs = [(cam, path, conf, pos, sizes[cam]) for pos, (cam, path) in enumerate(media.items())]
-        return dict(pool.map(_worker, jobs))
+    # Threads, not processes: onnxruntime and OpenCV release the GIL, and nearly all of a frame's time is
+    # inside onnxruntime (docs/results.md), so threads use the cores as processes would without their
+    # start-up (about 1 CPU-second each). Each worker has its own backends (plugins need not be
+    # thread-safe), all built here, before any decoding.
+    idle = queue.SimpleQueue()
+    idle.put(models)
+    for _ in range(workers - 1):
+        idle.put(Models(conf, num_threads=models.num_threads))
+
+    def run(position: int, cam: str) -> dict:
+        worker_models = idle.get()
+        try:
+            return detect_camera(cam, media[cam], conf, worker_models, position=position, size_wh=sizes[cam])
+        finally:
+            idle.put(worker_models)
+
+    pool = ThreadPoolExecutor(workers, thread_name_prefix="detect")
+    try:
+        futures = {cam: pool.submit(run, pos, cam) for pos, cam in enumerate(media)}
+        return {cam: future.result() for cam, future in futures.items()}
+    finally:  # after an error, cameras not yet started are not started
+        pool.shutdown(wait=True, cancel_futures=True)
 
 
 # ----------------------------------------------------------------------------- CLI
@@ -231,8 +261,9 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     for kind in ("detector", "pose", "reid"):
         parser.add_argument(f"--{kind}-conf", action="append", metavar="KEY=VALUE",
                             help=f"an option of the {kind} backend, e.g. model=FILE (repeatable)")
-    parser.add_argument("--workers", type=int, default=1,
-                        help="cameras processed in parallel processes (engine local)")
+    parser.add_argument("--workers", type=int, default=None,
+                        help="engine local: cameras processed at once, each on its own thread and backends "
+                             "(default: one per CPU core, at most one per camera)")
     parser.add_argument("--engine", choices=("local", "ray"), default=default_conf["engine"],
                         help="local: this machine; ray: chunks of frames on Ray workers "
                              '(pip install -e ".[ray]")')

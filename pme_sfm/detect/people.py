@@ -1,6 +1,6 @@
 """One image -> the people in it: the detector, pose and re-ID backends of one process (``Models``).
 
-Used by every engine (this process, worker processes, Ray workers), so their outputs are the same.
+Used by every engine (this process and its worker threads, Ray workers), so their outputs are the same.
 """
 from __future__ import annotations
 
@@ -20,6 +20,7 @@ class Models:
         self.detector = None if self.pose.provides_people else \
             plugins.create("detector", conf["detector"], conf["detector_conf"], **kw)
         self.reid = plugins.create("reid", conf["reid"], conf["reid_conf"], **kw)
+        self.num_threads = num_threads
         self.max_people = int(conf["max_people"])
         self.pose_nms_frac = conf["pose_nms_frac"]
 
