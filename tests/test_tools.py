@@ -130,6 +130,32 @@ def test_bench_detect_compares_pose_backends_per_cpu_second():
 
 
 @pytest.mark.slow
+def test_bench_detect_local_engine_gives_a_figure_per_camera_and_setting():
+    from conftest import shared_path
+
+    videos = shared_path("data", "pose2sim_single", "videos")
+    out = run_tool(tool("bench_detect.py"), "--models-dir", str(shared_path("models")), "--videos", str(videos),
+                   "--frames", "2", "--runs", "1", "--local", "movenet", "--local-settings", "default", "old")
+    rows = _rows(out, "movenet")
+    assert [row[1].split(" ")[0] for row in rows] == ["default", "old"], out[-2000:]
+    for row in rows:  # four cameras, then the slowest camera, the stage's seconds and frames/s over all cameras
+        assert len(row) == 2 + 4 + 3 and all(float(cell.split(" ")[0]) > 0 for cell in row[2:]), out[-2000:]
+    assert "(-)" not in rows[0][2] and "(-)" in rows[1][2]  # per-CPU figures only for 1-thread workers
+
+
+@pytest.mark.slow
+def test_bench_detect_sessions_agree_with_each_other():
+    from conftest import shared_path
+
+    videos = shared_path("data", "pose2sim_single", "videos")
+    out = run_tool(tool("bench_detect.py"), "--models-dir", str(shared_path("models")), "--videos", str(videos),
+                   "--frames", "1", "--sessions")
+    rows = [row for row in _rows(out, "") if row[0] not in ("model and session", "---")]
+    assert len(rows) == 6, out[-2000:]
+    assert all(float(row[3]) < 1e-4 for row in rows), out[-2000:]  # the variants compute the same outputs
+
+
+@pytest.mark.slow
 def test_eval_pose_crops_prints_a_row_per_backend_and_crop_scale():
     out = run_tool(tool("eval_pose_crops.py"), "--pose", "movenet", "--crop-scales", "1.0", "1.25")
     rows = _rows(out, "movenet")

@@ -17,7 +17,7 @@ With ``--local A [B ...]`` it times the whole stage on the local engine with its
 worker thread per core, each with single-threaded sessions) for each pose backend in turn, ``--runs`` times,
 and prints per camera its frames/s (that camera's frames over the seconds from its first frame to its last,
 decoding included, while the engine runs all the cameras) and its frames per CPU-second (the same frames over
-the CPU time of the thread that ran them); ``--local-settings default old`` adds the earlier default (one
+the CPU time of the thread that ran them, the video decoder's own threads not counted); ``--local-settings default old`` adds the earlier default (one
 worker, onnxruntime on every core) as a second setting:
 
     .venv/bin/python tools/bench_detect.py --models-dir ../shared/models \
@@ -279,7 +279,8 @@ def bench_local(args, videos: list[Path]) -> int:
           f"re-ID {args.reid}, {args.runs} runs per setting in turn, medians; {os.cpu_count()} CPU cores, 1-minute "
           f"load average {load[0]:.1f} before, {load[1]:.1f} after. Per camera: frames/s = its frames / the "
           "seconds from its first frame to its last while the engine runs every camera; CPU = its frames / the "
-          "CPU-seconds of the thread that ran it (all of its work when onnxruntime has 1 thread)\n")
+          "CPU-seconds of the thread that ran it (all of its work when onnxruntime has 1 thread, but not the "
+          "video decoder's own threads)\n")
     print("| pose | setting | " + " | ".join(f"{c} frames/s (per CPU-s)" for c in cams)
           + " | slowest camera frames/s | stage (s) | frames/s all cameras |")
     print("|---|---|" + "---|" * (len(cams) + 3))

@@ -41,7 +41,7 @@ default_conf = {
                             # its own backends; None = one per CPU core, at most one per camera. On 2 cores
                             # two single-threaded workers beat one 2-thread session (docs/results.md)
     "threads": 0,           # onnxruntime threads per worker (0 = CPU cores / workers; engine ray: 1)
-    "engine": "local",      # local: this machine's processes; ray: chunks of frames on Ray workers
+    "engine": "local",      # local: this process, one thread per worker; ray: chunks of frames on Ray workers
                             # (pme_sfm/detect/ray_engine.py; needs the ray extra)
     "ray_address": None,    # engine ray: the cluster to join ("auto", "HOST:6379");
                             # None = start a local Ray
@@ -123,7 +123,7 @@ def detect_camera(camera: str, media_path: Path, conf: dict, models: Models | No
         out[frame] = models.people(camera, frame, image)
     wall_s, cpu_s = time.perf_counter() - wall_s, time.thread_time() - cpu_s
     # CPU time of this thread: all of the camera's work when onnxruntime runs on 1 thread (the default with
-    # one worker per core); tools/bench_detect.py reads these figures.
+    # one worker per core), except the video decoder's own threads; tools/bench_detect.py reads these figures.
     logger.info("detect: %s: %d frames in %.1f s (%.1f frames/s, %.1f frames per CPU-second of its thread)", camera,
                 len(out), wall_s, len(out) / max(wall_s, 1e-9), len(out) / max(cpu_s, 1e-9),
                 extra={"camera_stats": {"camera": camera, "frames": len(out), "wall_s": wall_s, "cpu_s": cpu_s,
