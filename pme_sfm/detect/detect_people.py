@@ -253,8 +253,8 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--detector", default=default_conf["detector"], help="person detector backend")
     parser.add_argument("--pose", default=default_conf["pose"],
                         help="pose backend: movenet (MoveNet Lightning, 192 px crops), movenet_thunder (MoveNet "
-                             "Thunder, 256 px crops of its own crop_scale: more accurate joints, about 1.4x the CPU "
-                             "time; docs/results.md), rtmpose, precomputed (joints from disk)")
+                             "Thunder, 256 px crops of its own crop_scale: more accurate joints, about twice "
+                             "Lightning's CPU time; docs/results.md), rtmpose, precomputed (joints from disk)")
     parser.add_argument("--reid", default=None,
                         help="re-ID backend (reid_onnx, color_histogram); default: reid_onnx when its model "
                              "file is in the models folder, else color_histogram")
