@@ -151,6 +151,29 @@ def test_unreadable_image_is_named(tmp_path, models_dir):
         detect_people.main(root, {"models_dir": models_dir})
 
 
+def test_worker_count_is_one_per_core_at_most_one_per_camera():
+    conf = detect_people.merge_conf({})
+    cores = os.cpu_count() or 1
+    assert [detect_people.local_workers(conf, n) for n in (1, 4)] == [1, min(cores, 4)]
+    assert detect_people.local_workers({**conf, "workers": 3}, 2) == 2
+
+
+def test_an_error_in_one_worker_names_the_file_and_writes_nothing(tmp_path, models_dir):
+    # Two cameras on two worker threads; the second camera's second image is broken.
+    views = shared_path("data", "panoptic_pizza")
+    root = tmp_path / "scene"
+    for cam in ("c0", "c1"):
+        (root / "images" / cam).mkdir(parents=True)
+        for frame in (0, 1):
+            os.symlink(views / f"view_{frame}.jpg", root / "images" / cam / f"{frame:06d}.jpg")
+    (root / "images" / "c1" / "000001.jpg").unlink()
+    (root / "images" / "c1" / "000001.jpg").write_bytes(b"\xff\xd8 broken")
+    write_cameras(root, {"c0": (960, 512), "c1": (960, 512)})
+    with pytest.raises(InputError, match=r"c1.000001\.jpg.*unreadable"):
+        detect_people.main(root, {"models_dir": models_dir, "workers": 2, "progress": False})
+    assert not (root / "poses").exists() and not list(root.glob(".tmp-*"))
+
+
 def test_camera_with_media_but_no_intrinsics(video_scene, models_dir):
     write_cameras(video_scene, {"cam01": VIDEO_SIZES["cam01"]})
     with pytest.raises(InputError, match=r"cameras\.json.*'cam03'"):

@@ -14,7 +14,7 @@ from pme_sfm import plugins
 from pme_sfm.detect.media import open_media
 
 # Pose2Sim frames with 1 to 3 detected people (cam02 has the most), and every pizza view (4 people each).
-POSE2SIM_FRAMES = {"cam02": (0, 40, 80), "cam03": (0, 50)}
+POSE2SIM_FRAMES = {"cam02": (0, 24, 40, 80), "cam03": (0, 50)}  # cam02 24: a score one step off
 
 
 @pytest.fixture(scope="module")
@@ -68,10 +68,13 @@ def test_pose_with_weights_dequantized_once_equals_the_plain_session(backend, mo
     pose.session = plugins.onnx_session(pose.model_path, {"image": (4, "tensor(uint8)", {0: 1, 3: 3})}, 1)
     plain = [pose(image, b) for image, b in zip(real_images, boxes)]
     assert sum(len(j) for j in plain) >= 25  # people on every image: the comparison covers real joints
-    for f, p in zip(fast, plain):
-        # Tolerance: float noise on 1920-pixel frames (1e-3 px on coordinates, 1e-5 on scores); measured 0.
-        np.testing.assert_allclose(f[..., :2], p[..., :2], atol=1e-3, rtol=0)
-        np.testing.assert_allclose(f[..., 2], p[..., 2], atol=1e-5, rtol=0)
+    fast, plain = np.concatenate(fast), np.concatenate(plain)
+    # Coordinates: float noise on 1920-pixel frames (measured 0 on every joint of the 100 x 4 Pose2Sim frames).
+    np.testing.assert_allclose(fast[..., :2], plain[..., :2], atol=1e-3, rtol=0)
+    # Scores: Lightning's graph still quantizes its score heatmap to 8 bits, and a score on a rounding edge
+    # can land one step (about 0.004) away: 2 of the 11,050 joints of the 100 x 4 Pose2Sim frames did.
+    score_diff = np.abs(fast[..., 2] - plain[..., 2])
+    assert score_diff.max() <= 0.005 and (score_diff > 1e-5).mean() <= 0.01, score_diff.max()
 
 
 def test_lightning_weights_are_dequantized_at_session_creation(models_dir, tmp_path):
