@@ -208,11 +208,11 @@ def onnx_session(path: Path, expected: dict[str, tuple], num_threads: int = 0,
     return sess
 
 
-# For a model with int8 weights and float activations (DequantizeLinear on constant weights only): onnxruntime
-# keeps such Q/DQ nodes for its int8 kernels and so dequantizes every weight on every run; without its Q/DQ
-# handling, constant folding dequantizes them once when the session is created. The same joints (a score on an
-# 8-bit rounding edge can move one step, tests/test_detect_speed.py), in about half the CPU time (docs/results.md).
-# Not for a model quantized throughout, whose int8 kernels it would turn off.
+# For a model with int8 weights and float activations (MoveNet Lightning: 162 DequantizeLinear on weights, a few
+# Q/DQ pairs left on activations): onnxruntime keeps Q/DQ nodes for its int8 kernels and so dequantizes every
+# weight on every run; without its Q/DQ handling, constant folding dequantizes them once when the session is
+# created. The same joints (a score on an 8-bit rounding edge can move one step, tests/test_detect_speed.py), in
+# about half the CPU time (docs/results.md). Not for a model quantized throughout, whose int8 kernels it turns off.
 FOLD_INT8_WEIGHTS = {"session.disable_quant_qdq": "1"}
 
 
