@@ -33,17 +33,22 @@ def test_observations_threshold_and_drop_ambiguous_ids():
     assert obs.duplicate_ids == {"a": 2}
 
 
-def test_robust_dlt_drops_an_outlier_view():
-    rng = np.random.default_rng(1)
+def ring_of_cameras(num_cameras: int) -> np.ndarray:
+    """[C x 3 x 4] cam_from_world of cameras on a circle of radius 4 m at 1.5 m height, looking at the origin."""
     poses = []
-    for k in range(4):
-        a = 2 * np.pi * k / 4
+    for k in range(num_cameras):
+        a = 2 * np.pi * k / num_cameras
         C = np.array([4 * np.cos(a), 4 * np.sin(a), 1.5])
         z = -C / np.linalg.norm(C)
         x = np.cross(z, [0, 0, 1.0]); x /= np.linalg.norm(x)
         R = np.stack([x, np.cross(z, x), z])
         poses.append(np.c_[R, -R @ C])
-    P = np.stack(poses)
+    return np.stack(poses)
+
+
+def test_robust_dlt_drops_an_outlier_view():
+    rng = np.random.default_rng(1)
+    P = ring_of_cameras(4)
     X = rng.uniform(-1, 1, (50, 3))
     Xc = np.einsum("cij,nj->nci", P[:, :, :3], X) + P[None, :, :, 3]
     uv = Xc[..., :2] / Xc[..., 2:3]
@@ -372,15 +377,7 @@ def test_robust_dlt_batched_hypotheses_choose_as_a_loop_over_pairs(num_cameras, 
     """All view pairs' hypotheses at once (in blocks of rows) pick each point's inliers as a loop over the
     pairs in order would, ties and outliers included, and give the loop's points bit for bit."""
     rng = np.random.default_rng(num_cameras)
-    P = []
-    for k in range(num_cameras):
-        a = 2 * np.pi * k / num_cameras
-        C = np.array([4 * np.cos(a), 4 * np.sin(a), 1.5])
-        z = -C / np.linalg.norm(C)
-        x = np.cross(z, [0, 0, 1.0]); x /= np.linalg.norm(x)
-        R = np.stack([x, np.cross(z, x), z])
-        P.append(np.c_[R, -R @ C])
-    P = np.stack(P)
+    P = ring_of_cameras(num_cameras)
     X = rng.uniform(-1, 1, (300, 3))
     Xc = np.einsum("cij,nj->nci", P[:, :, :3], X) + P[None, :, :, 3]
     uv = Xc[..., :2] / Xc[..., 2:3] + rng.normal(0, 0.001, (300, num_cameras, 2))
