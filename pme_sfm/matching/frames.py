@@ -17,15 +17,25 @@ class FrameSamples:
 
     keys: [(camera, person index in that camera's PoseFrame)] per sample.
     groups: [N] camera index per sample (the source constraint).
-    X: [N x D] features or None.
+    stored_X: [N x D] features, or None; with ``feature_table``, [N] rows of it.
     tracklets: [N] id of the sample's long single-view track (for linking), -1 = none.
+    feature_table: [M x D] one feature per short track (``track_features.track_feature_table``), or None.
+    ``X`` is the [N x D] features either way (taken from the table when asked for: a long recording's
+    frames share the table instead of holding a copy of each detection's feature).
     """
 
     frame: int
     keys: list[tuple[str, int]]
     groups: np.ndarray
-    X: np.ndarray | None
+    stored_X: np.ndarray | None
     tracklets: np.ndarray
+    feature_table: np.ndarray | None = None
+
+    @property
+    def X(self) -> np.ndarray | None:
+        if self.feature_table is None or self.stored_X is None:
+            return self.stored_X
+        return self.feature_table[self.stored_X]
 
     def __len__(self) -> int:
         return len(self.keys)
@@ -123,15 +133,18 @@ def build_tracks(scene: Scene, max_length: int | None) -> dict[str, list]:
             for cam in scene.camera_names if scene.poses.get(cam)}
 
 
-def build_frame_samples(scene: Scene, features: dict | None,
+def build_frame_samples(scene: Scene, features: dict | tuple[np.ndarray, dict] | None,
                         link_tracks: dict[str, list] | None = None, min_joints: int = 0,
                         min_score: float = 0.0) -> list[FrameSamples]:
     """One FrameSamples per frame (cameras in scene order, people in file order), holding the
-    detections with ``min_joints`` joints scoring >= ``min_score`` (the others stay -1)."""
+    detections with ``min_joints`` joints scoring >= ``min_score`` (the others stay -1).
+    features: {(camera, frame): [P x D]}, or (table, {(camera, frame): [P] rows of table}) as
+    ``track_features.track_feature_table`` gives them, or None."""
     tracklet_of: dict[tuple[str, int, int], int] = {}
     for n, tr in enumerate(t for tracks in (link_tracks or {}).values() for t in tracks):
         for f, d in zip(tr.frames, tr.detections):
             tracklet_of[(tr.camera, f, d)] = n
+    table, per_view = features if isinstance(features, tuple) else (None, features)
     cam_index = {c: i for i, c in enumerate(scene.camera_names)}
     out = []
     for f in scene.frames:
@@ -143,21 +156,33 @@ def build_frame_samples(scene: Scene, features: dict | None,
             keep = np.flatnonzero(confident_detections(pf.keypoints, min_joints, min_score))
             keys += [(cam, int(d)) for d in keep]
             groups += [cam_index[cam]] * len(keep)
-            if features is not None:
-                feats.append(features[(cam, f)][keep])
-        X = np.concatenate(feats) if features is not None and feats else None
+            if per_view is not None:
+                feats.append(per_view[(cam, f)][keep])
+        X = np.concatenate(feats) if per_view is not None and feats else None
         trk = np.array([tracklet_of.get((c, f, d), -1) for c, d in keys], dtype=int)
-        out.append(FrameSamples(f, keys, np.array(groups, dtype=int), X, trk))
+        out.append(FrameSamples(f, keys, np.array(groups, dtype=int), X, trk, table if X is not None else None))
     return out
 
 
-def epipolar_pair_cost(scene: Scene, samples: FrameSamples, geometries: dict, conf: dict
-                       ) -> np.ndarray:
+def cost_keypoints(scene: Scene):
+    """Every detection's normalised joints and the joints ``epipolar_pair_cost`` uses
+    (``tracklet_ransac.NormalisedKeypoints``: [(camera, frame)] -> (xy [P x 17 x 2], seen [P x 17])),
+    computed once for all the geometry rounds."""
+    from pme_sfm.matching.geometric import default_conf as geometric_conf
+    from pme_sfm.matching.tracklet_ransac import NormalisedKeypoints
+
+    return NormalisedKeypoints(scene.cameras, scene.poses, {"min_joint_score": geometric_conf["min_joint_score"],
+                                                            "use_face_joints": False})
+
+
+def epipolar_pair_cost(scene: Scene, samples: FrameSamples, geometries: dict, conf: dict,
+                       keypoints=None) -> np.ndarray:
     """[N x N] clipped, scaled epipolar distance between samples of different cameras; NaN = none.
 
     The distances are ``geometric.epipolar_cost``'s (mean symmetric epipolar distance over the joints
     both see, its default joint score and joints), for every pair of samples whose cameras have a
-    geometry at once: one stack of essential matrices, no loop over camera pairs."""
+    geometry at once: one stack of essential matrices, no loop over camera pairs.
+    keypoints: ``cost_keypoints(scene)``, or None to normalise this frame's joints here."""
     from pme_sfm.geometry import symmetric_epipolar_px
     from pme_sfm.matching.geometric import default_conf as geometric_conf
     from pme_sfm.matching.tracklet_ransac import focal_px, joint_mask, normalise_keypoints
@@ -177,10 +202,15 @@ def epipolar_pair_cost(scene: Scene, samples: FrameSamples, geometries: dict, co
     I, J, which = I[which >= 0], J[which >= 0], which[which >= 0]
     if not len(I):
         return cost
-    joints = joint_mask({"use_face_joints": False})
-    xy, seen = zip(*(normalise_keypoints(scene.cameras[c], scene.poses[c][samples.frame].keypoints[[d]],
-                                         geometric_conf["min_joint_score"], joints) for c, d in samples.keys))
-    xy, seen = np.concatenate(xy), np.concatenate(seen)
+    if keypoints is None:
+        joints = joint_mask({"use_face_joints": False})
+        xy, seen = zip(*(normalise_keypoints(scene.cameras[c], scene.poses[c][samples.frame].keypoints[[d]],
+                                             geometric_conf["min_joint_score"], joints) for c, d in samples.keys))
+        xy, seen = np.concatenate(xy), np.concatenate(seen)
+    else:
+        views = {c: keypoints[(c, samples.frame)] for c in cams}
+        xy = np.stack([views[c][0][d] for c, d in samples.keys])
+        seen = np.stack([views[c][1][d] for c, d in samples.keys])
     focal = np.array([focal_px(scene.cameras[c]) for c in cams])[cam_of]
     diag = np.array([image_diagonal_px(scene.cameras[c]) for c in cams])[cam_of]
     dist = symmetric_epipolar_px(np.stack(stack)[which], xy[I], xy[J], focal[I, None], focal[J, None])

@@ -166,7 +166,8 @@ def epipolar_cost(camera_a: Camera, kps_a: np.ndarray, camera_b: Camera, kps_b: 
 def estimate_pair_geometries(cameras: dict[str, Camera], poses: dict[str, dict[int, PoseFrame]],
                              tracks: dict[str, list[Tracklet]] | None = None, config: dict | None = None,
                              labels: dict[tuple[str, int], np.ndarray] | None = None,
-                             previous: dict | None = None) -> dict[tuple[str, str], TrackletPairGeometry]:
+                             previous: dict | None = None, normalised: NormalisedKeypoints | None = None
+                             ) -> dict[tuple[str, str], TrackletPairGeometry]:
     """One essential matrix per camera pair (cam_a < cam_b in ``cameras`` order).
 
     poses: {camera: {frame: PoseFrame}}. tracks: {camera: [Tracklet]} (long tracklets; made with
@@ -175,13 +176,21 @@ def estimate_pair_geometries(cameras: dict[str, Camera], poses: dict[str, dict[i
     correspondences (one "pair" per person and camera pair) instead of tracklet hypotheses.
     Camera pairs without a consistent geometry are left out of the result. previous: the result of
     an earlier call with other labels; pairs whose labelled correspondences did not change keep their
-    geometry, the others are estimated afresh.
+    geometry, the others are estimated afresh. normalised: ``NormalisedKeypoints(cameras, poses, conf)`` of
+    an earlier call with the same options (rounds of re-matching need not normalise every joint again).
     """
     poses = _check_poses(cameras, poses)
     conf = for_recording(_config(config), poses)
     if tracks is None and labels is None:
         tracks = _make_tracklets(cameras, poses, conf)
-    return estimate_all(cameras, poses, tracks, conf, NormalisedKeypoints(cameras, poses, conf), labels, previous)
+    norm = normalised if normalised is not None else NormalisedKeypoints(cameras, poses, conf)
+    return estimate_all(cameras, poses, tracks, conf, norm, labels, previous)
+
+
+def normalised_keypoints(cameras: dict[str, Camera], poses: dict[str, dict[int, PoseFrame]],
+                         config: dict | None = None) -> NormalisedKeypoints:
+    """The ``normalised`` argument of ``estimate_pair_geometries`` for these poses and options."""
+    return NormalisedKeypoints(cameras, _check_poses(cameras, poses), _config(config))
 
 
 def make_tracklets(cameras: dict[str, Camera], poses: dict[str, dict[int, PoseFrame]],

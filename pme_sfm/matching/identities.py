@@ -59,6 +59,7 @@ def _tracklet_votes(labels, tracklets, groups):
     matched_both: dict[tuple[int, int], int] = defaultdict(int)
     frames_of: dict[int, set[int]] = defaultdict(set)  # tracklet -> frames (for conflicts)
     camera_of: dict[int, int] = {}
+    low, high, same = [], [], []  # per frame: the tracklets of each cross-camera pair, in one cluster or not
     for f in sorted(labels):
         lab = np.asarray(labels[f], dtype=int)
         trk = np.asarray(tracklets[f], dtype=int)
@@ -70,13 +71,21 @@ def _tracklet_votes(labels, tracklets, groups):
                 frames_of[int(t)].add(f)
                 camera_of[int(t)] = int(g)
         m = np.flatnonzero((lab >= 0) & (trk >= 0))
-        for a_i, a in enumerate(m):
-            for b in m[a_i + 1:]:
-                if grp[a] == grp[b]:
-                    continue
-                key = (min(trk[a], trk[b]), max(trk[a], trk[b]))
-                matched_both[key] += 1
-                votes[key] += int(lab[a] == lab[b])
+        a, b = (m[i] for i in np.triu_indices(len(m), 1))  # every pair of matched samples, once
+        other = grp[a] != grp[b]
+        a, b = a[other], b[other]
+        low.append(np.minimum(trk[a], trk[b]))
+        high.append(np.maximum(trk[a], trk[b]))
+        same.append(lab[a] == lab[b])
+    if low:
+        low, high, same = np.concatenate(low), np.concatenate(high), np.concatenate(same)
+        pairs, where = np.unique(np.c_[low, high], axis=0, return_inverse=True)
+        where = where.ravel()
+        both = np.bincount(where, minlength=len(pairs))
+        agree = np.bincount(where, weights=same, minlength=len(pairs)).astype(int)
+        for (t, u), n, v in zip(pairs.tolist(), both.tolist(), agree.tolist()):
+            matched_both[(t, u)] = n
+            votes[(t, u)] = v
     return votes, matched_both, frames_of, camera_of
 
 

@@ -49,6 +49,8 @@ default_conf = {
     "track_length": 10,          # T, frames per short track (paper: 10); 1 = no tracking
     "cues": "auto",              # auto|appearance|geometry|both; auto = all the scene supports
     "geometry_iterations": 3,    # at most this many appearance+geometry re-matching rounds
+    "geometry_recluster_tol": 0.05,  # from round 2 on, a frame whose epipolar costs moved by at most this
+                                 # (units of epipolar_scale_frac) keeps its labels instead of re-clustering
     "epipolar_scale_frac": 0.02,  # epipolar distance (fraction of image diagonal) costing 1 unit
     "epipolar_max_cost": 2.0,    # clip of the epipolar cost (outliers should not dominate)
     "geometry_weight": 0.25,     # weight of the epipolar cost against 1/2 squared feature distance
@@ -74,6 +76,7 @@ option_constraints = {
     "track_length": Number(1, 10**4, integer=True),
     "cues": OneOf(CUES),
     "geometry_iterations": Number(0, 100, integer=True),
+    "geometry_recluster_tol": Number(0, 100),
     "epipolar_scale_frac": Number(0, 1, low_open=True),
     "epipolar_max_cost": POSITIVE,
     "geometry_weight": Number(0, 100),
@@ -196,7 +199,7 @@ def _match_by_appearance(scene: Scene, conf: dict, k: int, cues: list[str], repo
                          progress: bool) -> dict:
     """PME's matching: track features, per-frame clustering, ids over time; then the geometry rounds."""
     from pme_sfm.matching.identities import link_identities
-    from pme_sfm.matching.track_features import detection_track_features
+    from pme_sfm.matching.track_features import track_feature_table
 
     method = conf["track_feature"]
     track_length = int(conf["track_length"])
@@ -209,7 +212,7 @@ def _match_by_appearance(scene: Scene, conf: dict, k: int, cues: list[str], repo
                           "num_short_tracks": sum(map(len, short_tracks.values())),
                           "num_link_tracks": sum(map(len, link_tracks.values()))}
     timing["tracking_s"] = time.perf_counter() - t0
-    features = detection_track_features(
+    features = track_feature_table(
         scene.poses, [t for ts in short_tracks.values() for t in ts], method if tracking else "none")
     samples = [s for s in build_frame_samples(scene, features, link_tracks, int(conf["min_confident_joints"]),
                                               float(conf["min_joint_score"])) if len(s)]
@@ -233,31 +236,63 @@ def _match_by_appearance(scene: Scene, conf: dict, k: int, cues: list[str], repo
 
 
 def _geometry_rounds(scene, conf, k, samples, labels, ids, link_tracks, report, progress) -> dict:
-    """Re-match with the epipolar costs of the pair geometries of the current matches, until stable."""
+    """Re-match with the epipolar costs of the pair geometries of the current matches, until stable.
+
+    From the second round on, a frame whose epipolar costs moved by at most ``geometry_recluster_tol``
+    since it was last clustered keeps its labels (0: only frames with the very same costs, which the
+    clustering would give the same labels again)."""
     from pme_sfm.matching import geometric
+    from pme_sfm.matching.frames import cost_keypoints
     from pme_sfm.matching.identities import link_identities
 
-    rounds, geometries = 0, None
+    # every detection's normalised joints, once for all rounds (one copy when the options agree)
+    normalised = geometric.normalised_keypoints(scene.cameras, scene.poses, conf["geometric"])
+    same_joints = all(geometric._config(conf["geometric"])[key] == geometric.default_conf[key]
+                      for key in ("min_joint_score", "use_face_joints"))
+    keypoints = normalised if same_joints else cost_keypoints(scene)
+    tol = float(conf["geometry_recluster_tol"])
+    rounds, geometries, used_cost = 0, None, {}
+    reclustered = []
     for rounds in range(1, int(conf["geometry_iterations"]) + 1):
         # a pair whose matches did not change keeps the previous round's geometry
         geometries = geometric.estimate_pair_geometries(scene.cameras, scene.poses, link_tracks,
-                                                        config=conf["geometric"], labels=ids, previous=geometries)
-        changed = 0
+                                                        config=conf["geometric"], labels=ids, previous=geometries,
+                                                        normalised=normalised)
+        changed = clustered = 0
         new_labels = {}
         for s in bar(samples, progress, desc=f"re-matching with geometry ({rounds})", unit="frame"):
-            pc = epipolar_pair_cost(scene, s, geometries, conf)
+            pc = epipolar_pair_cost(scene, s, geometries, conf, keypoints)
+            before = used_cost.get(s.frame)
+            if before is not None and _same_costs(pc, before, tol):
+                new_labels[s.frame] = labels[s.frame]
+                continue
             new_labels[s.frame] = cluster_frame(s, k, conf, pair_cost=pc)
+            used_cost[s.frame] = pc
+            clustered += 1
             changed += partition(new_labels[s.frame]) != partition(labels[s.frame])
         labels = new_labels
+        reclustered.append(clustered)
         gids = link_identities(labels, {s.frame: s.tracklets for s in samples},
                                {s.frame: s.groups for s in samples}, int(conf["link_min_votes"]))
         ids = to_ids(samples, gids, scene)
-        logger.info("geometry round %d: %d pair geometries, %d frames changed", rounds, len(geometries), changed)
+        logger.info("geometry round %d: %d pair geometries, %d frames re-clustered, %d changed", rounds,
+                    len(geometries), clustered, changed)
         if changed == 0:
             break
     report["geometry_rounds"] = rounds
+    report["geometry_frames_reclustered"] = reclustered
     report["num_pair_geometries"] = len(geometries or {})
     return ids
+
+
+def _same_costs(cost: np.ndarray, before: np.ndarray, tol: float) -> bool:
+    """The pair costs of a frame within ``tol`` of those it was clustered with (the same pairs have one)."""
+    if cost.shape != before.shape:
+        return False
+    known = ~np.isnan(cost)
+    if not np.array_equal(known, ~np.isnan(before)):
+        return False
+    return bool(np.all(np.abs(cost[known] - before[known]) <= tol))
 
 
 def main(scene_dir: str | Path, out_dir: str | Path, config: dict | None = None, scene: Scene | None = None) -> Path:

@@ -107,28 +107,49 @@ def detection_track_features(poses: dict[str, dict[int, "object"]],
         are skipped).
     tracks: tracks (``tracking.Track``: camera, frames, detections) covering the detections;
         detections in no track keep their own feature. Ignored when method == "none".
-    Returns {(camera, frame): [P x D]} L2-normalised.
+    Returns {(camera, frame): [P x D]} L2-normalised (``track_feature_table`` row by row).
     """
+    table, rows = track_feature_table(poses, tracks, method)
+    return {key: table[r] for key, r in rows.items()}
+
+
+def track_feature_table(poses: dict[str, dict[int, "object"]], tracks: Iterable | None,
+                        method: str = "max_sign_voting", chunk_tracks: int = 4096
+                        ) -> tuple[np.ndarray, dict[tuple[str, int], np.ndarray]]:
+    """``detection_track_features`` as one row per track: (table [M x D], {(camera, frame): [P] row of each
+    detection}). The detections of a track share its row, so a long recording holds one feature per track,
+    not one per detection (256 floats each), and the tracks are pooled ``chunk_tracks`` at a time (the
+    pooling is per track: the same numbers whatever the chunk)."""
     if method not in TRACK_FEATURE_METHODS:
         raise ValueError(f"{method=} but expected one of {TRACK_FEATURE_METHODS}.")
-    out = {(cam, f): l2_normalize(pf.features).copy()
-           for cam, frames in poses.items() for f, pf in frames.items()
-           if pf.features is not None and len(pf)}
-    if method == "none" or not tracks:
-        return out
-    tracks = [t for t in tracks if all((t.camera, f) in out for f in t.frames)]
-    if not tracks:
-        return out
-    length = max(len(t) for t in tracks)
-    dim = next(iter(out.values())).shape[1]
-    stacked = np.zeros((len(tracks), length, dim))
-    mask = np.zeros((len(tracks), length), dtype=bool)
-    for n, t in enumerate(tracks):
-        for s, (f, d) in enumerate(zip(t.frames, t.detections)):
-            stacked[n, s] = out[(t.camera, f)][d]  # pooled after L2 normalisation, as the paper
-        mask[n, :len(t)] = True
-    pooled = pool_track_features(stacked, mask, method)
-    for n, t in enumerate(tracks):
-        for f, d in zip(t.frames, t.detections):
-            out[(t.camera, f)][d] = pooled[n]
-    return out
+    keys = [(cam, f) for cam, frames in poses.items() for f, pf in frames.items()
+            if pf.features is not None and len(pf)]
+    rows = {key: np.full(len(poses[key[0]][key[1]]), -1, dtype=np.int64) for key in keys}
+    if not keys:
+        return np.zeros((0, 0)), rows
+    dim = poses[keys[0][0]][keys[0][1]].features.shape[1]
+    tracks = [] if method == "none" or not tracks else [t for t in tracks if all((t.camera, f) in rows for f in t.frames)]
+    parts = []
+    for start in range(0, len(tracks), chunk_tracks):
+        chunk = tracks[start:start + chunk_tracks]
+        # each file's features normalised as one array, as the per-detection features always were
+        unit = {key: l2_normalize(poses[key[0]][key[1]].features)
+                for key in dict.fromkeys((t.camera, f) for t in chunk for f in t.frames)}
+        length = max(len(t) for t in chunk)
+        stacked = np.zeros((len(chunk), length, dim))
+        mask = np.zeros((len(chunk), length), dtype=bool)
+        for n, t in enumerate(chunk):
+            for s, (f, d) in enumerate(zip(t.frames, t.detections)):
+                stacked[n, s] = unit[(t.camera, f)][d]  # pooled after L2 normalisation, as the paper
+                rows[(t.camera, f)][d] = start + n
+            mask[n, :len(t)] = True
+        parts.append(pool_track_features(stacked, mask, method))
+    # detections in no track keep their own feature
+    next_row = len(tracks)
+    for key in keys:
+        alone = np.flatnonzero(rows[key] < 0)
+        if len(alone):
+            parts.append(l2_normalize(poses[key[0]][key[1]].features)[alone])
+            rows[key][alone] = next_row + np.arange(len(alone))
+            next_row += len(alone)
+    return (np.concatenate(parts) if parts else np.zeros((0, dim))), rows

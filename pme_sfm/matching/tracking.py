@@ -43,17 +43,17 @@ class Tracklet:
 def person_boxes(keypoints: np.ndarray, min_score: float) -> np.ndarray:
     """Boxes [P x 4] (x0, y0, x1, y1) around the joints with score > min_score; NaN when none."""
     keypoints = np.asarray(keypoints, dtype=float)
-    boxes = np.full((len(keypoints), 4), np.nan)
-    for p, kp in enumerate(keypoints):
-        seen = kp[:, 2] > min_score
-        if seen.any():
-            xy = kp[seen, :2]
-            boxes[p] = (*xy.min(0), *xy.max(0))
+    seen = (keypoints[..., 2] > min_score)[..., None]
+    if not len(keypoints):
+        return np.full((0, 4), np.nan)
+    boxes = np.concatenate([np.where(seen, keypoints[..., :2], np.inf).min(1),
+                            np.where(seen, keypoints[..., :2], -np.inf).max(1)], axis=1)
+    boxes[~seen[..., 0].any(1)] = np.nan
     return boxes
 
 
 def geometric_distance(kps_a: np.ndarray, kps_b: np.ndarray, min_score: float,
-                       min_size_px: float) -> np.ndarray:
+                       min_size_px: float, boxes: tuple[np.ndarray, np.ndarray] | None = None) -> np.ndarray:
     """Distance [Pa x Pb] between people of two frames, in units of person size.
 
     Mean distance of the joints both see (score > min_score); box-centre distance when
@@ -64,7 +64,8 @@ def geometric_distance(kps_a: np.ndarray, kps_b: np.ndarray, min_score: float,
     out = np.full((len(kps_a), len(kps_b)), np.inf)
     if not len(kps_a) or not len(kps_b):
         return out
-    box_a, box_b = person_boxes(kps_a, min_score), person_boxes(kps_b, min_score)
+    # boxes: their person_boxes, when the caller has them already (each frame's are needed twice)
+    box_a, box_b = boxes if boxes is not None else (person_boxes(kps_a, min_score), person_boxes(kps_b, min_score))
     diag_a = np.hypot(box_a[:, 2] - box_a[:, 0], box_a[:, 3] - box_a[:, 1])
     diag_b = np.hypot(box_b[:, 2] - box_b[:, 0], box_b[:, 3] - box_b[:, 1])
     seen_a, seen_b = kps_a[:, :, 2] > min_score, kps_b[:, :, 2] > min_score
@@ -121,11 +122,13 @@ def track_camera(frames: dict[int, PoseFrame], camera: str, image_diag_px: float
     # Open tracks with the keypoints / feature of their last detection.
     open_tracks: list[Tracklet] = []
     last_kps: list[np.ndarray] = []
+    last_box: list[np.ndarray] = []
     last_feat: list[np.ndarray | None] = []
     for f in sorted(frames):
         pf = frames[f]
         kps = np.asarray(pf.keypoints, float).reshape(-1, pf.keypoints.shape[-2], 3) \
             if len(pf) else np.zeros((0, 17, 3))
+        boxes = person_boxes(kps, min_score)
         # Retire tracks that are full or whose gap became too long.
         keep = [i for i, tr in enumerate(open_tracks)
                 if not ((max_length is not None and len(tr) >= max_length) or f - tr.frames[-1] - 1 > max_gap_frames)]
@@ -133,21 +136,23 @@ def track_camera(frames: dict[int, PoseFrame], camera: str, image_diag_px: float
         done.extend(tr for i, tr in enumerate(open_tracks) if i not in kept)
         open_tracks = [open_tracks[i] for i in keep]
         last_kps = [last_kps[i] for i in keep]
+        last_box = [last_box[i] for i in keep]
         last_feat = [last_feat[i] for i in keep]
         assigned = np.full(len(kps), -1)
         if open_tracks and len(kps):
             assigned = _assign(np.stack(last_kps), last_feat, kps, pf.features, weights, max_cost,
-                               max_geometric_distance, min_score, min_size_px)
+                               max_geometric_distance, min_score, min_size_px, (np.stack(last_box), boxes))
         for d in range(len(kps)):
             feat_d = None if pf.features is None else np.asarray(pf.features[d], float)
             r = assigned[d]
             if r >= 0:
                 open_tracks[r].frames.append(int(f))
                 open_tracks[r].detections.append(d)
-                last_kps[r], last_feat[r] = kps[d], feat_d
+                last_kps[r], last_feat[r], last_box[r] = kps[d], feat_d, boxes[d]
             else:
                 open_tracks.append(Tracklet(camera=camera, frames=[int(f)], detections=[d]))
                 last_kps.append(kps[d])
+                last_box.append(boxes[d])
                 last_feat.append(feat_d)
     done.extend(open_tracks)
     done.sort(key=lambda t: (t.frames[0], t.detections[0]))
@@ -168,17 +173,18 @@ def _check_tracking_args(max_length, max_gap_frames, image_diag_px, appearance_w
 
 
 def _assign(prev: np.ndarray, prev_feat: list, kps: np.ndarray, features, weights: tuple[float, float],
-            max_cost: float, max_geometric_distance: float, min_score: float, min_size_px: float) -> np.ndarray:
-    """The open track (row of ``prev``) each detection of the frame continues, -1 = a new track."""
+            max_cost: float, max_geometric_distance: float, min_score: float, min_size_px: float,
+            boxes: tuple[np.ndarray, np.ndarray] | None = None) -> np.ndarray:
+    """The open track (row of ``prev``) each detection of the frame continues, -1 = a new track.
+    boxes: the person_boxes of ``prev`` and ``kps``."""
     appearance_weight, geometry_weight = weights
-    geo = geometric_distance(prev, kps, min_score, min_size_px)
+    geo = geometric_distance(prev, kps, min_score, min_size_px, boxes)
     cost = geo.copy()
-    if features is not None and appearance_weight > 0:
-        feat = np.asarray(features, float)
-        for i, fv in enumerate(prev_feat):
-            if fv is not None:
-                app = cosine_distance(fv[None], feat)[0]
-                cost[i] = (appearance_weight * app + geometry_weight * geo[i]) / (appearance_weight + geometry_weight)
+    with_feature = [i for i, fv in enumerate(prev_feat) if fv is not None]
+    if features is not None and appearance_weight > 0 and with_feature:
+        app = cosine_distance(np.stack([prev_feat[i] for i in with_feature]), np.asarray(features, float))
+        cost[with_feature] = ((appearance_weight * app + geometry_weight * geo[with_feature])
+                              / (appearance_weight + geometry_weight))
     allowed = np.isfinite(cost) & (cost <= max_cost) & (geo <= max_geometric_distance)
     rows, cols = linear_sum_assignment(np.where(allowed, cost, _FORBIDDEN))
     assigned = np.full(len(kps), -1)
