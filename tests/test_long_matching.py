@@ -83,6 +83,27 @@ def _tracklet_votes_before(labels, tracklets, groups):
     return dict(votes), dict(matched_both)
 
 
+def _collect_correspondences_before(cam_a, cam_b, norm, conf, detection_pairs):
+    """``tracklet_ransac._collect``'s stacking as it was: one correspondence set per (frame, det_a, det_b)."""
+    xa, xb, group, group_pair, pair_groups, slices, pairs, frames = [], [], [], [], [], [], [], []
+    n = g = 0
+    for pid, triples in enumerate(detection_pairs):
+        start, n_groups = n, 0
+        for f, da, db in triples:
+            (pa, sa), (pb, sb) = norm[(cam_a, f)], norm[(cam_b, f)]
+            both = sa[da] & sb[db]
+            k = int(both.sum())
+            if k < conf["min_common_joints"]:
+                continue
+            xa.append(pa[da][both]); xb.append(pb[db][both])
+            group.append(np.full(k, g)); group_pair.append(len(pairs)); frames.append(f)
+            g += 1; n += k; n_groups += 1
+        if n_groups:
+            slices.append(slice(start, n)); pairs.append(pid); pair_groups.append(n_groups)
+    return (np.concatenate(xa), np.concatenate(xb), np.concatenate(group), np.array(group_pair),
+            np.array(pair_groups), slices, pairs, np.array(frames))
+
+
 # ----------------------------------------------------------------------------- features
 
 @pytest.mark.parametrize("method", ["max_sign_voting", "mean", "none"])
@@ -180,3 +201,28 @@ def test_same_costs_needs_the_same_pairs():
     b[0, 1] = np.nan
     assert not match_people._same_costs(a, b, 100)
     assert not match_people._same_costs(a, np.full((3, 3), np.nan), 100)
+
+
+@pytest.mark.parametrize("min_common_joints", [3, 12])
+def test_stacked_correspondences_equal_the_per_frame_ones(scene, min_common_joints):
+    """The labelled correspondences of every camera pair, stacked per person, equal the per-frame stacking."""
+    from pme_sfm.matching import geometric, tracklet_ransac
+
+    conf = {**geometric.for_recording(geometric._config({}), scene.poses), "min_common_joints": min_common_joints}
+    norm = geometric.normalised_keypoints(scene.cameras, scene.poses)
+    labels = read_gt(scene.root).identities
+    compared = 0
+    for cam_a, cam_b in [("cam0", "cam1"), ("cam2", "cam4")]:
+        triples = tracklet_ransac._labelled_pairs(cam_a, cam_b, scene.poses, labels) + [[]]  # one pair without any
+        corr = tracklet_ransac._collect(cam_a, cam_b, None, norm, conf, triples)
+        want = _collect_correspondences_before(cam_a, cam_b, norm, conf, triples)
+        got = (corr.xa, corr.xb, corr.group, corr.group_pair, corr.pair_groups, corr.pair_slices, corr.pairs,
+               corr.group_frame)
+        for a, b in zip(got, want):
+            if isinstance(b, np.ndarray):
+                assert a.dtype == b.dtype
+                np.testing.assert_array_equal(a, b)
+            else:
+                assert a == b
+        compared += len(corr.xa)
+    assert compared > 300  # a few hundred correspondences at least, of several people

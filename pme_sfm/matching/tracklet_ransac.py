@@ -134,18 +134,28 @@ def _collect(cam_a, cam_b, tracks, norm, conf, detection_pairs=None) -> _PairCor
     xa, xb, group, group_pair, pair_groups, slices, pairs, frames = [], [], [], [], [], [], [], []
     n = g = 0
     for pid, triples in zip(pair_ids, detection_pairs):
-        start, n_groups = n, 0
-        for f, da, db in triples:
-            (pa, sa), (pb, sb) = norm[(cam_a, f)], norm[(cam_b, f)]
-            both = sa[da] & sb[db]
-            k = int(both.sum())
-            if k < conf["min_common_joints"]:
-                continue
-            xa.append(pa[da][both]); xb.append(pb[db][both])
-            group.append(np.full(k, g)); group_pair.append(len(pairs)); frames.append(f)
-            g += 1; n += k; n_groups += 1
-        if n_groups:
-            slices.append(slice(start, n)); pairs.append(pid); pair_groups.append(n_groups)
+        if not triples:
+            continue
+        # the pair's detections stacked [T x 17 (x 2)], then its frames' common joints at once
+        views_a = [norm[(cam_a, f)] for f, _, _ in triples]
+        views_b = [norm[(cam_b, f)] for f, _, _ in triples]
+        seen = (np.stack([v[1][da] for v, (_, da, _) in zip(views_a, triples)])
+                & np.stack([v[1][db] for v, (_, _, db) in zip(views_b, triples)]))
+        counts = seen.sum(1)
+        kept = counts >= conf["min_common_joints"]
+        n_groups = int(kept.sum())
+        if not n_groups:
+            continue
+        kept_index = np.flatnonzero(kept)
+        both = seen[kept]
+        xa.append(np.stack([views_a[i][0][triples[i][1]] for i in kept_index])[both])
+        xb.append(np.stack([views_b[i][0][triples[i][2]] for i in kept_index])[both])
+        group.append(np.repeat(np.arange(g, g + n_groups), counts[kept]))
+        group_pair += [len(pairs)] * n_groups
+        frames += [triples[i][0] for i in kept_index]
+        start = n
+        g += n_groups; n += int(counts[kept].sum())
+        slices.append(slice(start, n)); pairs.append(pid); pair_groups.append(n_groups)
     if not pairs:
         return None
     return _PairCorrespondences(np.concatenate(xa), np.concatenate(xb), np.concatenate(group),
