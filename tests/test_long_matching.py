@@ -226,3 +226,37 @@ def test_stacked_correspondences_equal_the_per_frame_ones(scene, min_common_join
                 assert a == b
         compared += len(corr.xa)
     assert compared > 300  # a few hundred correspondences at least, of several people
+
+
+# ----------------------------------------------------------------------------- ids split over time
+
+def test_ids_of_one_person_apart_in_time_are_joined():
+    """Ids with the same mean feature that never (or in one view of 200) share a view become one; another
+    person's id, and ids sharing many views, stay apart; a shared view's detections of the joined id become -1."""
+    rng = np.random.default_rng(1)
+    person = l2_normalize(rng.normal(size=(3, 16)))
+    table = l2_normalize(np.repeat(person, 4, axis=0) + 0.05 * rng.normal(size=(12, 16)))  # rows 4p..4p+3: person p
+    ids, rows = {}, {}
+    for f in range(200):
+        for cam in ("a", "b"):
+            # person 0: id 0 before frame 100, id 2 after; person 1: id 1 throughout; person 2: id 3 in
+            # frames 50-149 beside person 1's id 1 in every view
+            ids[(cam, f)] = np.array([0 if f < 100 else 2, 1] + ([3] if 50 <= f < 150 else []))
+            rows[(cam, f)] = np.array([f % 4, 4 + f % 4] + ([8 + f % 4] if 50 <= f < 150 else []))
+    ids[("a", 120)] = np.array([2, 1, 3, 0])  # a chance cluster gave id 0 to a ghost in one view of id 2
+    rows[("a", 120)] = np.array([0, 4, 8, 1])
+    merged, joins = identities.merge_split_identities(ids, table, rows, 0.9)
+    assert joins == 1
+    assert [list(merged[("a", f)]) for f in (0, 120, 199)] == [[0, 1], [-1, 1, 3, -1], [0, 1]]
+    assert list(merged[("b", 120)]) == [0, 1, 3]
+    strict, joins = identities.merge_split_identities(ids, table, rows, 0.9, max_shared_views=0.0)
+    assert joins == 0 and all(np.array_equal(strict[k], ids[k]) for k in ids)
+
+
+def test_match_joins_the_split_ids_only_with_appearance(scene_dir, scene):
+    ids, report = match_people.match_scene(scene, match_people.merge_conf({}), progress=False)
+    assert report["identities_merged"] >= 0 and report["counts"]["identities"] == 3
+    off_ids, off = match_people.match_scene(scene, match_people.merge_conf({"identity_merge_similarity": None}),
+                                            progress=False)
+    assert "identities_merged" not in off
+    assert _pooled_scores(scene_dir, ids)["f_score"] >= _pooled_scores(scene_dir, off_ids)["f_score"] - 1e-3

@@ -11,6 +11,9 @@ single-view tracklets carry identity through time:
 2. Each frame's clusters take, by the Hungarian algorithm on their members' votes, the
    person of their tracklets; a cluster whose people are all taken gets a fresh id.
 Ids are renumbered 0, 1, ... in order of first appearance.
+3. (``merge_split_identities``, with appearance) A person whose tracklets all break at one moment comes
+   back under a new id; ids whose mean re-ID features agree and that never share a view (camera and frame)
+   are joined, most similar first.
 """
 from __future__ import annotations
 
@@ -136,3 +139,62 @@ def _frame_ids(labels_f, tracklets_f, root, fresh) -> np.ndarray:
             assigned[ci] = next(fresh)
         gids[lab == c] = assigned[ci]
     return gids
+
+
+def merge_split_identities(ids: dict[tuple[str, int], np.ndarray], table: np.ndarray,
+                           rows: dict[tuple[str, int], np.ndarray], min_similarity: float,
+                           max_shared_views: float = 0.01) -> tuple[dict[tuple[str, int], np.ndarray], int]:
+    """Join the ids that are one person seen apart in time: cosine similarity of their mean features
+    >= ``min_similarity``, and hardly a (camera, frame) holding both: at most ``max_shared_views`` of the
+    smaller one's views (one person is one detection per view; a shared view is a frame's matching error,
+    and its detections of the joined id become -1). Pairs are joined most similar first, each join
+    checked against all views of both sides.
+
+    ids: {(camera, frame): [P] id per detection, -1 = none}; table, rows: the detections' features
+    (``track_features.track_feature_table``: detection d of a view has feature table[rows[view][d]]).
+    Returns (ids with the joined ones renamed to the smallest of them, number of joins)."""
+    id_list, row_list, view_list = [], [], []
+    for v, (key, labels) in enumerate(sorted(ids.items())):
+        matched = np.flatnonzero(labels >= 0)
+        if not len(matched):
+            continue
+        id_list.append(labels[matched]); row_list.append(rows[key][matched]); view_list.append(np.full(len(matched), v))
+    if not id_list:
+        return ids, 0
+    id_of, row_of, view_of = np.concatenate(id_list), np.concatenate(row_list), np.concatenate(view_list)
+    order = np.unique(id_of)
+    if len(order) < 2:
+        return ids, 0
+    # each id's mean feature: how often it holds each table row, times the table
+    means = np.array([np.bincount(row_of[id_of == i], minlength=len(table)) @ table for i in order])
+    means /= np.maximum(np.linalg.norm(means, axis=1, keepdims=True), 1e-12)
+    similarity = means @ means.T
+    a_idx, b_idx = np.triu_indices(len(order), 1)
+    candidates = sorted((-similarity[a, b], int(order[a]), int(order[b])) for a, b in zip(a_idx, b_idx)
+                        if similarity[a, b] >= min_similarity)
+    root = {int(i): int(i) for i in order}
+    seen_in = {int(i): np.unique(view_of[id_of == i]) for i in order}
+    joins = 0
+    for _, a, b in candidates:
+        ra, rb = root[a], root[b]
+        shared = np.intersect1d(seen_in[ra], seen_in[rb], assume_unique=True).size
+        if ra == rb or shared > max_shared_views * min(len(seen_in[ra]), len(seen_in[rb])):
+            continue
+        keep, gone = min(ra, rb), max(ra, rb)
+        for i, r in root.items():
+            if r == gone:
+                root[i] = keep
+        seen_in[keep] = np.union1d(seen_in[keep], seen_in.pop(gone))
+        joins += 1
+    if not joins:
+        return ids, 0
+    rename = np.arange(int(order.max()) + 1)
+    for i, r in root.items():
+        rename[i] = r
+    out = {}
+    for key, labels in ids.items():
+        new = np.where(labels >= 0, rename[np.maximum(labels, 0)], -1)
+        values, counts = np.unique(new[new >= 0], return_counts=True)
+        new[np.isin(new, values[counts > 1])] = -1  # a view the joined ids shared: which one is right is unknown
+        out[key] = new
+    return out, joins

@@ -57,6 +57,8 @@ default_conf = {
     "n_init": 4,                 # k-means restarts per frame
     "random_state": 0,           # seed of the k-means++ seeding
     "link_min_votes": 2,         # frames two tracklets must share a cluster in to be one person
+    "identity_merge_similarity": 0.9,  # ids whose mean re-ID features are this similar (cosine) and that
+                                 # share no view are one person seen apart in time; None = never joined
     "min_confident_joints": 5,   # a detection needs this many joints scoring >= min_joint_score to
     "min_joint_score": 0.3,      #   be matched; fragments and ghosts stay unmatched (-1)
     "min_identity_frames": 3,    # ids seen in fewer frames (a chance cluster) become -1
@@ -83,6 +85,7 @@ option_constraints = {
     "n_init": Number(1, 1000, integer=True),
     "random_state": Number(0, 2**31 - 1, integer=True),
     "link_min_votes": Number(1, 10**6, integer=True),
+    "identity_merge_similarity": (Number(-1, 1), None),
     "min_confident_joints": Number(0, 17, integer=True),
     "min_joint_score": FRACTION,
     "min_identity_frames": Number(0, 10**6, integer=True),
@@ -184,9 +187,15 @@ def _match_scene(scene: Scene, conf: dict, progress: bool = True) -> tuple[dict,
         report["geometry_info"] = result.info
         timing["geometry_matching_s"] = time.perf_counter() - t0
     else:
-        ids = _match_by_appearance(scene, conf, k, cues, report, timing, progress)
+        ids, features = _match_by_appearance(scene, conf, k, cues, report, timing, progress)
     ids, report["short_lived_ids_dropped"] = drop_short_lived_ids(
         ids, min(int(conf["min_identity_frames"]), len(scene.frames)))
+    if "appearance" in cues and conf["identity_merge_similarity"] is not None:
+        from pme_sfm.matching.identities import merge_split_identities
+
+        ids, report["identities_merged"] = merge_split_identities(ids, *features,
+                                                                  float(conf["identity_merge_similarity"]))
+        ids, _ = drop_short_lived_ids(ids, 0)  # numbered 0, 1, ... by first appearance again
     # Every (camera, frame) of the scene gets a line, also frames with nobody.
     for cam, frames in scene.poses.items():
         for f, pf in frames.items():
@@ -197,7 +206,8 @@ def _match_scene(scene: Scene, conf: dict, progress: bool = True) -> tuple[dict,
 
 def _match_by_appearance(scene: Scene, conf: dict, k: int, cues: list[str], report: dict, timing: dict,
                          progress: bool) -> dict:
-    """PME's matching: track features, per-frame clustering, ids over time; then the geometry rounds."""
+    """PME's matching: track features, per-frame clustering, ids over time; then the geometry rounds.
+    Returns (ids, the track features: ``track_feature_table``'s (table, rows))."""
     from pme_sfm.matching.identities import link_identities
     from pme_sfm.matching.track_features import track_feature_table
 
@@ -232,7 +242,7 @@ def _match_by_appearance(scene: Scene, conf: dict, k: int, cues: list[str], repo
         t0 = time.perf_counter()
         ids = _geometry_rounds(scene, conf, k, samples, labels, ids, link_tracks, report, progress)
         timing["geometry_s"] = time.perf_counter() - t0
-    return ids
+    return ids, features
 
 
 def _geometry_rounds(scene, conf, k, samples, labels, ids, link_tracks, report, progress) -> dict:
