@@ -131,7 +131,9 @@ def _match(scene_dir: Path, out_dir: Path, conf: dict, timings: dict, scene) -> 
         logger.info("matching: %s exists, skipped (use --overwrite to redo)", identities)
         return identities
     with _timed(timings, "match_s"):
-        return match_people.main(scene_dir, out_dir, {**conf["match"], "overwrite": True}, scene=scene)
+        # the re-ID features are matching's alone: dropped once pooled (the scene goes on without them)
+        return match_people.main(scene_dir, out_dir, {**conf["match"], "overwrite": True}, scene=scene,
+                                 release_features=True)
 
 
 def _reconstruct(scene_dir: Path, identities: Path, out_dir: Path, conf: dict, intrinsics_conf: dict,

@@ -260,3 +260,13 @@ def test_match_joins_the_split_ids_only_with_appearance(scene_dir, scene):
                                             progress=False)
     assert "identities_merged" not in off
     assert _pooled_scores(scene_dir, ids)["f_score"] >= _pooled_scores(scene_dir, off_ids)["f_score"] - 1e-3
+
+
+def test_released_features_give_the_same_ids(scene_dir, scene):
+    """The pipeline's scene drops its re-ID features once they are pooled: the same ids, and the scene
+    holds no feature afterwards (the stages after matching read none)."""
+    own = load_scene(scene_dir)
+    released, _ = match_people.match_scene(own, match_people.merge_conf({}), progress=False, release_features=True)
+    kept, _ = match_people.match_scene(scene, match_people.merge_conf({}), progress=False)
+    assert released.keys() == kept.keys() and all(np.array_equal(released[k], kept[k]) for k in kept)
+    assert not own.has_features and scene.has_features

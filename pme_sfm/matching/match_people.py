@@ -36,7 +36,7 @@ from pme_sfm.matching.frames import (FrameSamples, build_frame_samples, build_tr
                                      drop_short_lived_ids, epipolar_pair_cost, estimate_num_people,
                                      frame_cluster_bounds, partition, to_ids)
 from pme_sfm.matching.pair_support import cap_people_per_view, unmatch_unsupported_cameras
-from pme_sfm.scene import Scene, load_scene, write_identities
+from pme_sfm.scene import PoseFrame, Scene, load_scene, write_identities
 
 logger = logging.getLogger(__name__)
 
@@ -124,11 +124,14 @@ def merge_conf(config: dict | None) -> dict:
     return conf
 
 
-def match_scene(scene: Scene, conf: dict, progress: bool = True) -> tuple[dict, dict]:
+def match_scene(scene: Scene, conf: dict, progress: bool = True, release_features: bool = False
+                ) -> tuple[dict, dict]:
     """Match the people of a loaded scene. Returns ({(camera, frame): ids [P]}, report).
 
     Views with more than ``max_people_per_view`` detections are matched on their most confident
-    ones; the others stay -1 (a warning says how many)."""
+    ones; the others stay -1 (a warning says how many). ``release_features``: the scene's re-ID
+    features are dropped from it once pooled into the track features (a caller that needs them no
+    more: 256 floats per detection are most of a long recording's memory)."""
     from threadpoolctl import threadpool_limits
 
     t_start = time.perf_counter()
@@ -136,7 +139,7 @@ def match_scene(scene: Scene, conf: dict, progress: bool = True) -> tuple[dict, 
     # one BLAS thread: matching is many small matrix problems, which OpenBLAS threads slow down
     # (an SVD of 2000 x 6: 0.5 ms on one thread, 3-40 ms on two shared cores)
     with threadpool_limits(1, user_api="blas"):
-        ids, report = _match_scene(capped, conf, progress)
+        ids, report = _match_scene(capped, conf, progress, release_features)
     report["pair_support"], unsupported = unmatch_unsupported_cameras(
         capped, ids, float(conf["min_pair_inlier_ratio"]), float(conf["min_joint_score"]))
     for cam, ratio in unsupported.items():
@@ -161,7 +164,8 @@ def match_scene(scene: Scene, conf: dict, progress: bool = True) -> tuple[dict, 
     return ids, report
 
 
-def _match_scene(scene: Scene, conf: dict, progress: bool = True) -> tuple[dict, dict]:
+def _match_scene(scene: Scene, conf: dict, progress: bool = True, release_features: bool = False
+                 ) -> tuple[dict, dict]:
     from pme_sfm.matching import geometric
 
     cues = resolve_cues(conf["cues"], scene.has_features)
@@ -187,7 +191,7 @@ def _match_scene(scene: Scene, conf: dict, progress: bool = True) -> tuple[dict,
         report["geometry_info"] = result.info
         timing["geometry_matching_s"] = time.perf_counter() - t0
     else:
-        ids, features = _match_by_appearance(scene, conf, k, cues, report, timing, progress)
+        ids, features = _match_by_appearance(scene, conf, k, cues, report, timing, progress, release_features)
     ids, report["short_lived_ids_dropped"] = drop_short_lived_ids(
         ids, min(int(conf["min_identity_frames"]), len(scene.frames)))
     if "appearance" in cues and conf["identity_merge_similarity"] is not None:
@@ -205,7 +209,7 @@ def _match_scene(scene: Scene, conf: dict, progress: bool = True) -> tuple[dict,
 
 
 def _match_by_appearance(scene: Scene, conf: dict, k: int, cues: list[str], report: dict, timing: dict,
-                         progress: bool) -> dict:
+                         progress: bool, release_features: bool = False) -> tuple[dict, tuple]:
     """PME's matching: track features, per-frame clustering, ids over time; then the geometry rounds.
     Returns (ids, the track features: ``track_feature_table``'s (table, rows))."""
     from pme_sfm.matching.identities import link_identities
@@ -224,6 +228,10 @@ def _match_by_appearance(scene: Scene, conf: dict, k: int, cues: list[str], repo
     timing["tracking_s"] = time.perf_counter() - t0
     features = track_feature_table(
         scene.poses, [t for ts in short_tracks.values() for t in ts], method if tracking else "none")
+    if release_features:  # nothing after the pooling reads them
+        for frames in scene.poses.values():
+            for f, pf in frames.items():
+                frames[f] = PoseFrame(pf.keypoints)
     samples = [s for s in build_frame_samples(scene, features, link_tracks, int(conf["min_confident_joints"]),
                                               float(conf["min_joint_score"])) if len(s)]
     t0 = time.perf_counter()
@@ -305,16 +313,20 @@ def _same_costs(cost: np.ndarray, before: np.ndarray, tol: float) -> bool:
     return bool(np.all(np.abs(cost[known] - before[known]) <= tol))
 
 
-def main(scene_dir: str | Path, out_dir: str | Path, config: dict | None = None, scene: Scene | None = None) -> Path:
+def main(scene_dir: str | Path, out_dir: str | Path, config: dict | None = None, scene: Scene | None = None,
+         release_features: bool = False) -> Path:
     """Match the people of SCENE; writes OUT/identities.jsonl and OUT/matching.json.
-    ``scene``: SCENE already read by ``load_scene`` (the pipeline reads it once for every stage)."""
+    ``scene``: SCENE already read by ``load_scene`` (the pipeline reads it once for every stage);
+    ``release_features``: its re-ID features may be dropped from it once pooled (the caller's later
+    stages do not read them). A scene read here is always released so."""
     conf = merge_conf(config)
     out_dir = Path(out_dir)
     out = out_dir / "identities.jsonl"
+    release_features = release_features or scene is None
     scene = scene if scene is not None else load_scene(scene_dir)
     with staged_outputs(out_dir, overwrite=conf["overwrite"], last=("identities.jsonl",),
                         inputs=[scene_dir], expected=["identities.jsonl", "matching.json"]) as tmp:
-        ids, report = match_scene(scene, conf)
+        ids, report = match_scene(scene, conf, release_features=release_features)
         report["options"] = {k: v for k, v in conf.items() if k != "overwrite"}
         report["scene"] = str(Path(scene_dir))
         write_json(tmp / "matching.json", report)

@@ -114,7 +114,7 @@ def detection_track_features(poses: dict[str, dict[int, "object"]],
 
 
 def track_feature_table(poses: dict[str, dict[int, "object"]], tracks: Iterable | None,
-                        method: str = "max_sign_voting", chunk_tracks: int = 4096
+                        method: str = "max_sign_voting", chunk_tracks: int = 1024
                         ) -> tuple[np.ndarray, dict[tuple[str, int], np.ndarray]]:
     """``detection_track_features`` as one row per track: (table [M x D], {(camera, frame): [P] row of each
     detection}). The detections of a track share its row, so a long recording holds one feature per track,
