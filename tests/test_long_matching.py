@@ -253,12 +253,12 @@ def test_ids_of_one_person_apart_in_time_are_joined():
     assert joins == 0 and all(np.array_equal(strict[k], ids[k]) for k in ids)
 
 
-def test_match_joins_the_split_ids_only_with_appearance(scene_dir, scene):
-    ids, report = match_people.match_scene(scene, match_people.merge_conf({}), progress=False)
+def test_match_joins_the_split_ids_when_asked(scene_dir, scene):
+    ids, report = match_people.match_scene(scene, match_people.merge_conf({"identity_merge_similarity": 0.9}),
+                                           progress=False)
     assert report["identities_merged"] >= 0 and report["counts"]["identities"] == 3
-    off_ids, off = match_people.match_scene(scene, match_people.merge_conf({"identity_merge_similarity": None}),
-                                            progress=False)
-    assert "identities_merged" not in off
+    off_ids, off = match_people.match_scene(scene, match_people.merge_conf({}), progress=False)
+    assert "identities_merged" not in off  # off by default
     assert _pooled_scores(scene_dir, ids)["f_score"] >= _pooled_scores(scene_dir, off_ids)["f_score"] - 1e-3
 
 

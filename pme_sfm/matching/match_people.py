@@ -57,8 +57,9 @@ default_conf = {
     "n_init": 4,                 # k-means restarts per frame
     "random_state": 0,           # seed of the k-means++ seeding
     "link_min_votes": 2,         # frames two tracklets must share a cluster in to be one person
-    "identity_merge_similarity": 0.9,  # ids whose mean re-ID features are this similar (cosine) and that
-                                 # share no view are one person seen apart in time; None = never joined
+    "identity_merge_similarity": None,  # ids whose mean re-ID features are this similar (cosine) and that
+                                 # share (almost) no view are joined as one person seen apart in time;
+                                 # None = never (0.9 joined two people at 30,000 frames: docs/scale.md)
     "min_confident_joints": 5,   # a detection needs this many joints scoring >= min_joint_score to
     "min_joint_score": 0.3,      #   be matched; fragments and ghosts stay unmatched (-1)
     "min_identity_frames": 3,    # ids seen in fewer frames (a chance cluster) become -1
