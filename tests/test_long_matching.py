@@ -183,7 +183,8 @@ def _pooled_scores(scene_dir, ids):
 def test_rounds_recluster_only_the_frames_whose_costs_moved(scene_dir, scene):
     """A tolerance of 0 re-clusters every frame whose costs changed at all (the same labels as re-clustering
     every frame); a tolerance above any cost change keeps the first round's labels; both match the people."""
-    exact_ids, exact = match_people.match_scene(scene, match_people.merge_conf({}), progress=False)
+    exact_ids, exact = match_people.match_scene(scene, match_people.merge_conf({"geometry_recluster_tol": 0}),
+                                                progress=False)
     loose_ids, loose = match_people.match_scene(
         scene, match_people.merge_conf({"geometry_recluster_tol": 100}), progress=False)
     assert exact["geometry_frames_reclustered"][0] == loose["geometry_frames_reclustered"][0] > 0
