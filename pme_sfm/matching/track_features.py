@@ -128,7 +128,8 @@ def track_feature_table(poses: dict[str, dict[int, "object"]], tracks: Iterable 
     if not keys:
         return np.zeros((0, 0)), rows
     dim = poses[keys[0][0]][keys[0][1]].features.shape[1]
-    tracks = [] if method == "none" or not tracks else [t for t in tracks if all((t.camera, f) in rows for f in t.frames)]
+    tracks = [] if method == "none" or not tracks else \
+        [t for t in tracks if all((t.camera, f) in rows for f in t.frames)]
     parts = []
     for start in range(0, len(tracks), chunk_tracks):
         chunk = tracks[start:start + chunk_tracks]
