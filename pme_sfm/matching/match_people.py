@@ -36,7 +36,7 @@ from pme_sfm.matching.frames import (FrameSamples, build_frame_samples, build_tr
                                      drop_short_lived_ids, epipolar_pair_cost, estimate_num_people,
                                      frame_cluster_bounds, partition, to_ids)
 from pme_sfm.matching.pair_support import cap_people_per_view, unmatch_unsupported_cameras
-from pme_sfm.scene import Scene, load_scene, write_identities
+from pme_sfm.scene import PoseFrame, Scene, load_scene, write_identities
 
 logger = logging.getLogger(__name__)
 
@@ -49,12 +49,17 @@ default_conf = {
     "track_length": 10,          # T, frames per short track (paper: 10); 1 = no tracking
     "cues": "auto",              # auto|appearance|geometry|both; auto = all the scene supports
     "geometry_iterations": 3,    # at most this many appearance+geometry re-matching rounds
+    "geometry_recluster_tol": 0.05,  # from round 2 on, a frame whose epipolar costs moved by at most this
+                                 # (units of epipolar_scale_frac) keeps its labels instead of re-clustering
     "epipolar_scale_frac": 0.02,  # epipolar distance (fraction of image diagonal) costing 1 unit
     "epipolar_max_cost": 2.0,    # clip of the epipolar cost (outliers should not dominate)
     "geometry_weight": 0.25,     # weight of the epipolar cost against 1/2 squared feature distance
     "n_init": 4,                 # k-means restarts per frame
     "random_state": 0,           # seed of the k-means++ seeding
     "link_min_votes": 2,         # frames two tracklets must share a cluster in to be one person
+    "identity_merge_similarity": None,  # ids whose mean re-ID features are this similar (cosine) and that
+                                 # share (almost) no view are joined as one person seen apart in time;
+                                 # None = never (0.9 joined two people at 30,000 frames: docs/scale.md)
     "min_confident_joints": 5,   # a detection needs this many joints scoring >= min_joint_score to
     "min_joint_score": 0.3,      #   be matched; fragments and ghosts stay unmatched (-1)
     "min_identity_frames": 3,    # ids seen in fewer frames (a chance cluster) become -1
@@ -74,12 +79,14 @@ option_constraints = {
     "track_length": Number(1, 10**4, integer=True),
     "cues": OneOf(CUES),
     "geometry_iterations": Number(0, 100, integer=True),
+    "geometry_recluster_tol": Number(0, 100),
     "epipolar_scale_frac": Number(0, 1, low_open=True),
     "epipolar_max_cost": POSITIVE,
     "geometry_weight": Number(0, 100),
     "n_init": Number(1, 1000, integer=True),
     "random_state": Number(0, 2**31 - 1, integer=True),
     "link_min_votes": Number(1, 10**6, integer=True),
+    "identity_merge_similarity": (Number(-1, 1), None),
     "min_confident_joints": Number(0, 17, integer=True),
     "min_joint_score": FRACTION,
     "min_identity_frames": Number(0, 10**6, integer=True),
@@ -118,11 +125,14 @@ def merge_conf(config: dict | None) -> dict:
     return conf
 
 
-def match_scene(scene: Scene, conf: dict, progress: bool = True) -> tuple[dict, dict]:
+def match_scene(scene: Scene, conf: dict, progress: bool = True, release_features: bool = False
+                ) -> tuple[dict, dict]:
     """Match the people of a loaded scene. Returns ({(camera, frame): ids [P]}, report).
 
     Views with more than ``max_people_per_view`` detections are matched on their most confident
-    ones; the others stay -1 (a warning says how many)."""
+    ones; the others stay -1 (a warning says how many). ``release_features``: the scene's re-ID
+    features are dropped from it once pooled into the track features (a caller that needs them no
+    more: 256 floats per detection are most of a long recording's memory)."""
     from threadpoolctl import threadpool_limits
 
     t_start = time.perf_counter()
@@ -130,7 +140,7 @@ def match_scene(scene: Scene, conf: dict, progress: bool = True) -> tuple[dict, 
     # one BLAS thread: matching is many small matrix problems, which OpenBLAS threads slow down
     # (an SVD of 2000 x 6: 0.5 ms on one thread, 3-40 ms on two shared cores)
     with threadpool_limits(1, user_api="blas"):
-        ids, report = _match_scene(capped, conf, progress)
+        ids, report = _match_scene(capped, conf, progress, release_features)
     report["pair_support"], unsupported = unmatch_unsupported_cameras(
         capped, ids, float(conf["min_pair_inlier_ratio"]), float(conf["min_joint_score"]))
     for cam, ratio in unsupported.items():
@@ -155,7 +165,8 @@ def match_scene(scene: Scene, conf: dict, progress: bool = True) -> tuple[dict, 
     return ids, report
 
 
-def _match_scene(scene: Scene, conf: dict, progress: bool = True) -> tuple[dict, dict]:
+def _match_scene(scene: Scene, conf: dict, progress: bool = True, release_features: bool = False
+                 ) -> tuple[dict, dict]:
     from pme_sfm.matching import geometric
 
     cues = resolve_cues(conf["cues"], scene.has_features)
@@ -181,9 +192,15 @@ def _match_scene(scene: Scene, conf: dict, progress: bool = True) -> tuple[dict,
         report["geometry_info"] = result.info
         timing["geometry_matching_s"] = time.perf_counter() - t0
     else:
-        ids = _match_by_appearance(scene, conf, k, cues, report, timing, progress)
+        ids, features = _match_by_appearance(scene, conf, k, cues, report, timing, progress, release_features)
     ids, report["short_lived_ids_dropped"] = drop_short_lived_ids(
         ids, min(int(conf["min_identity_frames"]), len(scene.frames)))
+    if "appearance" in cues and conf["identity_merge_similarity"] is not None:
+        from pme_sfm.matching.identities import merge_split_identities
+
+        ids, report["identities_merged"] = merge_split_identities(ids, *features,
+                                                                  float(conf["identity_merge_similarity"]))
+        ids, _ = drop_short_lived_ids(ids, 0)  # numbered 0, 1, ... by first appearance again
     # Every (camera, frame) of the scene gets a line, also frames with nobody.
     for cam, frames in scene.poses.items():
         for f, pf in frames.items():
@@ -193,10 +210,11 @@ def _match_scene(scene: Scene, conf: dict, progress: bool = True) -> tuple[dict,
 
 
 def _match_by_appearance(scene: Scene, conf: dict, k: int, cues: list[str], report: dict, timing: dict,
-                         progress: bool) -> dict:
-    """PME's matching: track features, per-frame clustering, ids over time; then the geometry rounds."""
+                         progress: bool, release_features: bool = False) -> tuple[dict, tuple]:
+    """PME's matching: track features, per-frame clustering, ids over time; then the geometry rounds.
+    Returns (ids, the track features: ``track_feature_table``'s (table, rows))."""
     from pme_sfm.matching.identities import link_identities
-    from pme_sfm.matching.track_features import detection_track_features
+    from pme_sfm.matching.track_features import track_feature_table
 
     method = conf["track_feature"]
     track_length = int(conf["track_length"])
@@ -209,8 +227,12 @@ def _match_by_appearance(scene: Scene, conf: dict, k: int, cues: list[str], repo
                           "num_short_tracks": sum(map(len, short_tracks.values())),
                           "num_link_tracks": sum(map(len, link_tracks.values()))}
     timing["tracking_s"] = time.perf_counter() - t0
-    features = detection_track_features(
+    features = track_feature_table(
         scene.poses, [t for ts in short_tracks.values() for t in ts], method if tracking else "none")
+    if release_features:  # nothing after the pooling reads them
+        for frames in scene.poses.values():
+            for f, pf in frames.items():
+                frames[f] = PoseFrame(pf.keypoints)
     samples = [s for s in build_frame_samples(scene, features, link_tracks, int(conf["min_confident_joints"]),
                                               float(conf["min_joint_score"])) if len(s)]
     t0 = time.perf_counter()
@@ -229,47 +251,83 @@ def _match_by_appearance(scene: Scene, conf: dict, k: int, cues: list[str], repo
         t0 = time.perf_counter()
         ids = _geometry_rounds(scene, conf, k, samples, labels, ids, link_tracks, report, progress)
         timing["geometry_s"] = time.perf_counter() - t0
-    return ids
+    return ids, features
 
 
 def _geometry_rounds(scene, conf, k, samples, labels, ids, link_tracks, report, progress) -> dict:
-    """Re-match with the epipolar costs of the pair geometries of the current matches, until stable."""
+    """Re-match with the epipolar costs of the pair geometries of the current matches, until stable.
+
+    From the second round on, a frame whose epipolar costs moved by at most ``geometry_recluster_tol``
+    since it was last clustered keeps its labels (0: only frames with the very same costs, which the
+    clustering would give the same labels again)."""
     from pme_sfm.matching import geometric
+    from pme_sfm.matching.frames import cost_keypoints
     from pme_sfm.matching.identities import link_identities
 
-    rounds, geometries = 0, None
+    # every detection's normalised joints, once for all rounds (one copy when the options agree)
+    normalised = geometric.normalised_keypoints(scene.cameras, scene.poses, conf["geometric"])
+    same_joints = all(geometric._config(conf["geometric"])[key] == geometric.default_conf[key]
+                      for key in ("min_joint_score", "use_face_joints"))
+    keypoints = normalised if same_joints else cost_keypoints(scene)
+    tol = float(conf["geometry_recluster_tol"])
+    rounds, geometries, used_cost = 0, None, {}
+    reclustered = []
     for rounds in range(1, int(conf["geometry_iterations"]) + 1):
         # a pair whose matches did not change keeps the previous round's geometry
         geometries = geometric.estimate_pair_geometries(scene.cameras, scene.poses, link_tracks,
-                                                        config=conf["geometric"], labels=ids, previous=geometries)
-        changed = 0
+                                                        config=conf["geometric"], labels=ids, previous=geometries,
+                                                        normalised=normalised)
+        changed = clustered = 0
         new_labels = {}
         for s in bar(samples, progress, desc=f"re-matching with geometry ({rounds})", unit="frame"):
-            pc = epipolar_pair_cost(scene, s, geometries, conf)
+            pc = epipolar_pair_cost(scene, s, geometries, conf, keypoints)
+            before = used_cost.get(s.frame)
+            if before is not None and _same_costs(pc, before, tol):
+                new_labels[s.frame] = labels[s.frame]
+                continue
             new_labels[s.frame] = cluster_frame(s, k, conf, pair_cost=pc)
+            used_cost[s.frame] = pc
+            clustered += 1
             changed += partition(new_labels[s.frame]) != partition(labels[s.frame])
         labels = new_labels
+        reclustered.append(clustered)
         gids = link_identities(labels, {s.frame: s.tracklets for s in samples},
                                {s.frame: s.groups for s in samples}, int(conf["link_min_votes"]))
         ids = to_ids(samples, gids, scene)
-        logger.info("geometry round %d: %d pair geometries, %d frames changed", rounds, len(geometries), changed)
+        logger.info("geometry round %d: %d pair geometries, %d frames re-clustered, %d changed", rounds,
+                    len(geometries), clustered, changed)
         if changed == 0:
             break
     report["geometry_rounds"] = rounds
+    report["geometry_frames_reclustered"] = reclustered
     report["num_pair_geometries"] = len(geometries or {})
     return ids
 
 
-def main(scene_dir: str | Path, out_dir: str | Path, config: dict | None = None, scene: Scene | None = None) -> Path:
+def _same_costs(cost: np.ndarray, before: np.ndarray, tol: float) -> bool:
+    """The pair costs of a frame within ``tol`` of those it was clustered with (the same pairs have one)."""
+    if cost.shape != before.shape:
+        return False
+    known = ~np.isnan(cost)
+    if not np.array_equal(known, ~np.isnan(before)):
+        return False
+    return bool(np.all(np.abs(cost[known] - before[known]) <= tol))
+
+
+def main(scene_dir: str | Path, out_dir: str | Path, config: dict | None = None, scene: Scene | None = None,
+         release_features: bool = False) -> Path:
     """Match the people of SCENE; writes OUT/identities.jsonl and OUT/matching.json.
-    ``scene``: SCENE already read by ``load_scene`` (the pipeline reads it once for every stage)."""
+    ``scene``: SCENE already read by ``load_scene`` (the pipeline reads it once for every stage);
+    ``release_features``: its re-ID features may be dropped from it once pooled (the caller's later
+    stages do not read them). A scene read here is always released so."""
     conf = merge_conf(config)
     out_dir = Path(out_dir)
     out = out_dir / "identities.jsonl"
+    release_features = release_features or scene is None
     scene = scene if scene is not None else load_scene(scene_dir)
     with staged_outputs(out_dir, overwrite=conf["overwrite"], last=("identities.jsonl",),
                         inputs=[scene_dir], expected=["identities.jsonl", "matching.json"]) as tmp:
-        ids, report = match_scene(scene, conf)
+        ids, report = match_scene(scene, conf, release_features=release_features)
         report["options"] = {k: v for k, v in conf.items() if k != "overwrite"}
         report["scene"] = str(Path(scene_dir))
         write_json(tmp / "matching.json", report)
