@@ -313,3 +313,19 @@ def test_bench_clustering_times_each_measure(tmp_path):
     rows = {line.split("|")[1].strip(): line.split("|")[2:-1] for line in out.splitlines() if line.startswith("| ")}
     for name in ("appearance clustering", "geometry round: clustering with the pair cost"):
         assert float(rows[name][1]) > 0  # the median wall ms of this checkout
+
+
+@pytest.mark.slow
+def test_eval_2d_limit_exact_projections_give_the_true_cameras(synth_scene, tmp_path):
+    """Exact projections of the calibrated people (scale 0) give the true cameras; the scene's own 2D noise
+    (scale 1) costs a little; a row per residual kind."""
+    root = synth_scene("default", num_frames=20, features=False)
+    out = run_tool(tool("eval_2d_limit.py"), str(root), "--identities", str(root / "gt" / "identities.jsonl"),
+                   "-o", str(tmp_path / "lim"), "--scales", "0,1", "--seeds", "0")
+    rows = {(r[1].strip(), r[2].strip()): r for r in
+            (line.split("|") for line in out.splitlines() if line.startswith("| ") and "---" not in line)
+            if r[1].strip() != "residuals"}
+    assert set(rows) == {("own", "0"), ("own", "1"), ("own - camera shift", "1"),
+                         ("own - camera x joint shift", "1"), ("shuffled", "1")}
+    assert rows[("own", "0")][5].strip() == "5/5" and float(rows[("own", "0")][6]) < 0.01
+    assert 0.01 < float(rows[("own", "1")][6]) < 0.5 and float(rows[("own", "1")][4]) > 0.5  # median px
