@@ -32,10 +32,10 @@ cluster_frame, epipolar_pair_cost = mp.cluster_frame, mp.epipolar_pair_cost
 def record_cluster(samples, k, conf, pair_cost=None):
     calls.append((samples, k, conf, pair_cost is not None and len(geometries) - 1))
     return cluster_frame(samples, k, conf, pair_cost=pair_cost)
-def record_epipolar(scene, samples, geo, conf):
+def record_epipolar(scene, samples, geo, conf, *rest):  # rest: the joints normalised once (newer code)
     if not geometries or geometries[-1] is not geo:
         geometries.append(geo)
-    return epipolar_pair_cost(scene, samples, geo, conf)
+    return epipolar_pair_cost(scene, samples, geo, conf, *rest)
 mp.cluster_frame, mp.epipolar_pair_cost = record_cluster, record_epipolar
 scene = load_scene(sys.argv[1])
 mp.match_scene(scene, mp.merge_conf({}), progress=False)
