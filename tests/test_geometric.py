@@ -270,19 +270,3 @@ def test_pair_geometries_in_threads_are_the_sequential_ones(synth_scene):
         assert results[threads].keys() == results[1].keys()
         for pair, (E, n) in results[1].items():
             assert np.array_equal(results[threads][pair][0], E) and results[threads][pair][1] == n
-
-
-def test_pairs_collected_again_at_their_turn_give_the_same_geometries(scene, monkeypatch):
-    """A long recording's camera pairs are not all held at once (MAX_HELD_CORRESPONDENCES): collected again
-    when their turn comes, they give the same geometries."""
-    from pme_sfm.matching import pair_graph
-
-    cameras, poses, truth, _ = scene
-    for labels in (None, truth):
-        held = estimate_pair_geometries(cameras, poses, labels=labels)
-        monkeypatch.setattr(pair_graph, "MAX_HELD_CORRESPONDENCES", 0)
-        again = estimate_pair_geometries(cameras, poses, labels=labels)
-        monkeypatch.undo()
-        assert held.keys() == again.keys() and len(held) >= 3
-        for pair, g in held.items():
-            assert np.array_equal(again[pair].E, g.E) and again[pair].num_inliers == g.num_inliers

@@ -20,7 +20,6 @@ from pme_sfm.matching.tracklet_ransac import (TrackletPairGeometry, _collect, _f
                                               _labelled_pairs)
 
 logger = logging.getLogger(__name__)
-MAX_HELD_CORRESPONDENCES = 200_000  # a camera pair's correspondences kept between its sizing and its turn
 
 
 def estimate_all(cameras, poses, tracks, conf, norm, labels=None, previous=None):
@@ -34,21 +33,16 @@ def estimate_all(cameras, poses, tracks, conf, norm, labels=None, previous=None)
     labelled correspondences did not change keeps its geometry (the others are estimated afresh).
     """
     names = [c for c in cameras if c in poses]
-
-    def collect(cam_a, cam_b):
-        if labels is not None:
-            return _collect(cam_a, cam_b, None, norm, conf, _labelled_pairs(cam_a, cam_b, poses, labels))
-        return _collect(cam_a, cam_b, tracks, norm, conf)
-
     candidates = []
     for cam_a, cam_b in itertools.combinations(names, 2):
-        corr = collect(cam_a, cam_b)
+        if labels is not None:
+            corr = _collect(cam_a, cam_b, None, norm, conf, _labelled_pairs(cam_a, cam_b, poses, labels))
+        else:
+            corr = _collect(cam_a, cam_b, tracks, norm, conf)
         if corr is None:
             logger.debug("cameras %s-%s: no common tracklets", cam_a, cam_b)
             continue
-        # a long recording's pairs hold about a million correspondences each: those are collected again
-        # when their turn comes, not all held at once (30,000 frames: 0.4 GB of the peak)
-        candidates.append((len(corr.xa), cam_a, cam_b, corr if len(corr.xa) <= MAX_HELD_CORRESPONDENCES else None))
+        candidates.append((len(corr.xa), cam_a, cam_b, corr))
     candidates.sort(key=lambda c: -c[0])  # stable: camera order among equals
     degree = conf.get("pair_graph_degree")
     out: dict = {}
@@ -70,8 +64,8 @@ def estimate_all(cameras, poses, tracks, conf, norm, labels=None, previous=None)
         return not (phase == "connect" and root(cam_a) == root(cam_b))
 
     def estimate(cam_a, cam_b, corr):
-        return _estimate_pair(cameras, cam_a, cam_b, collect(cam_a, cam_b) if corr is None else corr, conf,
-                              labels is not None, (previous or {}).get((cam_a, cam_b)))
+        return _estimate_pair(cameras, cam_a, cam_b, corr, conf, labels is not None,
+                              (previous or {}).get((cam_a, cam_b)))
 
     tried = set()
     threads = num_threads(conf.get("threads"))
