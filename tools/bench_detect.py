@@ -104,15 +104,18 @@ def cpu_jiffies() -> tuple[int, int] | None:
 
 
 class StatsHandler(logging.Handler):
-    """Keeps the Ray engine's per-run figures (wall time, the workers' CPU-seconds)."""
+    """Keeps the figures the detect stage logs as the ``field`` attribute of its records: "ray_stats" (the Ray
+    engine's per run: wall time, the workers' CPU-seconds) or "camera_stats" (the local engine's per camera:
+    frames, wall and CPU seconds)."""
 
-    def __init__(self):
+    def __init__(self, field: str):
         super().__init__()
+        self.field = field
         self.stats: list[dict] = []
 
     def emit(self, record):
-        if hasattr(record, "ray_stats"):
-            self.stats.append(record.ray_stats)
+        if hasattr(record, self.field):
+            self.stats.append(getattr(record, self.field))
 
 
 def bench_engines(args, videos: list[Path]) -> int:
@@ -141,7 +144,7 @@ def bench_engines(args, videos: list[Path]) -> int:
              logging_level=logging.WARNING, object_store_memory=256 * 2**20)
     rows = []
     load = [os.getloadavg()[0]]
-    handler = StatsHandler()
+    handler = StatsHandler("ray_stats")
     logging.getLogger("pme_sfm.detect.ray_engine").addHandler(handler)
     try:
         with tempfile.TemporaryDirectory() as tmp:
@@ -228,18 +231,6 @@ def bench_poses(args, videos: list[Path]) -> int:
     return 0
 
 
-class CameraStatsHandler(logging.Handler):
-    """Keeps the local engine's per-camera figures (frames, wall and CPU seconds)."""
-
-    def __init__(self):
-        super().__init__()
-        self.stats: list[dict] = []
-
-    def emit(self, record):
-        if hasattr(record, "camera_stats"):
-            self.stats.append(record.camera_stats)
-
-
 LOCAL_SETTINGS = {
     "default": {},  # one worker thread per core, each with single-threaded sessions
     "old": {"workers": 1, "threads": 0},  # the default before: one worker, onnxruntime on every core
@@ -254,7 +245,7 @@ def bench_local(args, videos: list[Path]) -> int:
 
     from pme_sfm.detect import detect_people
 
-    handler = CameraStatsHandler()
+    handler = StatsHandler("camera_stats")
     logging.getLogger("pme_sfm.detect.detect_people").addHandler(handler)
     variants = [(pose, setting) for pose in args.local for setting in args.local_settings]
     per_camera = {v: {} for v in variants}  # variant -> camera -> [(fps wall, fps per CPU-s)]

@@ -89,7 +89,8 @@ def residual_scene(scene, consistent: dict, scale: float, kind: str, shuffle_see
     """The scene's poses with every consistent joint at projection + scale x residual and every other
     joint of a matched view at score 0. ``kind``: "own" (each joint its own residual), "shuffled"
     (the residuals permuted over all joints with ``shuffle_seed``), "own - camera shift" (each its own
-    minus the mean residual of its camera). Returns (poses, median residual px before scaling)."""
+    minus the mean residual of its camera), "own - camera x joint shift" (minus the mean residual of its
+    joint type in its camera). Returns (poses, median residual px before scaling)."""
     from pme_sfm.scene import PoseFrame
 
     order = sorted(consistent)
@@ -99,8 +100,8 @@ def residual_scene(scene, consistent: dict, scale: float, kind: str, shuffle_see
         residuals = residuals[np.random.default_rng(shuffle_seed).permutation(len(residuals))]
     elif kind in ("own - camera shift", "own - camera x joint shift"):
         # the mean residual of each camera (or of each joint type in each camera) taken out
-        group = np.concatenate([[f"{c}" if kind == "own - camera shift" else f"{c}/{j}" for j in consistent[(c, f)][1]]
-                                for c, f in order])
+        per_camera = kind == "own - camera shift"
+        group = np.concatenate([[c if per_camera else f"{c}/{j}" for j in consistent[(c, f)][1]] for c, f in order])
         group = np.unique(group, return_inverse=True)[1]
         shift = np.stack([np.bincount(group, weights=residuals[:, k]) / np.bincount(group) for k in range(2)], 1)
         residuals = residuals - shift[group]
@@ -119,7 +120,8 @@ def residual_scene(scene, consistent: dict, scale: float, kind: str, shuffle_see
     return poses, float(np.median(np.linalg.norm(residuals, axis=1)))
 
 
-def run_variant(scene_dir: Path, scene, gt, poses, identities_path: Path, out: Path) -> dict:
+def run_variant(scene, gt, poses, identities_path: Path, out: Path) -> dict:
+    """``reconstruct`` on ``scene`` with ``poses`` (written to OUT/scene with the GT) and its figures against the GT."""
     from pme_sfm.errors import StageError
     from pme_sfm.evaluation.ground_truth import evaluate
     from pme_sfm.reconstruction import reconstruct
@@ -164,13 +166,15 @@ def main() -> int:
     print("|---|---|---|---|---|---|---|---|")
     rows = []
     for scale in [float(s) for s in args.scales.split(",")]:
-        variants = [("own", None)] + ([("own - camera shift", None), ("own - camera x joint shift", None)] + [("shuffled", int(s)) for s in
-                                                                           args.seeds.split(",")] if scale > 0 else [])
+        variants = [("own", None)]  # at scale 0 every kind is the exact projections
+        if scale > 0:
+            variants += [("own - camera shift", None), ("own - camera x joint shift", None)]
+            variants += [("shuffled", int(s)) for s in args.seeds.split(",")]
         for kind, seed in variants:
             poses, median_px = residual_scene(scene, consistent, scale, kind, seed)
-            out = args.output / f"{kind.replace(' - ', '_minus_').replace(' x ', '_x_').replace(' ', '_')}_{scale:g}" / (
-                f"seed{seed}" if seed is not None else "")
-            res = run_variant(args.scene, scene, gt, poses, args.identities, out)
+            folder = kind.replace(" - ", "_minus_").replace(" x ", "_x_").replace(" ", "_")
+            out = args.output / f"{folder}_{scale:g}" / (f"seed{seed}" if seed is not None else "")
+            res = run_variant(scene, gt, poses, args.identities, out)
             row = {"residuals": kind, "scale": scale, "seed": seed, "median_px": round(scale * median_px, 2), **res}
             rows.append(row)
 

@@ -45,9 +45,7 @@ logger = logging.getLogger(__name__)
 REASSIGN_ORDERS = ("sds", "input")
 
 
-# ----------------------------------------------------------------------------- step 1: kmeans_step.py
-
-# ----------------------------------------------------------------------------- steps 2, 3
+# ----------------------------------------------------------------------------- steps 2, 3 (step 1: kmeans_step.py)
 
 def source_violations(labels: np.ndarray, groups: np.ndarray, dist: np.ndarray) -> np.ndarray:
     """Step 2: indices of samples sharing a cluster with a sample of the same group.

@@ -167,12 +167,10 @@ def build_frame_samples(scene: Scene, features: dict | tuple[np.ndarray, dict] |
 def cost_keypoints(scene: Scene):
     """Every detection's normalised joints and the joints ``epipolar_pair_cost`` uses
     (``tracklet_ransac.NormalisedKeypoints``: [(camera, frame)] -> (xy [P x 17 x 2], seen [P x 17])),
-    computed once for all the geometry rounds."""
-    from pme_sfm.matching.geometric import default_conf as geometric_conf
-    from pme_sfm.matching.tracklet_ransac import NormalisedKeypoints
+    computed once for all the geometry rounds: the geometric matching's with its default options."""
+    from pme_sfm.matching.geometric import normalised_keypoints
 
-    return NormalisedKeypoints(scene.cameras, scene.poses, {"min_joint_score": geometric_conf["min_joint_score"],
-                                                            "use_face_joints": False})
+    return normalised_keypoints(scene.cameras, scene.poses)
 
 
 def epipolar_pair_cost(scene: Scene, samples: FrameSamples, geometries: dict, conf: dict,

@@ -178,6 +178,7 @@ def cluster_means(X: np.ndarray, labels: np.ndarray, fallback: np.ndarray) -> np
     out[has] = sums[has] / counts[has, None]
     return out
 
+
 def pair_cost_to_clusters(pair_cost: np.ndarray, labels: np.ndarray, groups: np.ndarray,
                           n_clusters: int, neutral: float, usable: np.ndarray | None = None) -> np.ndarray:
     """Mean pairwise cost [N x K] of each sample to the other-camera members of each cluster.
