@@ -51,15 +51,23 @@ def test_merge_chunks_refuses_a_missing_or_doubled_frame():
 @pytest.mark.slow
 @pytest.mark.parametrize("cam", sorted(VIDEO_SIZES))
 def test_a_chunk_decodes_the_frames_of_a_sequential_pass(cam):
-    """Workers seek to their chunk: the pixels must be those of decoding from frame 0."""
-    media = open_media(shared_path("data", "pose2sim_single", "videos", f"{cam}.mp4"))
+    """Workers seek to their chunk and decode on one thread: the pixels must be those of the local
+    engine's decoding from frame 0 (FFmpeg's own thread count)."""
+    import cv2
+
+    path = shared_path("data", "pose2sim_single", "videos", f"{cam}.mp4")
+    media = open_media(path)
     every = 3
     sequential = dict(media.frames(every))
     chunks = plan_chunks({cam: media.info().num_frames}, every, None, 7)
     assert len(chunks) == 5
+    worker_media = open_media(path, decoder_threads=1)
+    cap = worker_media._open()
+    assert cap.get(cv2.CAP_PROP_N_THREADS) == 1
+    cap.release()
     seen = []
     for chunk in chunks:
-        for frame, image in media.frames(every, first=chunk.first, last=chunk.last):
+        for frame, image in worker_media.frames(every, first=chunk.first, last=chunk.last):
             assert np.array_equal(image, sequential[frame]), (chunk, frame)
             seen.append(frame)
     assert seen == sorted(sequential)

@@ -47,16 +47,24 @@ class Media:
 
 
 class VideoMedia(Media):
-    def __init__(self, path: str | Path):
+    """``decoder_threads``: FFmpeg's decoding threads (0 = its own choice, which decodes ahead on the other
+    cores; a worker meant to use one core sets 1)."""
+
+    def __init__(self, path: str | Path, decoder_threads: int = 0):
         self.path = Path(path)
         if not self.path.is_file():
             raise InputError(f"{self.path}: video file not found")
+        self.decoder_threads = int(decoder_threads)
         self._info: MediaInfo | None = None
 
     def _open(self):
         import cv2
 
-        cap = cv2.VideoCapture(str(self.path))
+        if self.decoder_threads > 0:
+            cap = cv2.VideoCapture(str(self.path), cv2.CAP_ANY,
+                                   [cv2.CAP_PROP_N_THREADS, self.decoder_threads])
+        else:
+            cap = cv2.VideoCapture(str(self.path))
         if not cap.isOpened():
             cap.release()
             raise InputError(f"{self.path}: cannot open the video (unsupported or corrupt file; "
@@ -192,13 +200,13 @@ def read_frames(media: Media, frames: list[int]) -> dict[int, np.ndarray]:
     return out
 
 
-def open_media(path: str | Path) -> Media:
-    """A video file or an image folder -> Media."""
+def open_media(path: str | Path, decoder_threads: int = 0) -> Media:
+    """A video file or an image folder -> Media (``decoder_threads``: see VideoMedia)."""
     path = Path(path)
     if path.is_dir():
         return ImageSequence(path)
     if path.suffix.lower() in VIDEO_EXTENSIONS:
-        return VideoMedia(path)
+        return VideoMedia(path, decoder_threads)
     raise InputError(f"{path}: neither an image folder nor a video ({', '.join(VIDEO_EXTENSIONS)})")
 
 

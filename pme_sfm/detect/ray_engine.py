@@ -80,7 +80,10 @@ def detect_chunk(models, chunk: Chunk, media_path: Path, every: int) -> dict:
     """Detect + pose + re-ID on the frames of one chunk -> {frame: PoseFrame}."""
     from pme_sfm.detect.media import open_media
 
-    frames = open_media(media_path).frames(every, first=chunk.first, last=chunk.last)
+    # The decoder gets the worker's threads too: left to itself FFmpeg decodes ahead on another core, so a
+    # "single-threaded" worker would use about 1.13 cores and two of them could not double one.
+    media = open_media(media_path, decoder_threads=models.num_threads)
+    frames = media.frames(every, first=chunk.first, last=chunk.last)
     return {frame: models.people(chunk.camera, frame, image) for frame, image in frames}
 
 
