@@ -313,6 +313,9 @@ def test_bench_clustering_times_each_measure(tmp_path):
     rows = {line.split("|")[1].strip(): line.split("|")[2:-1] for line in out.splitlines() if line.startswith("| ")}
     for name in ("appearance clustering", "geometry round: clustering with the pair cost"):
         assert float(rows[name][1]) > 0  # the median wall ms of this checkout
+    # the whole round: the same clustering calls, with the epipolar costs (and the joints' normalisation) added
+    whole, clustering = rows["geometry round: epipolar costs + clustering"], rows["geometry round: clustering with the pair cost"]
+    assert float(whole[3]) > float(clustering[3])  # CPU ms medians
 
 
 @pytest.mark.slow

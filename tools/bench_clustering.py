@@ -9,7 +9,10 @@ Each code (this checkout, or the folder of another checkout's tree given with ``
 Per frame (the median over the frames of a run; then the median of the runs):
 - appearance clustering: ``cluster_frame`` without a pair cost (the appearance round);
 - geometry round, clustering: ``cluster_frame`` with the pair cost (every geometry round's calls);
-- geometry round, epipolar costs + clustering: the same calls with ``epipolar_pair_cost`` before.
+- geometry round, epipolar costs + clustering: the same calls with ``epipolar_pair_cost`` before, called as
+  that code's ``match_scene`` calls it: code that normalises the joints once for all rounds
+  (``frames.cost_keypoints``) gets them, and each frame is charged a frame's share of that normalisation
+  (once per round, although the pipeline does it once per recording).
 Wall milliseconds (``time.perf_counter``) and, steadier on a shared machine, CPU milliseconds
 (``time.process_time``) of the process.
 """
@@ -44,7 +47,7 @@ with open(sys.argv[2], "wb") as f:
 """
 
 TIME = """
-import json, pickle, statistics, sys, time
+import inspect, json, pickle, statistics, sys, time
 import pme_sfm
 from threadpoolctl import threadpool_limits
 from pme_sfm.matching import match_people as mp
@@ -53,6 +56,15 @@ with open(sys.argv[1], "rb") as f:
 scene, out = rec["scene"], {"appearance": [], "geometry_clustering": [], "geometry_round": []}
 cpu = {key: [] for key in out}
 with threadpool_limits(1, user_api="blas"):
+    # Newer code normalises the joints once for every round (frames.cost_keypoints) and passes them in, as
+    # match_scene does; each frame of a round is charged a whole frame's share of that normalisation.
+    rest, norm_wall, norm_cpu = (), 0.0, 0.0
+    if "keypoints" in inspect.signature(mp.epipolar_pair_cost).parameters:
+        from pme_sfm.matching.frames import cost_keypoints
+        w0, c0 = time.perf_counter(), time.process_time()
+        rest = (cost_keypoints(scene),)
+        n = len(scene.frames)
+        norm_wall, norm_cpu = (time.perf_counter() - w0) / n, (time.process_time() - c0) / n
     for samples, k, conf, geo in rec["calls"]:
         w0, c0 = time.perf_counter(), time.process_time()
         if geo is False:
@@ -60,14 +72,14 @@ with threadpool_limits(1, user_api="blas"):
             out["appearance"].append(time.perf_counter() - w0)
             cpu["appearance"].append(time.process_time() - c0)
             continue
-        pc = mp.epipolar_pair_cost(scene, samples, rec["geometries"][geo], conf)
+        pc = mp.epipolar_pair_cost(scene, samples, rec["geometries"][geo], conf, *rest)
         w1, c1 = time.perf_counter(), time.process_time()
         mp.cluster_frame(samples, k, conf, pair_cost=pc)
         w2, c2 = time.perf_counter(), time.process_time()
         out["geometry_clustering"].append(w2 - w1)
         cpu["geometry_clustering"].append(c2 - c1)
-        out["geometry_round"].append(w2 - w0)
-        cpu["geometry_round"].append(c2 - c0)
+        out["geometry_round"].append(w2 - w0 + norm_wall)
+        cpu["geometry_round"].append(c2 - c0 + norm_cpu)
 print(json.dumps({"wall_ms": {k: 1e3 * statistics.median(v) for k, v in out.items() if v},
                   "cpu_ms": {k: 1e3 * statistics.median(v) for k, v in cpu.items() if v},
                   "frames": {k: len(v) for k, v in out.items()}, "num_geometries": [len(g) for g in rec["geometries"]]}))

@@ -187,13 +187,14 @@ def epipolar_pair_cost(scene: Scene, samples: FrameSamples, geometries: dict, co
 
     n = len(samples)
     cost = np.full((n, n), np.nan)
-    cams = list(dict.fromkeys(c for c, _ in samples.keys))  # scene order, as the geometries' keys
-    cam_of = np.array([cams.index(c) for c, _ in samples.keys], dtype=int)
+    position = {c: i for i, c in enumerate(dict.fromkeys(c for c, _ in samples.keys))}  # scene order
+    cams = list(position)
+    cam_of = np.array([position[c] for c, _ in samples.keys], dtype=int)
     pair_index = np.full((len(cams), len(cams)), -1)
     stack = []
     for (a, b), geo in geometries.items():
-        if a in cams and b in cams:
-            pair_index[cams.index(a), cams.index(b)] = len(stack)
+        if a in position and b in position:
+            pair_index[position[a], position[b]] = len(stack)
             stack.append(geo.E)
     I, J = np.triu_indices(n, 1)
     which = pair_index[cam_of[I], cam_of[J]]
