@@ -10,7 +10,7 @@ import pytest
 from pme_sfm import cli
 from pme_sfm.errors import InputError
 from pme_sfm.matching import match_people
-from pme_sfm.matching.identities import link_identities
+from pme_sfm.matching.identities import join_split_identities, link_identities
 from pme_sfm.evaluation.metrics import clustering_scores, pooled_clustering_scores
 from pme_sfm.scene import read_gt, read_identities
 
@@ -107,6 +107,61 @@ def test_link_identities_follows_tracklets_across_relabelled_frames():
     ids = link_identities(labels, tracklets, groups)
     for f in labels:
         np.testing.assert_array_equal(ids[f], [0, 1, 0, 1] if f < 2 else [0, 1, 1, 0])
+
+
+def _frames(rows):
+    """[(ids, tracklets, cameras) per frame] -> the three {frame: array} dicts."""
+    return ({f: np.array(r[i]) for f, r in enumerate(rows)} for i in range(3))
+
+
+def test_split_ids_that_take_turns_on_one_tracklet_are_joined():
+    # One person in cameras 0 and 1 (tracklets 10, 11) gets id 0 or 2 by turns, and in frame 4 the two
+    # cameras' detections of them fell into two clusters (ids 2 and 0); person 1 (tracklets 20, 21) is id 1.
+    rows = [([0, 0, 1, 1], [10, 11, 20, 21], [0, 1, 0, 1]),
+            ([2, 2, 1, 1], [10, 11, 20, 21], [0, 1, 0, 1]),
+            ([0, 0, 1, 1], [10, 11, 20, 21], [0, 1, 0, 1]),
+            ([2, 2, 1, 1], [10, 11, 20, 21], [0, 1, 0, 1]),
+            ([2, 0, 1, 1], [10, 11, 20, 21], [0, 1, 0, 1])]
+    gids, tracklets, cams = _frames(rows)
+    out = join_split_identities(gids, tracklets, cams)
+    assert all(list(out[f]) == [0, 0, 1, 1] for f in out)
+    # with no frame allowed in common the split frame keeps them apart; too few tracklets: nothing joined
+    assert [list(v) for v in join_split_identities(gids, tracklets, cams, min_shared_allowed=0).values()] == \
+        [[0, 0, 1, 1], [2, 2, 1, 1], [0, 0, 1, 1], [2, 2, 1, 1], [2, 0, 1, 1]]
+    assert join_split_identities(gids, tracklets, cams, min_tracklets=3) is gids
+
+
+def test_ids_seen_together_are_never_joined_even_through_a_chain():
+    # Ids 0 and 1 are two people seen together (frames 0-3); id 2 follows both of them on tracklets
+    # (a tracker's id switch in camera 0: tracklet 10 holds ids 0 and 2, tracklet 11 ids 1 and 2).
+    rows = [([0, 1], [10, 11], [0, 1])] * 4 + [([2, -1], [10, 11], [0, 1]), ([-1, 2], [10, 11], [0, 1])]
+    gids, tracklets, cams = _frames(rows)
+    out = join_split_identities(gids, tracklets, cams)
+    joined = {int(out[4][0]), int(out[5][1])}
+    assert out[0][0] != out[0][1]  # the two people stay apart
+    assert len(joined) == 1 and joined <= {int(out[0][0]), int(out[0][1])}  # id 2 joins one of them only
+
+
+def test_a_camera_holding_a_joined_id_twice_loses_both_detections():
+    # Ids 0 and 1 take turns on tracklet 10 (camera 0); in frame 2 camera 1 holds both: its two detections
+    # are one person twice, which of them is right is unknown.
+    rows = [([0, -1], [10, 20], [0, 1]), ([1, -1], [10, 20], [0, 1]), ([0, 1, 1], [10, 20, 21], [0, 1, 1])]
+    gids, tracklets, cams = _frames(rows)
+    out = join_split_identities(gids, tracklets, cams)
+    assert list(out[0]) == [0, -1] and list(out[1]) == [0, -1] and list(out[2]) == [0, -1, -1]
+
+
+@pytest.mark.slow
+def test_joining_split_ids_keeps_one_pure_id_per_person(synth_scene, tmp_path):
+    """300 frames: with the join, three ids that each hold one person over the whole recording, and
+    per-frame scores no lower than without it (it also rejoins a frame's person split into two clusters)."""
+    root = synth_scene("default", num_frames=300)
+    with_join = scores(root, match_people.main(root, tmp_path / "join", {}))
+    without = scores(root, match_people.main(root, tmp_path / "off", {"identity_join_tracklets": None}))
+    assert with_join[0]["f_score"] >= without[0]["f_score"] and with_join[0]["f_score"] > 0.99
+    assert with_join[1]["adjusted_rand_index"] > 0.99  # the whole recording at once: one id per person
+    ids = {int(i) for v in read_identities(tmp_path / "join" / "identities.jsonl").values() for i in v if i >= 0}
+    assert ids == {0, 1, 2}
 
 
 def test_cli_runs_and_refuses_existing_outputs(scene, tmp_path, caplog):

@@ -55,6 +55,78 @@ def link_identities(labels: dict[int, np.ndarray], tracklets: dict[int, np.ndarr
     return out
 
 
+def join_split_identities(gids: dict[int, np.ndarray], tracklets: dict[int, np.ndarray],
+                          groups: dict[int, np.ndarray] | None, min_tracklets: int = 1,
+                          max_shared: float = 0.05, min_shared_allowed: int = 2) -> dict[int, np.ndarray]:
+    """Step 3: ids that one tracklet carries and that are (almost) never in one frame together are one person.
+
+    Step 1 joins tracklets pair by pair and refuses a join that would put two overlapping tracklets of one
+    camera together, and step 2 hands out a person per frame, so one person can end up with two ids that
+    take turns from frame to frame, or with a new id after a moment where their tracklets broke apart. A
+    tracklet (one camera, continuous in time) whose detections hold both ids is evidence for one person; two
+    people are in one frame together wherever both are seen, which a tracker's id switch between them also
+    shows. So ids are joined, most shared tracklets first, when at least ``min_tracklets`` tracklets hold
+    both and the joined groups share at most max(``min_shared_allowed``, ``max_shared`` x the frames where
+    their time spans overlap) frames (a frame's cluster split in two). Each join is checked on the whole
+    groups, not pair by pair. Where a camera then holds the joined id twice in a frame, those detections
+    become -1. gids: ``link_identities``' output. Returns ids renumbered 0, 1, ... by first appearance."""
+    frames = sorted(gids)
+    if not frames:
+        return gids
+    trk_all = np.concatenate([np.asarray(tracklets[f], int) for f in frames])
+    gid_all = np.concatenate([np.asarray(gids[f], int) for f in frames])
+    frame_all = np.repeat(frames, [len(gids[f]) for f in frames])
+    keep = (trk_all >= 0) & (gid_all >= 0)
+    carried = np.unique(np.c_[trk_all[keep], gid_all[keep]], axis=0)  # (tracklet, id), once each
+    evidence: dict[tuple[int, int], int] = defaultdict(int)
+    starts = np.r_[0, np.flatnonzero(np.diff(carried[:, 0])) + 1, len(carried)]
+    for lo, hi in zip(starts[:-1], starts[1:]):
+        for a, b in itertools.combinations(carried[lo:hi, 1].tolist(), 2):
+            evidence[(a, b)] += 1
+    candidates = sorted(((-n, a, b) for (a, b), n in evidence.items() if n >= min_tracklets))
+    if not candidates:
+        return gids
+    matched = gid_all >= 0
+    seen = {int(i): np.unique(frame_all[matched & (gid_all == i)]) for i in np.unique(gid_all[matched])}
+    root = {i: i for i in seen}
+
+    def find(i: int) -> int:
+        while root[i] != i:
+            i = root[i]
+        return i
+
+    for _, a, b in candidates:
+        ra, rb = find(a), find(b)
+        if ra == rb:
+            continue
+        fa, fb = seen[ra], seen[rb]
+        overlap = max(0, min(fa[-1], fb[-1]) - max(fa[0], fb[0]) + 1)
+        shared = np.intersect1d(fa, fb, assume_unique=True).size
+        if shared > max(min_shared_allowed, max_shared * overlap):
+            continue  # seen together: two people (or the groups mix two already)
+        keep_id, gone = min(ra, rb), max(ra, rb)
+        root[gone] = keep_id
+        seen[keep_id] = np.union1d(fa, fb)
+    rename = {i: find(i) for i in seen}
+    if all(i == r for i, r in rename.items()):
+        return gids
+    out = {}
+    for f in frames:
+        new = np.array([rename[int(g)] if g >= 0 else -1 for g in gids[f]], dtype=int)
+        cams = np.asarray(groups[f]) if groups is not None else np.arange(len(new))
+        pairs = np.c_[cams, new][new >= 0]
+        uniq, counts = np.unique(pairs, axis=0, return_counts=True)
+        for cam, g in uniq[counts > 1]:
+            new[(cams == cam) & (new == g)] = -1  # one camera, one person: which detection is right is unknown
+        out[f] = new
+    renumber: dict[int, int] = {}
+    for f in frames:
+        out[f] = np.array([renumber.setdefault(int(g), len(renumber)) if g != -1 else -1 for g in out[f]],
+                          dtype=int)
+    logger.debug("joined split identities: %d -> %d", len(seen), len(renumber))
+    return out
+
+
 def _tracklet_votes(labels, tracklets, groups):
     """For each pair of tracklets of different cameras: the frames both were matched in, and the frames
     they were in one cluster; each tracklet's frames and camera."""

@@ -57,6 +57,8 @@ default_conf = {
     "n_init": 4,                 # k-means restarts per frame
     "random_state": 0,           # seed of the k-means++ seeding
     "link_min_votes": 2,         # frames two tracklets must share a cluster in to be one person
+    "identity_join_tracklets": 1,  # ids held by this many tracklets and never seen together are one
+                                 # person (identities.join_split_identities); None = never
     "identity_merge_similarity": None,  # ids whose mean re-ID features are this similar (cosine) and that
                                  # share (almost) no view are joined as one person seen apart in time;
                                  # None = never (0.9 joined two people at 30,000 frames: docs/scale.md)
@@ -86,6 +88,7 @@ option_constraints = {
     "n_init": Number(1, 1000, integer=True),
     "random_state": Number(0, 2**31 - 1, integer=True),
     "link_min_votes": Number(1, 10**6, integer=True),
+    "identity_join_tracklets": (Number(1, 10**6, integer=True), None),
     "identity_merge_similarity": (Number(-1, 1), None),
     "min_confident_joints": Number(0, 17, integer=True),
     "min_joint_score": FRACTION,
@@ -251,7 +254,24 @@ def _match_by_appearance(scene: Scene, conf: dict, k: int, cues: list[str], repo
         t0 = time.perf_counter()
         ids = _geometry_rounds(scene, conf, k, samples, labels, ids, link_tracks, report, progress)
         timing["geometry_s"] = time.perf_counter() - t0
+    if conf["identity_join_tracklets"] is not None:
+        ids, report["identities_joined"] = _join_split_identities(scene, samples, ids,
+                                                                  int(conf["identity_join_tracklets"]))
     return ids, features
+
+
+def _join_split_identities(scene, samples, ids, min_tracklets: int) -> tuple[dict, int]:
+    """``identities.join_split_identities`` on the final ids -> (ids, number of ids joined away)."""
+    from pme_sfm.matching.identities import join_split_identities
+
+    gids = {s.frame: np.array([ids[(cam, s.frame)][d] for cam, d in s.keys], dtype=int) for s in samples}
+    joined = join_split_identities(gids, {s.frame: s.tracklets for s in samples},
+                                   {s.frame: s.groups for s in samples}, min_tracklets)
+    if joined is gids:
+        return ids, 0
+    count = len({int(g) for v in gids.values() for g in v if g >= 0}) - \
+        len({int(g) for v in joined.values() for g in v if g >= 0})
+    return to_ids(samples, joined, scene), count
 
 
 def _geometry_rounds(scene, conf, k, samples, labels, ids, link_tracks, report, progress) -> dict:
