@@ -22,6 +22,7 @@ from __future__ import annotations
 
 import logging
 import time
+from collections import defaultdict
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -189,6 +190,9 @@ def _match_scene(scene: Scene, conf: dict, progress: bool = True, release_featur
         # The geometric matcher makes its own long tracklets (its tracking options).
         result = geometric.match_by_geometry(scene.cameras, scene.poses, config=conf["geometric"])
         ids = {key: np.asarray(v, dtype=int) for key, v in result.ids.items()}
+        if conf["identity_join_tracklets"] is not None:
+            ids, report["identities_joined"] = _join_split_identities(ids, result.tracks,
+                                                                      int(conf["identity_join_tracklets"]))
         report["tracking"] = {"enabled": True, "track_length": None, "track_feature": "none",
                               "num_short_tracks": 0, "num_link_tracks": result.info["num_tracks"]}
         report["num_pair_geometries"] = len(result.geometries)
@@ -255,23 +259,37 @@ def _match_by_appearance(scene: Scene, conf: dict, k: int, cues: list[str], repo
         ids = _geometry_rounds(scene, conf, k, samples, labels, ids, link_tracks, report, progress)
         timing["geometry_s"] = time.perf_counter() - t0
     if conf["identity_join_tracklets"] is not None:
-        ids, report["identities_joined"] = _join_split_identities(scene, samples, ids,
+        ids, report["identities_joined"] = _join_split_identities(ids, link_tracks,
                                                                   int(conf["identity_join_tracklets"]))
     return ids, features
 
 
-def _join_split_identities(scene, samples, ids, min_tracklets: int) -> tuple[dict, int]:
-    """``identities.join_split_identities`` on the final ids -> (ids, number of ids joined away)."""
+def _join_split_identities(ids: dict, tracks: dict, min_tracklets: int) -> tuple[dict, int]:
+    """``identities.join_split_identities`` on the final ids, with the long tracklets ``tracks``
+    ({camera: [Tracklet]}) as the evidence -> (ids, number of ids joined away)."""
     from pme_sfm.matching.identities import join_split_identities
 
-    gids = {s.frame: np.array([ids[(cam, s.frame)][d] for cam, d in s.keys], dtype=int) for s in samples}
-    joined = join_split_identities(gids, {s.frame: s.tracklets for s in samples},
-                                   {s.frame: s.groups for s in samples}, min_tracklets)
+    owner, number = {}, 0  # (camera, frame, detection) -> a tracklet number unique over the cameras
+    for cam, tlist in tracks.items():
+        for t in tlist:
+            owner.update(((cam, f, d), number) for f, d in zip(t.frames, t.detections))
+            number += 1
+    cam_index = {cam: i for i, cam in enumerate(sorted({c for c, _ in ids}))}
+    per_frame: dict[int, list] = defaultdict(list)
+    for (cam, f), v in sorted(ids.items()):
+        per_frame[f].extend((cam, d, int(g), owner.get((cam, f, d), -1)) for d, g in enumerate(v))
+    gids = {f: np.array([g for *_, g, _ in rows], dtype=int) for f, rows in per_frame.items()}
+    joined = join_split_identities(gids, {f: np.array([t for *_, t in rows], dtype=int) for f, rows in per_frame.items()},
+                                   {f: np.array([cam_index[c] for c, *_ in rows]) for f, rows in per_frame.items()},
+                                   min_tracklets)
     if joined is gids:
         return ids, 0
-    count = len({int(g) for v in gids.values() for g in v if g >= 0}) - \
-        len({int(g) for v in joined.values() for g in v if g >= 0})
-    return to_ids(samples, joined, scene), count
+    out = {key: v.copy() for key, v in ids.items()}
+    for f, rows in per_frame.items():
+        for (cam, d, _, _), g in zip(rows, joined[f]):
+            out[(cam, f)][d] = g
+    before = len({int(g) for v in gids.values() for g in v if g >= 0})
+    return out, before - len({int(g) for v in joined.values() for g in v if g >= 0})
 
 
 def _geometry_rounds(scene, conf, k, samples, labels, ids, link_tracks, report, progress) -> dict:
