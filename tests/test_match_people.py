@@ -156,8 +156,8 @@ def test_joining_split_ids_keeps_one_pure_id_per_person(synth_scene, tmp_path):
     """300 frames: with the join, three ids that each hold one person over the whole recording, and
     per-frame scores no lower than without it (it also rejoins a frame's person split into two clusters)."""
     root = synth_scene("default", num_frames=300)
-    with_join = scores(root, match_people.main(root, tmp_path / "join", {}))
-    without = scores(root, match_people.main(root, tmp_path / "off", {"identity_join_tracklets": None}))
+    with_join = scores(root, match_people.main(root, tmp_path / "join", {"identity_join_tracklets": 1}))
+    without = scores(root, match_people.main(root, tmp_path / "off", {}))
     assert with_join[0]["f_score"] >= without[0]["f_score"] and with_join[0]["f_score"] > 0.99
     assert with_join[1]["adjusted_rand_index"] > 0.99  # the whole recording at once: one id per person
     ids = {int(i) for v in read_identities(tmp_path / "join" / "identities.jsonl").values() for i in v if i >= 0}

@@ -58,8 +58,10 @@ default_conf = {
     "n_init": 4,                 # k-means restarts per frame
     "random_state": 0,           # seed of the k-means++ seeding
     "link_min_votes": 2,         # frames two tracklets must share a cluster in to be one person
-    "identity_join_tracklets": 1,  # ids held by this many tracklets and never seen together are one
-                                 # person (identities.join_split_identities); None = never
+    "identity_join_tracklets": None,  # ids held by this many tracklets and never seen together are
+                                 # joined as one person (identities.join_split_identities); None = never
+                                 # (1 fixed 9 -> 3 ids at 3000 frames but joined onto ids the linking had
+                                 # mixed at 30,000 frames: docs/scale.md)
     "identity_merge_similarity": None,  # ids whose mean re-ID features are this similar (cosine) and that
                                  # share (almost) no view are joined as one person seen apart in time;
                                  # None = never (0.9 joined two people at 30,000 frames: docs/scale.md)
