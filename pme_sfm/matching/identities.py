@@ -11,7 +11,10 @@ single-view tracklets carry identity through time:
 2. Each frame's clusters take, by the Hungarian algorithm on their members' votes, the
    person of their tracklets; a cluster whose people are all taken gets a fresh id.
 Ids are renumbered 0, 1, ... in order of first appearance.
-3. (``merge_split_identities``, with appearance) A person whose tracklets all break at one moment comes
+3. (``join_split_identities``, option ``identity_join_tracklets``) Ids that one tracklet holds and that are
+   (almost) never in one frame together are joined: a person whose ids take turns, or who comes back under
+   a new id.
+4. (``merge_split_identities``, with appearance) A person whose tracklets all break at one moment comes
    back under a new id; ids whose mean re-ID features agree and that never share a view (camera and frame)
    are joined, most similar first.
 """
@@ -58,7 +61,7 @@ def link_identities(labels: dict[int, np.ndarray], tracklets: dict[int, np.ndarr
 def join_split_identities(gids: dict[int, np.ndarray], tracklets: dict[int, np.ndarray],
                           groups: dict[int, np.ndarray] | None, min_tracklets: int = 1,
                           max_shared: float = 0.05, min_shared_allowed: int = 2) -> dict[int, np.ndarray]:
-    """Step 3: ids that one tracklet carries and that are (almost) never in one frame together are one person.
+    """Step 3: ids that one tracklet holds and that are (almost) never in one frame together are one person.
 
     Step 1 joins tracklets pair by pair and refuses a join that would put two overlapping tracklets of one
     camera together, and step 2 hands out a person per frame, so one person can end up with two ids that
