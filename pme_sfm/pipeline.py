@@ -70,6 +70,8 @@ def main(scene_dir: str | Path, out_dir: str | Path, config: dict | None = None)
     from pme_sfm.detect import detect_people
     from pme_sfm.scene import load_scene
     from pme_sfm import child_process
+    from pme_sfm.matching import match_people
+    from pme_sfm.processes import num_processes
 
     conf = merge_conf(config)  # every stage's options and the output folder before the long stages
     scene_dir, out_dir = Path(scene_dir), Path(out_dir)
@@ -90,7 +92,8 @@ def main(scene_dir: str | Path, out_dir: str | Path, config: dict | None = None)
     scene_dir, sync_s = synchronize.run_step(scene_dir, out_dir, conf["sync"], conf["overwrite"])
     if sync_s is not None:
         timings["sync_s"] = sync_s
-    scene = load_scene(scene_dir)  # once: reading thousands of pose files costs seconds per stage
+    # once: reading thousands of pose files costs seconds per stage (in matching's processes)
+    scene = load_scene(scene_dir, processes=num_processes(match_people.merge_conf(conf["match"])["processes"]))
     identities = _match(scene_dir, out_dir, conf, timings, scene)
     scene = scene.without_features()  # the re-ID features are matching's; the rest need not hold them
     _reconstruct(scene_dir, identities, out_dir, conf, intrinsics_conf, initial_cameras, sync_s is not None,

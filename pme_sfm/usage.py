@@ -6,11 +6,12 @@ import time
 
 
 def cpu_seconds() -> float:
-    """User + system CPU seconds of this process."""
+    """User + system CPU seconds of this process and of its children that have ended (the workers of
+    ``processes.process_map``; not the mapper's children, which the forkserver starts)."""
     import resource
 
-    usage = resource.getrusage(resource.RUSAGE_SELF)
-    return usage.ru_utime + usage.ru_stime
+    return sum(u.ru_utime + u.ru_stime for u in (resource.getrusage(resource.RUSAGE_SELF),
+                                                  resource.getrusage(resource.RUSAGE_CHILDREN)))
 
 
 def peak_memory_mb() -> float:

@@ -30,7 +30,7 @@ def scene(scene_dir):
 
 @pytest.fixture(scope="module")
 def short_tracks(scene):
-    return [t for ts in matching_frames.build_tracks(scene, max_length=10).values() for t in ts]
+    return [t for ts in matching_frames.build_tracks(scene, [10])[0].values() for t in ts]
 
 
 # ----------------------------------------------------------------------------- the replaced code

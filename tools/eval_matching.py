@@ -155,8 +155,7 @@ def evaluate_scene(scene_dir, seed):
     k = len({int(i) for v in gt.values() for i in v if i >= 0})
     rows = []
     if scene.has_features:
-        link = matching_frames.build_tracks(scene, None)
-        short = matching_frames.build_tracks(scene, 10)
+        link, short = matching_frames.build_tracks(scene, [None, 10])
         all_short = [t for ts in short.values() for t in ts]
 
         def samples_for(method):

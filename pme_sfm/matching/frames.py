@@ -125,12 +125,18 @@ def cluster_frame(samples: FrameSamples, num_people: int, conf: dict,
     return unmatch_single_camera_clusters(labels, samples.groups)
 
 
-def build_tracks(scene: Scene, max_length: int | None) -> dict[str, list]:
+def build_tracks(scene: Scene, max_lengths: list[int | None], processes: int = 1) -> list[dict[str, list]]:
+    """Each camera's tracks for each of ``max_lengths`` (``tracking.track_camera``): [{camera: tracks}],
+    one per length; the (camera, length) pairs in ``processes`` forked processes (each is independent)."""
     from pme_sfm.matching.tracking import track_camera
+    from pme_sfm.processes import process_map
 
-    return {cam: track_camera(scene.poses.get(cam, {}), cam, image_diagonal_px(scene.cameras[cam]),
-                              max_length=max_length)
-            for cam in scene.camera_names if scene.poses.get(cam)}
+    cams = [cam for cam in scene.camera_names if scene.poses.get(cam)]
+    jobs = [(cam, length) for length in max_lengths for cam in cams]
+    tracks = process_map(lambda job: track_camera(scene.poses[job[0]], job[0],
+                                                  image_diagonal_px(scene.cameras[job[0]]), max_length=job[1]),
+                         jobs, processes, chunks_per_process=len(jobs))  # one job a chunk
+    return [dict(zip(cams, tracks[i * len(cams):(i + 1) * len(cams)])) for i in range(len(max_lengths))]
 
 
 def build_frame_samples(scene: Scene, features: dict | tuple[np.ndarray, dict] | None,

@@ -31,7 +31,7 @@ from pme_sfm.atomic import staged_outputs, write_json
 from pme_sfm.errors import InputError
 from pme_sfm.matching.track_features import TRACK_FEATURE_METHODS
 from pme_sfm.options import BOOL, FRACTION, OBJECT, POSITIVE, Number, OneOf, command_line_options, merge_options
-from pme_sfm.progress import bar
+from pme_sfm.processes import num_processes, process_map
 from pme_sfm.matching.frames import (FrameSamples, build_frame_samples, build_tracks, cluster_frame,  # noqa: F401
                                      drop_short_lived_ids, epipolar_pair_cost, estimate_num_people,
                                      frame_cluster_bounds, partition, to_ids)
@@ -70,6 +70,9 @@ default_conf = {
                                  # this well is left unmatched (it shares no one); see
                                  # unmatch_unsupported_cameras
     "geometric": {},             # options of pme_sfm.matching.geometric (its default_conf keys)
+    "processes": 0,              # reading the pose files, tracking (per camera) and clustering (per frame) in
+                                 # this many forked processes (0 = CPU cores, 1 = in this process); the same
+                                 # ids either way
     "overwrite": False,          # replace existing outputs
 }
 option_constraints = {
@@ -93,6 +96,7 @@ option_constraints = {
     "max_people_per_view": Number(1, 1000, integer=True),
     "min_pair_inlier_ratio": FRACTION,
     "geometric": OBJECT,
+    "processes": Number(0, 1024, integer=True),
     "overwrite": BOOL,
 }
 
@@ -219,9 +223,10 @@ def _match_by_appearance(scene: Scene, conf: dict, k: int, cues: list[str], repo
     method = conf["track_feature"]
     track_length = int(conf["track_length"])
     tracking = method != "none" and track_length > 1
+    processes = num_processes(conf["processes"])
     t0 = time.perf_counter()
-    link_tracks = build_tracks(scene, max_length=None)
-    short_tracks = build_tracks(scene, max_length=track_length) if tracking else {}
+    link_tracks, *short_tracks = build_tracks(scene, [None, track_length] if tracking else [None], processes)
+    short_tracks = short_tracks[0] if tracking else {}
     report["tracking"] = {"enabled": tracking, "track_length": track_length if tracking else 1,
                           "track_feature": method if tracking else "none",
                           "num_short_tracks": sum(map(len, short_tracks.values())),
@@ -236,12 +241,15 @@ def _match_by_appearance(scene: Scene, conf: dict, k: int, cues: list[str], repo
     samples = [s for s in build_frame_samples(scene, features, link_tracks, int(conf["min_confident_joints"]),
                                               float(conf["min_joint_score"])) if len(s)]
     t0 = time.perf_counter()
-    per_frame_ms = []
-    labels = {}
-    for s in bar(samples, progress, desc="matching frames", unit="frame"):
+
+    def timed_cluster(s: FrameSamples) -> tuple[np.ndarray, float]:
         t1 = time.perf_counter()
-        labels[s.frame] = cluster_frame(s, k, conf)
-        per_frame_ms.append(1e3 * (time.perf_counter() - t1))
+        return cluster_frame(s, k, conf), 1e3 * (time.perf_counter() - t1)
+
+    clustered = process_map(timed_cluster, samples, processes, progress=progress, desc="matching frames",
+                            unit="frame")
+    labels = {s.frame: frame_labels for s, (frame_labels, _) in zip(samples, clustered)}
+    per_frame_ms = [ms for _, ms in clustered]
     timing["clustering_s"] = time.perf_counter() - t0
     timing["clustering_ms_per_frame_median"] = float(np.median(per_frame_ms)) if per_frame_ms else 0.0
     gids = link_identities(labels, {s.frame: s.tracklets for s in samples},
@@ -249,12 +257,12 @@ def _match_by_appearance(scene: Scene, conf: dict, k: int, cues: list[str], repo
     ids = to_ids(samples, gids, scene)
     if "geometry" in cues:
         t0 = time.perf_counter()
-        ids = _geometry_rounds(scene, conf, k, samples, labels, ids, link_tracks, report, progress)
+        ids = _geometry_rounds(scene, conf, k, samples, labels, ids, link_tracks, report, progress, processes)
         timing["geometry_s"] = time.perf_counter() - t0
     return ids, features
 
 
-def _geometry_rounds(scene, conf, k, samples, labels, ids, link_tracks, report, progress) -> dict:
+def _geometry_rounds(scene, conf, k, samples, labels, ids, link_tracks, report, progress, processes=1) -> dict:
     """Re-match with the epipolar costs of the pair geometries of the current matches, until stable.
 
     From the second round on, a frame whose epipolar costs moved by at most ``geometry_recluster_tol``
@@ -277,16 +285,23 @@ def _geometry_rounds(scene, conf, k, samples, labels, ids, link_tracks, report, 
         geometries = geometric.estimate_pair_geometries(scene.cameras, scene.poses, link_tracks,
                                                         config=conf["geometric"], labels=ids, previous=geometries,
                                                         normalised=normalised)
-        changed = clustered = 0
-        new_labels = {}
-        for s in bar(samples, progress, desc=f"re-matching with geometry ({rounds})", unit="frame"):
+
+        def recluster(s: FrameSamples) -> tuple[np.ndarray, np.ndarray] | None:
+            """(costs, labels) of the frame clustered with this round's costs; None = it keeps its labels."""
             pc = epipolar_pair_cost(scene, s, geometries, conf, keypoints)
             before = used_cost.get(s.frame)
             if before is not None and _same_costs(pc, before, tol):
+                return None
+            return pc, cluster_frame(s, k, conf, pair_cost=pc)
+
+        changed = clustered = 0
+        new_labels = {}
+        for s, result in zip(samples, process_map(recluster, samples, processes, progress=progress,
+                                                  desc=f"re-matching with geometry ({rounds})", unit="frame")):
+            if result is None:
                 new_labels[s.frame] = labels[s.frame]
                 continue
-            new_labels[s.frame] = cluster_frame(s, k, conf, pair_cost=pc)
-            used_cost[s.frame] = pc
+            used_cost[s.frame], new_labels[s.frame] = result
             clustered += 1
             changed += partition(new_labels[s.frame]) != partition(labels[s.frame])
         labels = new_labels
@@ -324,7 +339,7 @@ def main(scene_dir: str | Path, out_dir: str | Path, config: dict | None = None,
     out_dir = Path(out_dir)
     out = out_dir / "identities.jsonl"
     release_features = release_features or scene is None
-    scene = scene if scene is not None else load_scene(scene_dir)
+    scene = scene if scene is not None else load_scene(scene_dir, processes=num_processes(conf["processes"]))
     with staged_outputs(out_dir, overwrite=conf["overwrite"], last=("identities.jsonl",),
                         inputs=[scene_dir], expected=["identities.jsonl", "matching.json"]) as tmp:
         ids, report = match_scene(scene, conf, release_features=release_features)

@@ -58,6 +58,7 @@ from pme_sfm.reconstruction.restarts import map_cameras
 from pme_sfm.reconstruction.scale import metric_world_frame
 from pme_sfm.reconstruction.skeletons import clean_people, triangulate_people
 from pme_sfm.scene import Scene, check_identities, load_scene, read_fixed_cameras, read_identities
+from pme_sfm.processes import num_processes
 from pme_sfm.usage import StepLaps, peak_memory_mb
 
 logger = logging.getLogger(__name__)
@@ -69,6 +70,8 @@ default_conf = {
     "two_view_max_error": 3.0,        # essential-matrix RANSAC threshold, x joint_noise_px
     "two_view_confidence": 0.9999,    # RANSAC confidence
     "threads": 0,                     # camera pairs verified in this many threads (0 = CPU cores)
+    "processes": 0,                   # reading the pose files and triangulating every frame (chunks of
+                                      # frames) in this many forked processes (0 = CPU cores, 1 = here)
     "min_num_matches": "auto",        # matched joints for a camera pair to be used; auto = half the median
                                       # pair's matches, clipped to 12..30 (30 on video, lower on one instant)
     "min_num_inliers": "auto",        # two-view inliers for a pair to be used (also the mapper's
@@ -151,6 +154,7 @@ option_constraints = {
     "two_view_max_error": _PX,
     "two_view_confidence": Number(0, 1, low_open=True, high_open=True),
     "threads": Number(0, 1024, integer=True),
+    "processes": Number(0, 1024, integer=True),
     "min_num_matches": (OneOf(("auto",)), Number(5, 10**9, integer=True)),
     "min_num_inliers": (OneOf(("auto",)), Number(5, 10**9, integer=True)),
     "min_inlier_ratio": FRACTION,
@@ -297,7 +301,8 @@ def main(scene_dir, identities_path, out_dir, config: dict | None = None, scene:
     t0 = time.perf_counter()
     child_process.prestart()  # the mapper's child process server loads while the scene is read
     # the features are the matching stage's
-    scene = scene.without_features() if scene is not None else load_scene(scene_dir, features=False)
+    scene = (scene.without_features() if scene is not None
+             else load_scene(scene_dir, features=False, processes=num_processes(conf["processes"])))
     identities = read_identities(identities_path)
     check_camera_names(conf, scene)
     check_identities(Path(identities_path), identities, scene)

@@ -260,19 +260,27 @@ def triangulate_people(scene: Scene, identities, model, db, cam_from_world, conf
     (``triangulate_skeletons``: DLT, left/right repair, the model's points where it has them).
 
     ``chunk_frames`` frames at a time: every step works per frame (a key's point, a person's left/right
-    labels), so the result is the same, while the memory is that of a chunk, not of the recording."""
+    labels), so the result is the same, while the memory is that of a chunk, not of the recording; the
+    chunks in ``conf["processes"]`` forked processes (``processes.process_map``)."""
+    from pme_sfm.processes import num_processes, process_map
+
     min_score = np.minimum(min_score_per_joint(conf["min_score"]), conf["skeleton_min_score"])
     model_points = (mapping.model_joint_points(model, db.image_keys, conf["min_track_length"])
                     if conf["skeleton_source"] == "model" else None)
     frames = scene.frames
     bounds = frames[::chunk_frames] + [frames[-1] + 1] if frames else [0, 1]
-    skeletons, stats = {}, {}
-    for first, end in zip(bounds[:-1], bounds[1:]):
+
+    def triangulate_chunk(frame_range: tuple[int, int]) -> tuple[dict, dict]:
         obs = build_observations(scene, identities, joints=range(skeleton.NUM_JOINTS), min_score=min_score,
-                                 frame_range=(first, end), warn=False)  # find_correspondences has warned
-        part, counts = triangulate_skeletons(obs, scene.cameras, cam_from_world,
-                                             conf["triangulation_max_error"] * float(conf["joint_noise_px"]),
-                                             conf["min_tri_angle_deg"], conf["fix_left_right"], model_points)
+                                 frame_range=frame_range, warn=False)  # find_correspondences has warned
+        return triangulate_skeletons(obs, scene.cameras, cam_from_world,
+                                     conf["triangulation_max_error"] * float(conf["joint_noise_px"]),
+                                     conf["min_tri_angle_deg"], conf["fix_left_right"], model_points)
+
+    skeletons, stats = {}, {}
+    chunks = list(zip(bounds[:-1], bounds[1:]))
+    for part, counts in process_map(triangulate_chunk, chunks, num_processes(conf.get("processes", 1)),
+                                    chunks_per_process=len(chunks)):  # one chunk of frames each
         skeletons.update(part)
         for key, value in counts.items():
             if isinstance(value, dict):

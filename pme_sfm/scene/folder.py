@@ -59,12 +59,16 @@ def find_media(root: Path, camera: str) -> Path | None:
 
 
 def load_scene(root: str | Path, require_poses: bool = True, features: bool = True,
-               frames: set[int] | None = None) -> Scene:
+               frames: set[int] | None = None, processes: int = 1) -> Scene:
     """Read and validate a scene folder. Raises ``InputError`` naming the file at fault.
 
     ``features=False``: the re-ID features are checked but not kept (``PoseFrame.features`` None),
     for stages that do not use them: 256 floats per person are most of a long recording's memory.
-    ``frames``: read only the pose files of these frames (e.g. the one frame a picture shows)."""
+    ``frames``: read only the pose files of these frames (e.g. the one frame a picture shows).
+    ``processes``: the pose files parsed in this many forked processes (``processes.process_map``; the
+    same scene and the same first error as in one)."""
+    from pme_sfm.processes import process_map
+
     root = Path(root)
     if not root.is_dir():
         raise InputError(f"{root}: scene folder not found")
@@ -79,29 +83,51 @@ def load_scene(root: str | Path, require_poses: bool = True, features: bool = Tr
             raise InputError(f"{poses_dir}: missing; run `pme-sfm detect {root}` on the videos or "
                              "images first, or add OpenPose JSON files")
         return scene
-    feature_dims: dict[int, Path] = {}
-    without_features: Path | None = None  # a file whose people carry no feature
+    # which files to read, in reading order; the first fault of the names is raised after the files
+    # before it are read (as reading them one by one would find a bad file before it)
+    to_read: list[tuple[str, int, Path]] = []
+    name_fault: InputError | None = None
     for cam_dir in camera_pose_dirs(poses_dir):
         if cam_dir.name not in cameras:
-            raise InputError(f"{cam_dir}: camera {cam_dir.name!r} is not in {cameras_path} "
-                             f"(cameras there: {sorted(cameras)})")
-        camera = cameras[cam_dir.name]
-        per_cam: dict[int, PoseFrame] = {}
+            name_fault = InputError(f"{cam_dir}: camera {cam_dir.name!r} is not in {cameras_path} "
+                                    f"(cameras there: {sorted(cameras)})")
+            break
         origin: dict[int, Path] = {}
         for path in sorted(cam_dir.glob("*.json"), key=lambda p: p.name):  # a Path's own order is slow
-            f = frame_index_from_name(path)
+            try:
+                f = frame_index_from_name(path)
+            except InputError as e:
+                name_fault = e
+                break
             if frames is not None and f not in frames:
                 continue
-            if f in per_cam:
-                raise InputError(f"{path}: frame {f} already read from {origin[f]}")
-            pf = read_openpose_json(path)
-            check_inside_image(path, pf, camera)
-            if pf.features is not None:
-                feature_dims.setdefault(pf.features.shape[1], path)
-            elif len(pf):
-                without_features = without_features or path
-            per_cam[f], origin[f] = pf if features else PoseFrame(pf.keypoints), path
-        scene.poses[cam_dir.name] = per_cam
+            if f in origin:
+                name_fault = InputError(f"{path}: frame {f} already read from {origin[f]}")
+                break
+            origin[f] = path
+            to_read.append((cam_dir.name, f, path))
+        scene.poses[cam_dir.name] = {}
+        if name_fault is not None:
+            break
+
+    def read(entry: tuple[str, int, Path]) -> tuple[PoseFrame, int | None]:
+        """The file's PoseFrame (without features unless kept) and its feature length (None: no feature)."""
+        cam, _, path = entry
+        pf = read_openpose_json(path)
+        check_inside_image(path, pf, cameras[cam])
+        dim = None if pf.features is None else pf.features.shape[1]
+        return (pf if features else PoseFrame(pf.keypoints)), dim
+
+    feature_dims: dict[int, Path] = {}
+    without_features: Path | None = None  # a file whose people carry no feature
+    for (cam, f, path), (pf, dim) in zip(to_read, process_map(read, to_read, processes)):
+        if dim is not None:
+            feature_dims.setdefault(dim, path)
+        elif len(pf):
+            without_features = without_features or path
+        scene.poses[cam][f] = pf
+    if name_fault is not None:
+        raise name_fault
     if len(feature_dims) > 1:
         raise InputError(f"features of different lengths in {sorted(map(str, feature_dims.values()))}")
     if feature_dims and without_features is not None:

@@ -1,0 +1,72 @@
+"""Worker processes for pure-Python / small-numpy work that the GIL keeps on one core (per-camera tracking,
+per-frame clustering): an ordered map over forked children that see the parent's data without copying it.
+
+The children are forked, not spawned: they inherit the caller's arrays (a long recording's scene is
+gigabytes) copy-on-write, so only chunk bounds go to them and only their results come back. ``fn`` and the
+items may therefore be anything, closures included; the results must pickle. An error in a child is raised
+in the parent, as is a child that dies; on an error or Ctrl-C the chunks not yet started are cancelled and
+the running ones (a few seconds of work each) end before the call returns.
+"""
+from __future__ import annotations
+
+import multiprocessing as mp
+from concurrent.futures import ProcessPoolExecutor
+from concurrent.futures.process import BrokenProcessPool
+from typing import Callable, Iterable, Sequence
+
+from pme_sfm.errors import StageError
+from pme_sfm.progress import bar
+from pme_sfm.threads import num_threads
+
+# what the forked children run: set by process_map while it forks them, read by _run_chunk
+_WORK: tuple[Callable, Sequence] | None = None
+
+
+def num_processes(option: int | None) -> int:
+    """``option`` processes, or this machine's CPU count when it is 0 / None (as ``threads.num_threads``)."""
+    return num_threads(option)
+
+
+def _run_chunk(bounds: tuple[int, int]) -> list:
+    fn, items = _WORK
+    return [fn(items[i]) for i in range(*bounds)]
+
+
+def chunk_bounds(n: int, chunks: int) -> list[tuple[int, int]]:
+    """``chunks`` contiguous (start, stop) ranges covering range(n), sizes differing by at most one."""
+    chunks = max(1, min(chunks, n))
+    edges = [n * i // chunks for i in range(chunks + 1)]
+    return [(a, b) for a, b in zip(edges, edges[1:])]
+
+
+def process_map(fn: Callable, items: Iterable, processes: int, chunks_per_process: int = 8,
+                progress: bool = False, **bar_kwargs) -> list:
+    """``[fn(x) for x in items]`` in ``processes`` forked children, in order; in this process when
+    ``processes`` <= 1 or there is at most one item. The items are cut into ``processes x
+    chunks_per_process`` contiguous chunks (a few per child, so that an uneven chunk does not leave a
+    core idle at the end). ``progress``: a progress bar (``bar_kwargs``: its desc, unit), per chunk."""
+    global _WORK
+    items = items if isinstance(items, Sequence) else list(items)
+    if processes <= 1 or len(items) <= 1:
+        return [fn(x) for x in bar(items, progress, **bar_kwargs)]
+    if _WORK is not None:
+        raise RuntimeError("process_map called from inside process_map's own work")
+    processes = min(processes, len(items))
+    _WORK = (fn, items)
+    pool = ProcessPoolExecutor(processes, mp_context=mp.get_context("fork"))
+    try:
+        # forked at the first submit, all at once (the fork context starts every worker then)
+        futures = [pool.submit(_run_chunk, b) for b in chunk_bounds(len(items), processes * chunks_per_process)]
+        _WORK = None  # the children have their copy; the parent keeps no reference to the work
+        out = []
+        with bar(total=len(items), enabled=progress, **bar_kwargs) as shown:
+            for future in futures:
+                part = future.result()
+                out += part
+                shown.update(len(part))
+        return out
+    except BrokenProcessPool as e:
+        raise StageError(f"a worker process died ({e}; out of memory?)") from None
+    finally:
+        _WORK = None
+        pool.shutdown(wait=True, cancel_futures=True)
