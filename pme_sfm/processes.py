@@ -9,6 +9,7 @@ the running ones (a few seconds of work each) end before the call returns.
 """
 from __future__ import annotations
 
+import gc
 import multiprocessing as mp
 from concurrent.futures import ProcessPoolExecutor
 from concurrent.futures.process import BrokenProcessPool
@@ -53,11 +54,15 @@ def process_map(fn: Callable, items: Iterable, processes: int, chunks_per_proces
         raise RuntimeError("process_map called from inside process_map's own work")
     processes = min(processes, len(items))
     _WORK = (fn, items)
+    # the parent's objects moved out of the collector's reach while the children fork: a collection in a
+    # child would otherwise write to every container's header and so copy every page holding one
+    gc.freeze()
     pool = ProcessPoolExecutor(processes, mp_context=mp.get_context("fork"))
     try:
         # forked at the first submit, all at once (the fork context starts every worker then)
         futures = [pool.submit(_run_chunk, b) for b in chunk_bounds(len(items), processes * chunks_per_process)]
         _WORK = None  # the children have their copy; the parent keeps no reference to the work
+        gc.unfreeze()
         out = []
         with bar(total=len(items), enabled=progress, **bar_kwargs) as shown:
             for future in futures:
@@ -69,4 +74,5 @@ def process_map(fn: Callable, items: Iterable, processes: int, chunks_per_proces
         raise StageError(f"a worker process died ({e}; out of memory?)") from None
     finally:
         _WORK = None
+        gc.unfreeze()
         pool.shutdown(wait=True, cancel_futures=True)

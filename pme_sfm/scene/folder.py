@@ -6,6 +6,7 @@ from pathlib import Path
 
 import numpy as np
 
+from pme_sfm import skeleton
 from pme_sfm.atomic import atomic_dir
 from pme_sfm.errors import InputError
 from pme_sfm.scene.cameras import Camera, read_cameras, write_cameras
@@ -118,14 +119,26 @@ def load_scene(root: str | Path, require_poses: bool = True, features: bool = Tr
         dim = None if pf.features is None else pf.features.shape[1]
         return (pf if features else PoseFrame(pf.keypoints)), dim
 
+    def read_chunk(chunk: list[tuple[str, int, Path]]) -> tuple[_PackedFrames | list[PoseFrame], list]:
+        pose_frames, dims = zip(*map(read, chunk))
+        return _pack(pose_frames), list(dims)
+
+    chunks = [to_read[i:i + _FILES_PER_CHUNK] for i in range(0, len(to_read), _FILES_PER_CHUNK)]
+    chunks = [part for chunk in chunks for part in _split_by_camera(chunk)]
+    per_camera: dict[str, list] = {}
     feature_dims: dict[int, Path] = {}
     without_features: Path | None = None  # a file whose people carry no feature
-    for (cam, f, path), (pf, dim) in zip(to_read, process_map(read, to_read, processes)):
-        if dim is not None:
-            feature_dims.setdefault(dim, path)
-        elif len(pf):
-            without_features = without_features or path
-        scene.poses[cam][f] = pf
+    for chunk, (packed, dims) in zip(chunks, process_map(read_chunk, chunks, processes)):
+        per_camera.setdefault(chunk[0][0], []).append(packed)
+        for (_, _, path), dim, size in zip(chunk, dims, _sizes(packed)):
+            if dim is not None:
+                feature_dims.setdefault(dim, path)
+            elif size:
+                without_features = without_features or path
+    for cam, parts in per_camera.items():
+        frame_indices = [f for c, f, _ in to_read if c == cam]
+        scene.poses[cam] = dict(zip(frame_indices, _unpack(parts)))
+        del parts[:]  # each part freed once unpacked
     if name_fault is not None:
         raise name_fault
     if len(feature_dims) > 1:
@@ -136,6 +149,69 @@ def load_scene(root: str | Path, require_poses: bool = True, features: bool = Tr
     if require_poses and not any(scene.poses.values()):
         raise InputError(f"{poses_dir}: no pose files (expected poses/<camera>/*.json)")
     return scene
+
+
+_FILES_PER_CHUNK = 1000  # pose files read as one work item (one camera's)
+
+
+@dataclass
+class _PackedFrames:
+    """Consecutive pose files of one camera as blocks: keypoints [N x 17 x 3] and features [N x D] (or None)
+    of all their people, ``sizes`` [files] people per file. A process's results cross as a few arrays, and
+    the scene holds one block per camera (views per file) that is freed whole, e.g. the features once
+    matching has pooled them: a long recording's features are gigabytes in tens of thousands of arrays."""
+
+    keypoints: np.ndarray
+    features: np.ndarray | None
+    sizes: list[int]
+
+
+def _pack(frames: tuple[PoseFrame, ...]) -> _PackedFrames | list[PoseFrame]:
+    """The files as blocks, when their people all carry features of one length or none do (else the
+    files as they are: the scene's checks refuse the mix)."""
+    with_people = [pf for pf in frames if len(pf)]
+    dims = {None if pf.features is None else pf.features.shape[1] for pf in with_people}
+    if len(dims) > 1:
+        return list(frames)
+    keypoints = (np.concatenate([pf.keypoints for pf in with_people]) if with_people
+                 else np.zeros((0, skeleton.NUM_JOINTS, 3)))
+    features = (np.concatenate([pf.features for pf in with_people])
+                if with_people and dims != {None} else None)
+    return _PackedFrames(keypoints, features, [len(pf) for pf in frames])
+
+
+def _sizes(packed: _PackedFrames | list[PoseFrame]) -> list[int]:
+    return packed.sizes if isinstance(packed, _PackedFrames) else [len(pf) for pf in packed]
+
+
+def _unpack(parts: list[_PackedFrames | list[PoseFrame]]) -> list[PoseFrame]:
+    """The PoseFrames of a camera's parts, in order: views into one keypoint and one feature block of the
+    camera (the files of irregular parts as they were read)."""
+    packed = [p for p in parts if isinstance(p, _PackedFrames) and len(p.keypoints)]
+    keypoints = np.concatenate([p.keypoints for p in packed]) if packed else None
+    # a camera whose people do not all carry features keeps none (the scene's checks refuse it)
+    features = (np.concatenate([p.features for p in packed])
+                if packed and all(p.features is not None for p in packed) else None)
+    out, start = [], 0
+    for part in parts:
+        if not isinstance(part, _PackedFrames):
+            out += part
+            continue
+        for size in part.sizes:
+            if size:
+                out.append(PoseFrame(keypoints[start:start + size],
+                                     None if features is None else features[start:start + size]))
+            else:
+                out.append(PoseFrame(np.zeros((0, skeleton.NUM_JOINTS, 3))))
+            start += size
+    return out
+
+
+def _split_by_camera(chunk: list[tuple[str, int, Path]]) -> list[list[tuple[str, int, Path]]]:
+    parts: dict[str, list] = {}
+    for entry in chunk:
+        parts.setdefault(entry[0], []).append(entry)
+    return list(parts.values())
 
 
 def pose_frame_indices(root: str | Path) -> list[int]:
