@@ -41,14 +41,16 @@ def chunk_bounds(n: int, chunks: int) -> list[tuple[int, int]]:
 
 
 def process_map(fn: Callable, items: Iterable, processes: int, chunks_per_process: int = 8,
-                progress: bool = False, **bar_kwargs) -> list:
+                min_items: int = 2, progress: bool = False, **bar_kwargs) -> list:
     """``[fn(x) for x in items]`` in ``processes`` forked children, in order; in this process when
-    ``processes`` <= 1 or there is at most one item. The items are cut into ``processes x
-    chunks_per_process`` contiguous chunks (a few per child, so that an uneven chunk does not leave a
-    core idle at the end). ``progress``: a progress bar (``bar_kwargs``: its desc, unit), per chunk."""
+    ``processes`` <= 1 or there are fewer than ``min_items`` items (forking and ending the children
+    costs about 0.2 s with a scene of a few hundred MB: short work is faster here). The items are cut
+    into ``processes x chunks_per_process`` contiguous chunks (a few per child, so that an uneven chunk
+    does not leave a core idle at the end). ``progress``: a progress bar (``bar_kwargs``: its desc,
+    unit), per chunk."""
     global _WORK
     items = items if isinstance(items, Sequence) else list(items)
-    if processes <= 1 or len(items) <= 1:
+    if processes <= 1 or len(items) < max(min_items, 2):
         return [fn(x) for x in bar(items, progress, **bar_kwargs)]
     if _WORK is not None:
         raise RuntimeError("process_map called from inside process_map's own work")

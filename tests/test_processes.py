@@ -23,10 +23,37 @@ def scene_dir(synth_scene):
     return synth_scene("default", num_frames=NUM_FRAMES)
 
 
+@pytest.fixture
+def pools(monkeypatch):
+    """The worker pools process_map starts, counted; the thresholds below which work stays in one process
+    lowered to this test scene's size (so that its work does go to the workers)."""
+    from concurrent.futures import ProcessPoolExecutor
+
+    from pme_sfm.scene import folder
+
+    started = []
+
+    class CountedPool(ProcessPoolExecutor):
+        def __init__(self, *args, **kwargs):
+            started.append(args[0] if args else kwargs.get("max_workers"))
+            super().__init__(*args, **kwargs)
+
+    monkeypatch.setattr(processes, "ProcessPoolExecutor", CountedPool)
+    monkeypatch.setattr(match_people, "MIN_FRAMES_FOR_PROCESSES", 10)
+    monkeypatch.setattr(folder, "_MIN_CHUNKS_FOR_PROCESSES", 2)
+    monkeypatch.setattr(folder, "_FILES_PER_CHUNK", 7)
+    return started
+
+
 def _fails_at(x: int) -> int:
     if x == 37:
         raise ValueError(f"item {x} is bad")
     return x
+
+
+def test_short_work_stays_in_this_process():
+    assert {pid for pid in processes.process_map(lambda x: os.getpid(), range(50), 2, min_items=51)} == {os.getpid()}
+    assert os.getpid() not in processes.process_map(lambda x: os.getpid(), range(50), 2, min_items=50)
 
 
 def test_process_map_is_the_ordered_map_and_runs_in_children():
@@ -58,8 +85,11 @@ def test_a_worker_that_dies_is_a_stage_error_not_a_hang():
         processes.process_map(lambda x: os._exit(3) if x == 5 else x, range(20), 2)
 
 
-def test_a_scene_read_in_two_processes_is_the_scene_read_in_one(scene_dir):
-    one, two = load_scene(scene_dir, processes=1), load_scene(scene_dir, processes=2)
+def test_a_scene_read_in_two_processes_is_the_scene_read_in_one(scene_dir, pools):
+    one = load_scene(scene_dir, processes=1)
+    assert pools == []
+    two = load_scene(scene_dir, processes=2)
+    assert pools == [2]
     assert list(one.poses) == list(two.poses)
     for cam, frames in one.poses.items():
         assert list(frames) == list(two.poses[cam])
@@ -71,7 +101,7 @@ def test_a_scene_read_in_two_processes_is_the_scene_read_in_one(scene_dir):
 
 
 @pytest.mark.parametrize("fault", ["malformed", "duplicate_frame"])
-def test_the_first_bad_file_is_named_whatever_the_processes(scene_dir, tmp_path, fault):
+def test_the_first_bad_file_is_named_whatever_the_processes(scene_dir, tmp_path, fault, pools):
     bad = tmp_path / "scene"
     shutil.copytree(scene_dir, bad)
     cam_dir = sorted((bad / "poses").iterdir())[1]
@@ -86,17 +116,19 @@ def test_the_first_bad_file_is_named_whatever_the_processes(scene_dir, tmp_path,
         with pytest.raises(InputError) as e:
             load_scene(bad, processes=n)
         messages.append(str(e.value))
-    assert messages[0] == messages[1]
+    assert messages[0] == messages[1] and pools == [2]
     assert (files[25].name if fault == "malformed" else "already read") in messages[0]
 
 
-def test_matching_in_two_processes_gives_the_ids_of_one(scene_dir):
+def test_matching_in_two_processes_gives_the_ids_of_one(scene_dir, pools):
     """Tracking, the appearance clustering and the geometry rounds, each in workers: the same ids."""
     results = []
     for n in (1, 2):
         conf = match_people.merge_conf({"processes": n})
         ids, report = match_people.match_scene(load_scene(scene_dir), conf, progress=False)
         results.append((ids, report))
+        # tracking, the appearance clustering, each geometry round
+        assert pools == [2] * (2 + report["geometry_rounds"]) * (n - 1)
     (ids1, rep1), (ids2, rep2) = results
     assert rep1["cues"] == ["appearance", "geometry"] and rep1["geometry_rounds"] >= 1
     assert ids1.keys() == ids2.keys()
@@ -106,7 +138,7 @@ def test_matching_in_two_processes_gives_the_ids_of_one(scene_dir):
     assert rep1["counts"]["matched"] > 0.9 * rep1["counts"]["detections"]
 
 
-def test_every_frame_triangulated_in_two_processes_equals_one(scene_dir):
+def test_every_frame_triangulated_in_two_processes_equals_one(scene_dir, pools):
     """The triangulation's frame chunks in workers (chunks of 7 frames, so there are several): the same
     skeletons and counts, value for value."""
     scene = load_scene(scene_dir, features=False)
@@ -117,12 +149,13 @@ def test_every_frame_triangulated_in_two_processes_equals_one(scene_dir):
         conf = reconstruct.merge_conf({"skeleton_source": "dlt", "processes": n})
         out.append(skeletons.triangulate_people(scene, identities, None, None, cam_from_world, conf, chunk_frames=7))
     one, two = out
-    assert one.stats == two.stats and one.stats["joints_not_triangulated"] < one.stats.get("joints_triangulated", 1e9)
+    assert pools == [2] and one.stats == two.stats
     assert list(one.skeletons) == list(two.skeletons) and len(one.skeletons) == NUM_FRAMES
     for f, people in one.skeletons.items():
         assert list(people) == list(two.skeletons[f])
         for pid, joints in people.items():
             np.testing.assert_array_equal(joints, two.skeletons[f][pid])
+    assert np.isfinite(np.stack([j for people in one.skeletons.values() for j in people.values()])).mean() > 0.5
 
 
 @pytest.mark.parametrize("stage, conf", [(match_people, {"processes": -1}), (reconstruct, {"processes": 1.5})])

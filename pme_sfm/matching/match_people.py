@@ -101,6 +101,11 @@ option_constraints = {
 }
 
 
+# frames of a recording below which its tracking and clustering stay in one process: about 1-3 ms of work
+# per frame, against about 0.2 s to fork the workers and end them
+MIN_FRAMES_FOR_PROCESSES = 1000
+
+
 # ----------------------------------------------------------------------------- helpers (no I/O)
 
 
@@ -225,7 +230,8 @@ def _match_by_appearance(scene: Scene, conf: dict, k: int, cues: list[str], repo
     tracking = method != "none" and track_length > 1
     processes = num_processes(conf["processes"])
     t0 = time.perf_counter()
-    link_tracks, *short_tracks = build_tracks(scene, [None, track_length] if tracking else [None], processes)
+    link_tracks, *short_tracks = build_tracks(scene, [None, track_length] if tracking else [None],
+                                              processes if len(scene.frames) >= MIN_FRAMES_FOR_PROCESSES else 1)
     short_tracks = short_tracks[0] if tracking else {}
     report["tracking"] = {"enabled": tracking, "track_length": track_length if tracking else 1,
                           "track_feature": method if tracking else "none",
@@ -246,8 +252,8 @@ def _match_by_appearance(scene: Scene, conf: dict, k: int, cues: list[str], repo
         t1 = time.perf_counter()
         return cluster_frame(s, k, conf), 1e3 * (time.perf_counter() - t1)
 
-    clustered = process_map(timed_cluster, samples, processes, progress=progress, desc="matching frames",
-                            unit="frame")
+    clustered = process_map(timed_cluster, samples, processes, min_items=MIN_FRAMES_FOR_PROCESSES,
+                            progress=progress, desc="matching frames", unit="frame")
     labels = {s.frame: frame_labels for s, (frame_labels, _) in zip(samples, clustered)}
     per_frame_ms = [ms for _, ms in clustered]
     timing["clustering_s"] = time.perf_counter() - t0
@@ -296,8 +302,9 @@ def _geometry_rounds(scene, conf, k, samples, labels, ids, link_tracks, report, 
 
         changed = clustered = 0
         new_labels = {}
-        for s, result in zip(samples, process_map(recluster, samples, processes, progress=progress,
-                                                  desc=f"re-matching with geometry ({rounds})", unit="frame")):
+        for s, result in zip(samples, process_map(recluster, samples, processes, min_items=MIN_FRAMES_FOR_PROCESSES,
+                                                  progress=progress, desc=f"re-matching with geometry ({rounds})",
+                                                  unit="frame")):
             if result is None:
                 new_labels[s.frame] = labels[s.frame]
                 continue

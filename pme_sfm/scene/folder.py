@@ -128,7 +128,8 @@ def load_scene(root: str | Path, require_poses: bool = True, features: bool = Tr
     per_camera: dict[str, list] = {}
     feature_dims: dict[int, Path] = {}
     without_features: Path | None = None  # a file whose people carry no feature
-    for chunk, (packed, dims) in zip(chunks, process_map(read_chunk, chunks, processes)):
+    for chunk, (packed, dims) in zip(chunks, process_map(read_chunk, chunks, processes,
+                                                                   min_items=_MIN_CHUNKS_FOR_PROCESSES)):
         per_camera.setdefault(chunk[0][0], []).append(packed)
         for (_, _, path), dim, size in zip(chunk, dims, _sizes(packed)):
             if dim is not None:
@@ -152,6 +153,7 @@ def load_scene(root: str | Path, require_poses: bool = True, features: bool = Tr
 
 
 _FILES_PER_CHUNK = 1000  # pose files read as one work item (one camera's)
+_MIN_CHUNKS_FOR_PROCESSES = 6  # fewer (about 5000 files, a few seconds) are read in this process
 
 
 @dataclass
