@@ -307,6 +307,19 @@ def test_bench_run_times_the_whole_run_and_checks_the_cameras(tmp_path):
 
 
 @pytest.mark.slow
+def test_bench_processes_compares_the_settings_and_their_outputs(tmp_path):
+    scene = tmp_path / "scene"
+    subprocess.run([str(Path(sys.executable).parent / "pme-sfm"), "-q", "synth", str(scene), "--set",
+                    "num_frames=20"], check=True, capture_output=True)
+    out = run_tool(tool("bench_processes.py"), str(scene), "-o", str(tmp_path / "runs"), "--processes", "1,2",
+                   "--repeats", "1", "--sample-s", "0.2")
+    header, *rows = [line.split("|")[1:-1] for line in out.splitlines() if line.startswith("| ")]
+    rows = [dict(zip((h.strip() for h in header), (c.strip() for c in row))) for row in rows]
+    assert [r["processes"] for r in rows] == ["1", "2"] and all(r["same outputs as first"] == "yes" for r in rows)
+    assert all(float(r["wall_s"]) > 0 and float(r["cpu_s"]) > 0 and float(r["peak_pss_mb"]) > 100 for r in rows)
+
+
+@pytest.mark.slow
 def test_bench_clustering_times_each_measure(tmp_path):
     out = run_tool(tool("bench_scale.py"), "clustering", "--cameras", "4", "--frames", "8", "--repeats", "1",
                    "--work", str(tmp_path))
