@@ -5,6 +5,7 @@ from __future__ import annotations
 
 import os
 import shutil
+import time
 
 import numpy as np
 import pytest
@@ -162,3 +163,23 @@ def test_every_frame_triangulated_in_two_processes_equals_one(scene_dir, pools):
 def test_a_bad_processes_option_is_refused(stage, conf):
     with pytest.raises(InputError, match="processes"):
         stage.merge_conf(conf)
+
+
+def _sleep_a_while(x: int) -> int:
+    time.sleep(0.5)
+    return x
+
+
+def test_ctrl_c_in_the_parent_ends_the_workers_at_once():
+    """SIGINT (as Ctrl-C sends it) while the workers are busy: KeyboardInterrupt at once, no worker left
+    (the workers ignore it; a worker interrupted inside the pool's queues once left the parent waiting)."""
+    import multiprocessing as mp
+    import signal
+    import threading
+
+    timer = threading.Timer(1.0, lambda: os.kill(os.getpid(), signal.SIGINT))
+    timer.start()
+    start = time.monotonic()
+    with pytest.raises(KeyboardInterrupt):
+        processes.process_map(_sleep_a_while, range(200), 2)
+    assert time.monotonic() - start < 5 and mp.active_children() == []
