@@ -261,13 +261,17 @@ def triangulate_people(scene: Scene, identities, model, db, cam_from_world, conf
 
     ``chunk_frames`` frames at a time: every step works per frame (a key's point, a person's left/right
     labels), so the result is the same, while the memory is that of a chunk, not of the recording; the
-    chunks in ``conf["processes"]`` forked processes (``processes.process_map``)."""
+    chunks in ``conf["processes"]`` forked processes (``processes.process_map``), each process's chunks
+    ``chunk_frames`` / processes long, so that the chunks in work at once hold about as much as one did."""
     from pme_sfm.processes import num_processes, process_map
 
     min_score = np.minimum(min_score_per_joint(conf["min_score"]), conf["skeleton_min_score"])
     model_points = (mapping.model_joint_points(model, db.image_keys, conf["min_track_length"])
                     if conf["skeleton_source"] == "model" else None)
+    processes = num_processes(conf.get("processes", 1))
     frames = scene.frames
+    if processes > 1 and len(frames) > chunk_frames:
+        chunk_frames = max(chunk_frames // processes, 1)
     bounds = frames[::chunk_frames] + [frames[-1] + 1] if frames else [0, 1]
 
     def triangulate_chunk(frame_range: tuple[int, int]) -> tuple[dict, dict]:
@@ -279,7 +283,7 @@ def triangulate_people(scene: Scene, identities, model, db, cam_from_world, conf
 
     skeletons, stats = {}, {}
     chunks = list(zip(bounds[:-1], bounds[1:]))
-    for part, counts in process_map(triangulate_chunk, chunks, num_processes(conf.get("processes", 1)),
+    for part, counts in process_map(triangulate_chunk, chunks, processes,
                                     chunks_per_process=len(chunks)):  # one chunk of frames each
         skeletons.update(part)
         for key, value in counts.items():
