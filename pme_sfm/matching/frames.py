@@ -139,6 +139,15 @@ def build_tracks(scene: Scene, max_lengths: list[int | None], processes: int = 1
     return [dict(zip(cams, tracks[i * len(cams):(i + 1) * len(cams)])) for i in range(len(max_lengths))]
 
 
+def tracklet_numbers(tracks: dict[str, list]) -> dict[tuple[str, int, int], int]:
+    """{(camera, frame, detection): the number of its tracklet}, numbered over all cameras in order."""
+    out: dict[tuple[str, int, int], int] = {}
+    for n, tr in enumerate(t for tlist in tracks.values() for t in tlist):
+        for f, d in zip(tr.frames, tr.detections):
+            out[(tr.camera, f, d)] = n
+    return out
+
+
 def build_frame_samples(scene: Scene, features: dict | tuple[np.ndarray, dict] | None,
                         link_tracks: dict[str, list] | None = None, min_joints: int = 0,
                         min_score: float = 0.0) -> list[FrameSamples]:
@@ -146,10 +155,7 @@ def build_frame_samples(scene: Scene, features: dict | tuple[np.ndarray, dict] |
     detections with ``min_joints`` joints scoring >= ``min_score`` (the others stay -1).
     features: {(camera, frame): [P x D]}, or (table, {(camera, frame): [P] rows of table}) as
     ``track_features.track_feature_table`` gives them, or None."""
-    tracklet_of: dict[tuple[str, int, int], int] = {}
-    for n, tr in enumerate(t for tracks in (link_tracks or {}).values() for t in tracks):
-        for f, d in zip(tr.frames, tr.detections):
-            tracklet_of[(tr.camera, f, d)] = n
+    tracklet_of = tracklet_numbers(link_tracks or {})
     table, per_view = features if isinstance(features, tuple) else (None, features)
     cam_index = {c: i for i, c in enumerate(scene.camera_names)}
     out = []

@@ -48,14 +48,17 @@ def link_identities(labels: dict[int, np.ndarray], tracklets: dict[int, np.ndarr
                    key=lambda e: (-e[0], e[1]))
     root = _join_tracklets(edges, frames_of, camera_of)
     fresh = itertools.count(-2, -1)  # temporary ids of clusters left without a person, renumbered below
-    out = {f: _frame_ids(labels[f], tracklets[f], root, fresh) for f in sorted(labels)}
-    renumber: dict[int, int] = {}
-    for f in sorted(out):
-        out[f] = np.array([renumber.setdefault(int(g), len(renumber)) if g != -1 else -1
-                           for g in out[f]], dtype=int)
-    logger.debug("linked %d frames into %d identities (%d tracklet links)", len(out),
-                 len(renumber), len(edges))
+    out, count = _renumbered({f: _frame_ids(labels[f], tracklets[f], root, fresh) for f in sorted(labels)})
+    logger.debug("linked %d frames into %d identities (%d tracklet links)", len(out), count, len(edges))
     return out
+
+
+def _renumbered(gids: dict[int, np.ndarray]) -> tuple[dict[int, np.ndarray], int]:
+    """Ids renumbered 0, 1, ... in order of first appearance (frames in order; -1 stays) -> (ids, count)."""
+    renumber: dict[int, int] = {}
+    out = {f: np.array([renumber.setdefault(int(g), len(renumber)) if g != -1 else -1 for g in gids[f]],
+                       dtype=int) for f in sorted(gids)}
+    return out, len(renumber)
 
 
 def join_split_identities(gids: dict[int, np.ndarray], tracklets: dict[int, np.ndarray],
@@ -122,11 +125,8 @@ def join_split_identities(gids: dict[int, np.ndarray], tracklets: dict[int, np.n
         for cam, g in uniq[counts > 1]:
             new[(cams == cam) & (new == g)] = -1  # one camera, one person: which detection is right is unknown
         out[f] = new
-    renumber: dict[int, int] = {}
-    for f in frames:
-        out[f] = np.array([renumber.setdefault(int(g), len(renumber)) if g != -1 else -1 for g in out[f]],
-                          dtype=int)
-    logger.debug("joined split identities: %d -> %d", len(seen), len(renumber))
+    out, count = _renumbered(out)
+    logger.debug("joined split identities: %d -> %d", len(seen), count)
     return out
 
 

@@ -34,7 +34,7 @@ from pme_sfm.options import BOOL, FRACTION, OBJECT, POSITIVE, Number, OneOf, com
 from pme_sfm.processes import num_processes, process_map
 from pme_sfm.matching.frames import (FrameSamples, build_frame_samples, build_tracks, cluster_frame,  # noqa: F401
                                      drop_short_lived_ids, epipolar_pair_cost, estimate_num_people,
-                                     frame_cluster_bounds, partition, to_ids)
+                                     frame_cluster_bounds, partition, to_ids, tracklet_numbers)
 from pme_sfm.matching.pair_support import cap_people_per_view, unmatch_unsupported_cameras
 from pme_sfm.scene import PoseFrame, Scene, load_scene, write_identities
 
@@ -284,11 +284,7 @@ def _join_split_identities(ids: dict, tracks: dict, min_tracklets: int) -> tuple
     ({camera: [Tracklet]}) as the evidence -> (ids, number of ids joined away)."""
     from pme_sfm.matching.identities import join_split_identities
 
-    owner, number = {}, 0  # (camera, frame, detection) -> a tracklet number unique over the cameras
-    for cam, tlist in tracks.items():
-        for t in tlist:
-            owner.update(((cam, f, d), number) for f, d in zip(t.frames, t.detections))
-            number += 1
+    owner = tracklet_numbers(tracks)
     cam_index = {cam: i for i, cam in enumerate(sorted({c for c, _ in ids}))}
     per_frame: dict[int, list] = defaultdict(list)
     for (cam, f), v in sorted(ids.items()):
